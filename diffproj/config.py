@@ -1,0 +1,214 @@
+"""Typed, validated configuration for the basis, the behavioural QP and the projection.
+
+Every field carries its unit in ``metadata["unit"]``. Configs are frozen (hashable), so a
+solver built from one can be passed through ``jax.jit`` as a static value, and they are
+checked when constructed: a bad value raises ``ValueError`` naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, TypeVar
+
+T = TypeVar("T")
+
+
+def _f(default: Any, unit: str, doc: str) -> Any:
+    return field(default=default, metadata={"unit": unit, "doc": doc})
+
+
+def _require(cond: bool, cls: type, name: str, msg: str) -> None:
+    if not cond:
+        raise ValueError(f"{cls.__name__}.{name}: {msg}")
+
+
+def _finite_number(cls: type, name: str, value: Any) -> None:
+    _require(
+        isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value),
+        cls,
+        name,
+        f"must be a finite number, got {value!r}",
+    )
+
+
+class _ConfigMixin:
+    """Shared helpers: strict construction from dicts, and units for documentation."""
+
+    @classmethod
+    def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
+        """Build from a flat mapping; unknown keys are an error that names them."""
+        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(
+                f"{cls.__name__}: unknown config key(s) {unknown}; known keys are {sorted(known)}"
+            )
+        return cls(**dict(values))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)  # type: ignore[call-overload]
+
+    @classmethod
+    def units(cls) -> dict[str, str]:
+        return {f.name: f.metadata.get("unit", "-") for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+
+    def replace(self: T, **changes: Any) -> T:
+        cls = type(self)
+        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown config key(s) {unknown}")
+        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+
+
+@dataclass(frozen=True)
+class BasisConfig(_ConfigMixin):
+    """Bernstein trajectory basis sampled on ``linspace(0, horizon, num_samples)``."""
+
+    degree: int = _f(10, "-", "polynomial degree n (n + 1 coefficients per axis)")
+    horizon: float = _f(15.0, "s", "planning horizon t_fin")
+    num_samples: int = _f(100, "-", "time samples on which constraints are enforced")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        _require(isinstance(self.degree, int) and 3 <= self.degree <= 30, cls, "degree",
+                 f"must be an integer in [3, 30], got {self.degree!r}")
+        _finite_number(cls, "horizon", self.horizon)
+        _require(self.horizon > 0, cls, "horizon", f"must be > 0 s, got {self.horizon!r}")
+        _require(isinstance(self.num_samples, int) and self.num_samples >= 8, cls,
+                 "num_samples", f"must be an integer >= 8, got {self.num_samples!r}")
+
+    @property
+    def num_coefficients(self) -> int:
+        return self.degree + 1
+
+
+@dataclass(frozen=True)
+class BehaviourConfig(_ConfigMixin):
+    """Behavioural QP (paper eq. 3-4): set-point tracking per horizon segment."""
+
+    num_segments: int = _f(4, "-", "horizon segments, one (speed, offset) pair each")
+    speed_gain: float = _f(20.0, "1/s", "kappa of the speed tracking term (P only)")
+    lateral_position_gain: float = _f(20.0, "1/s^2", "kappa_p of the lateral PD term")
+    lateral_velocity_gain: float = _f(2.0 * math.sqrt(20.0), "1/s", "kappa_v of the lateral PD term")
+    smoothness_weight: float = _f(1.0, "-", "weight of sum of squared accelerations")
+    terminal_lateral_velocity: bool = _f(True, "-", "enforce yd(t_fin) = 0")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        _require(isinstance(self.num_segments, int) and self.num_segments >= 1, cls,
+                 "num_segments", f"must be an integer >= 1, got {self.num_segments!r}")
+        for name in ("speed_gain", "lateral_position_gain", "lateral_velocity_gain",
+                     "smoothness_weight"):
+            value = getattr(self, name)
+            _finite_number(cls, name, value)
+            _require(value >= 0, cls, name, f"must be >= 0, got {value!r}")
+        _require(self.smoothness_weight > 0 or self.speed_gain > 0, cls, "smoothness_weight",
+                 "smoothness_weight and speed_gain cannot both be 0 (the QP would be singular)")
+
+    @property
+    def num_inputs(self) -> int:
+        """Length of a behavioural input p: speeds then offsets, one per segment."""
+        return 2 * self.num_segments
+
+
+@dataclass(frozen=True)
+class ProjectionConfig(_ConfigMixin):
+    """Projection optimizer (paper eq. 9-11 and appendix): limits, penalties, iterations."""
+
+    max_obstacles: int = _f(10, "-", "obstacle slots K (unused slots are masked)")
+    ellipse_a: float = _f(6.0, "m", "longitudinal semi-axis of the collision ellipse")
+    ellipse_b: float = _f(3.2, "m", "lateral semi-axis of the collision ellipse")
+    v_min: float = _f(0.0, "m/s", "lower speed bound (>0 makes a standing start infeasible)")
+    v_max: float = _f(30.0, "m/s", "upper speed bound")
+    a_max: float = _f(8.0, "m/s^2", "acceleration norm bound")
+    rho_anchor: float = _f(1.0, "-", "weight of 1/2 ||xi - xi*||^2")
+    rho_obstacle: float = _f(100.0, "-", "penalty on the collision residual")
+    rho_velocity: float = _f(100.0, "-", "penalty on the velocity residual")
+    rho_acceleration: float = _f(100.0, "-", "penalty on the acceleration residual")
+    rho_lane: float = _f(100.0, "-", "penalty on the lane-bound residual")
+    iterations: int = _f(100, "-", "fixed-point iterations (unrolled with lax.scan)")
+    checkpoint: bool = _f(False, "-", "rematerialise each iteration in reverse mode (memory)")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        _require(isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 64, cls,
+                 "max_obstacles", f"must be an integer in [0, 64], got {self.max_obstacles!r}")
+        for name in ("ellipse_a", "ellipse_b", "v_max", "a_max", "rho_anchor", "rho_obstacle",
+                     "rho_velocity", "rho_acceleration", "rho_lane"):
+            value = getattr(self, name)
+            _finite_number(cls, name, value)
+            _require(value > 0, cls, name, f"must be > 0, got {value!r}")
+        _finite_number(cls, "v_min", self.v_min)
+        _require(0 <= self.v_min < self.v_max, cls, "v_min",
+                 f"must satisfy 0 <= v_min < v_max ({self.v_max}), got {self.v_min!r}")
+        _require(isinstance(self.iterations, int) and not isinstance(self.iterations, bool)
+                 and self.iterations >= 0, cls, "iterations",
+                 f"must be an integer >= 0, got {self.iterations!r}")
+        _require(isinstance(self.checkpoint, bool), cls, "checkpoint",
+                 f"must be a bool, got {self.checkpoint!r}")
+
+
+@dataclass(frozen=True)
+class SelectionConfig(_ConfigMixin):
+    """Meta-cost and top-k selection among projected samples."""
+
+    top_k: int = _f(10, "-", "keep this many lowest-residual samples")
+    speed_weight: float = _f(0.001, "s/m", "weight of ||xd - v_des|| in the meta-cost")
+    v_des: float = _f(20.0, "m/s", "default desired speed when a scene gives none")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        _require(isinstance(self.top_k, int) and self.top_k >= 1, cls, "top_k",
+                 f"must be an integer >= 1, got {self.top_k!r}")
+        for name in ("speed_weight", "v_des"):
+            _finite_number(cls, name, getattr(self, name))
+            _require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class VehicleConfig(_ConfigMixin):
+    """Ego vehicle parameters used to turn a trajectory into controls."""
+
+    wheelbase: float = _f(5.0, "m", "length used in the kinematic bicycle model")
+    steer_max: float = _f(0.6, "rad", "steering angle limit")
+    min_speed_for_curvature: float = _f(0.1, "m/s", "below this, curvature is taken as 0")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        for name in ("wheelbase", "steer_max", "min_speed_for_curvature"):
+            _finite_number(cls, name, getattr(self, name))
+            _require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class PlannerConfig(_ConfigMixin):
+    """Everything one planning step needs; nested configs are validated on their own."""
+
+    basis: BasisConfig = field(default_factory=BasisConfig)
+    behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+
+    def __post_init__(self) -> None:
+        for name, kind in (("basis", BasisConfig), ("behaviour", BehaviourConfig),
+                           ("projection", ProjectionConfig), ("selection", SelectionConfig),
+                           ("vehicle", VehicleConfig)):
+            _require(isinstance(getattr(self, name), kind), type(self), name,
+                     f"must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        _require(self.basis.num_samples >= self.behaviour.num_segments, type(self), "behaviour",
+                 "num_segments cannot exceed basis.num_samples")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "PlannerConfig":
+        parts = {"basis": BasisConfig, "behaviour": BehaviourConfig,
+                 "projection": ProjectionConfig, "selection": SelectionConfig,
+                 "vehicle": VehicleConfig}
+        unknown = sorted(set(values) - set(parts))
+        if unknown:
+            raise ValueError(f"PlannerConfig: unknown config key(s) {unknown}; "
+                             f"known keys are {sorted(parts)}")
+        return cls(**{k: parts[k].from_dict(v) for k, v in values.items()})

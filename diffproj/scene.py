@@ -1,0 +1,344 @@
+"""Scenes: one planning instant in the road-aligned frame, ego at the origin.
+
+``Scene`` is a pytree of arrays (so it can be vmapped and jitted); ``SceneSpec`` adds the
+name and the optional behavioural inputs read from the JSON exchange format
+(``shared/notes/scene-format.md``). All readers validate and raise ``SceneError`` (a
+``ValueError``) naming the scene and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, NamedTuple, Sequence
+
+import numpy as np
+
+OBS_ROWS = 11
+OBS_COLS = 5
+OBS_SIZE = OBS_ROWS * OBS_COLS  # 55
+
+
+class SceneError(ValueError):
+    """A scene (or scene file) that cannot be used; the message names scene and field."""
+
+
+class Scene(NamedTuple):
+    """Arrays describing one scene. Units: m, m/s, m/s^2.
+
+    ego: (4,) [vx, vy, ax, ay] of the ego in the road frame.
+    lanes: (2,) [lower, upper] bounds on the ego centre's lateral position y.
+    obstacles: (K, 4) [x, y, vx, vy]; positions relative to the ego, velocities absolute.
+    mask: (K,) 1.0 for a real neighbour, 0.0 for an empty slot.
+    v_des: () desired cruising speed for the meta-cost.
+    """
+
+    ego: Any
+    lanes: Any
+    obstacles: Any
+    mask: Any
+    v_des: Any
+
+    @property
+    def num_slots(self) -> int:
+        return int(np.shape(self.obstacles)[-2])
+
+    def astype(self, dtype: Any) -> "Scene":
+        import jax.numpy as jnp
+
+        return Scene(*(jnp.asarray(a, dtype=dtype) for a in self))
+
+
+def make_scene(
+    *,
+    lanes: tuple[float, float],
+    ego: Sequence[float] = (10.0, 0.0, 0.0, 0.0),
+    obstacles: Sequence[Sequence[float]] = (),
+    v_des: float = 20.0,
+    max_obstacles: int = 10,
+    name: str = "scene",
+) -> Scene:
+    """Build a validated float64 NumPy ``Scene``; obstacles are padded to ``max_obstacles``."""
+    obs = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4) if len(obstacles) else np.zeros((0, 4))
+    if obs.shape[0] > max_obstacles:
+        raise SceneError(f"scene {name!r}: field 'obstacles' has {obs.shape[0]} entries, "
+                         f"more than the planner's {max_obstacles} slots")
+    padded = np.zeros((max_obstacles, 4))
+    padded[: obs.shape[0]] = obs
+    mask = np.zeros(max_obstacles)
+    mask[: obs.shape[0]] = 1.0
+    ego_arr = np.asarray(ego, dtype=np.float64)
+    if ego_arr.shape == (2,):
+        ego_arr = np.concatenate([ego_arr, np.zeros(2)])
+    scene = Scene(ego=ego_arr, lanes=np.asarray(lanes, dtype=np.float64), obstacles=padded,
+                  mask=mask, v_des=np.asarray(v_des, dtype=np.float64))
+    validate_scene(scene, name=name)
+    return scene
+
+
+def validate_scene(scene: Scene, *, name: str = "scene", max_obstacles: int | None = None) -> None:
+    """Check shapes and values of a concrete scene; raise ``SceneError`` naming the field."""
+    shapes = {"ego": (4,), "lanes": (2,), "v_des": ()}
+    for field_name, shape in shapes.items():
+        arr = np.asarray(getattr(scene, field_name))
+        if arr.shape != shape:
+            raise SceneError(f"scene {name!r}: field {field_name!r} must have shape {shape}, got {arr.shape}")
+    obs = np.asarray(scene.obstacles)
+    mask = np.asarray(scene.mask)
+    if obs.ndim != 2 or obs.shape[1] != 4:
+        raise SceneError(f"scene {name!r}: field 'obstacles' must have shape (K, 4), got {obs.shape}")
+    if mask.shape != (obs.shape[0],):
+        raise SceneError(f"scene {name!r}: field 'mask' must have shape ({obs.shape[0]},), got {mask.shape}")
+    if max_obstacles is not None and obs.shape[0] != max_obstacles:
+        raise SceneError(f"scene {name!r}: field 'obstacles' has {obs.shape[0]} slots, "
+                         f"the planner expects {max_obstacles}")
+    for field_name in ("ego", "lanes", "v_des", "obstacles", "mask"):
+        arr = np.asarray(getattr(scene, field_name), dtype=np.float64)
+        if not np.all(np.isfinite(arr)):
+            raise SceneError(f"scene {name!r}: field {field_name!r} contains NaN or inf")
+    if not np.all((mask == 0.0) | (mask == 1.0)):
+        raise SceneError(f"scene {name!r}: field 'mask' must contain only 0 and 1")
+    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
+    if not lower < upper:
+        raise SceneError(f"scene {name!r}: field 'lanes' needs lower < upper, got lower={lower}, upper={upper}")
+    if float(np.asarray(scene.v_des)) < 0:
+        raise SceneError(f"scene {name!r}: field 'v_des' must be >= 0")
+
+
+# --------------------------------------------------------------------------------------
+# 55-entry observation vector (paper / reference-facts): 11 rows x 5 columns.
+
+
+def _heading(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
+    return np.where(np.hypot(vx, vy) > 0, np.arctan2(vy, vx), 0.0)
+
+
+def to_observation(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(observation (55,), neighbour mask (10,)) for a scene with 10 obstacle slots.
+
+    Row 0 is [upper, lower, vx, vy, heading] of the ego; rows 1-10 are [x, y, vx, vy,
+    heading] of the neighbours. Empty slots are zero rows and are flagged by the mask
+    (never filled with a copy of another vehicle). Ego acceleration is not part of it.
+    """
+    obs = np.asarray(scene.obstacles, dtype=np.float64)
+    if obs.shape[0] != OBS_ROWS - 1:
+        raise SceneError(f"to_observation needs {OBS_ROWS - 1} obstacle slots, got {obs.shape[0]}")
+    mask = np.asarray(scene.mask, dtype=np.float64)
+    ego = np.asarray(scene.ego, dtype=np.float64)
+    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
+    table = np.zeros((OBS_ROWS, OBS_COLS))
+    table[0] = [upper, lower, ego[0], ego[1], _heading(ego[0], ego[1])]
+    table[1:, :4] = obs
+    table[1:, 4] = _heading(obs[:, 2], obs[:, 3])
+    table[1:] *= mask[:, None]
+    return table.reshape(-1), mask.copy()
+
+
+def from_observation(observation: Any, mask: Any = None, *, v_des: float = 20.0) -> Scene:
+    """Inverse of ``to_observation`` (headings are derived data and are ignored).
+
+    ``mask`` (10,) marks real neighbours; if omitted every row counts as a neighbour.
+    Acceleration is not observed and is set to zero.
+    """
+    vec = np.asarray(observation, dtype=np.float64)
+    if vec.shape != (OBS_SIZE,):
+        raise SceneError(f"observation must have shape ({OBS_SIZE},), got {vec.shape}")
+    if not np.all(np.isfinite(vec)):
+        raise SceneError("observation contains NaN or inf")
+    table = vec.reshape(OBS_ROWS, OBS_COLS)
+    m = np.ones(OBS_ROWS - 1) if mask is None else np.asarray(mask, dtype=np.float64)
+    if m.shape != (OBS_ROWS - 1,):
+        raise SceneError(f"observation mask must have shape ({OBS_ROWS - 1},), got {m.shape}")
+    upper, lower, vx, vy = table[0, :4]
+    scene = Scene(ego=np.array([vx, vy, 0.0, 0.0]), lanes=np.array([lower, upper]),
+                  obstacles=table[1:, :4] * m[:, None], mask=m, v_des=np.asarray(float(v_des)))
+    validate_scene(scene, name="observation")
+    return scene
+
+
+# --------------------------------------------------------------------------------------
+# JSON exchange format
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """A named scene from a file, with its optional behavioural inputs (B, 8) [v1..v4, y1..y4]."""
+
+    name: str
+    scene: Scene
+    behaviour: np.ndarray | None = None
+    v_des_given: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return scene_to_json(self)
+
+
+_TOP_FIELDS = {"name", "lanes", "ego", "obstacles", "v_des", "behaviour"}
+_REQUIRED = {"name", "lanes", "ego"}
+_LANE_FIELDS = {"lower", "upper"}
+_EGO_FIELDS = {"vx", "vy", "ax", "ay"}
+_OBS_FIELDS = {"x", "y", "vx", "vy"}
+_BEH_FIELDS = {"speeds", "offsets"}
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SceneError(f"{where} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise SceneError(f"{where} must be finite, got {value!r}")
+    return float(value)
+
+
+def _check_keys(obj: Any, allowed: set[str], required: set[str], where: str) -> None:
+    if not isinstance(obj, Mapping):
+        raise SceneError(f"{where} must be an object, got {type(obj).__name__}")
+    unknown = sorted(set(obj) - allowed)
+    if unknown:
+        raise SceneError(f"{where}: unknown field(s) {unknown}")
+    missing = sorted(required - set(obj))
+    if missing:
+        raise SceneError(f"{where}: missing required field(s) {missing}")
+
+
+def scene_from_json(obj: Mapping[str, Any], *, max_obstacles: int = 10, num_segments: int = 4,
+                    default_v_des: float = 20.0, index: int = 0) -> SceneSpec:
+    """Parse one scene object of the exchange format (strict: unknown fields are errors)."""
+    label = obj.get("name") if isinstance(obj, Mapping) and isinstance(obj.get("name"), str) else f"#{index}"
+    where = f"scene {label!r}"
+    _check_keys(obj, _TOP_FIELDS, _REQUIRED, where)
+    name = obj["name"]
+    if not isinstance(name, str) or not name:
+        raise SceneError(f"{where}: field 'name' must be a non-empty string")
+    lanes = obj["lanes"]
+    _check_keys(lanes, _LANE_FIELDS, _LANE_FIELDS, f"{where}: field 'lanes'")
+    lower = _number(lanes["lower"], f"{where}: field 'lanes.lower'")
+    upper = _number(lanes["upper"], f"{where}: field 'lanes.upper'")
+    if not lower < upper:
+        raise SceneError(f"{where}: field 'lanes' needs lower < upper, got lower={lower}, upper={upper}")
+    ego = obj["ego"]
+    _check_keys(ego, _EGO_FIELDS, {"vx", "vy"}, f"{where}: field 'ego'")
+    ego_vec = [_number(ego.get(k, 0.0), f"{where}: field 'ego.{k}'") for k in ("vx", "vy", "ax", "ay")]
+    obstacles = obj.get("obstacles", [])
+    if not isinstance(obstacles, list):
+        raise SceneError(f"{where}: field 'obstacles' must be a list")
+    if len(obstacles) > max_obstacles:
+        raise SceneError(f"{where}: field 'obstacles' has {len(obstacles)} entries, more than "
+                         f"the planner's {max_obstacles} slots")
+    rows = []
+    for i, o in enumerate(obstacles):
+        _check_keys(o, _OBS_FIELDS, _OBS_FIELDS, f"{where}: field 'obstacles[{i}]'")
+        rows.append([_number(o[k], f"{where}: field 'obstacles[{i}].{k}'") for k in ("x", "y", "vx", "vy")])
+    v_des_given = "v_des" in obj
+    v_des = _number(obj["v_des"], f"{where}: field 'v_des'") if v_des_given else default_v_des
+    if v_des < 0:
+        raise SceneError(f"{where}: field 'v_des' must be >= 0, got {v_des}")
+    behaviour = None
+    if "behaviour" in obj:
+        items = obj["behaviour"]
+        if not isinstance(items, list) or not items:
+            raise SceneError(f"{where}: field 'behaviour' must be a non-empty list")
+        beh = []
+        for i, item in enumerate(items):
+            loc = f"{where}: field 'behaviour[{i}]'"
+            _check_keys(item, _BEH_FIELDS, _BEH_FIELDS, loc)
+            for key in ("speeds", "offsets"):
+                if not isinstance(item[key], list) or len(item[key]) != num_segments:
+                    raise SceneError(f"{loc}.{key} must be a list of {num_segments} numbers")
+            speeds = [_number(v, f"{loc}.speeds") for v in item["speeds"]]
+            offsets = [_number(v, f"{loc}.offsets") for v in item["offsets"]]
+            beh.append(speeds + offsets)
+        behaviour = np.asarray(beh, dtype=np.float64)
+    scene = make_scene(lanes=(lower, upper), ego=ego_vec, obstacles=rows, v_des=v_des,
+                       max_obstacles=max_obstacles, name=name)
+    return SceneSpec(name=name, scene=scene, behaviour=behaviour, v_des_given=v_des_given)
+
+
+class SceneFileResult(NamedTuple):
+    """Scenes that parsed, and (name-or-index, message) for those that did not."""
+
+    specs: list[SceneSpec]
+    errors: list[tuple[str, str]]
+
+
+def parse_scene_document(doc: Any, *, strict: bool = True, **kwargs: Any) -> SceneFileResult:
+    """Parse a ``{"scenes": [...]}`` document.
+
+    strict=True raises on the first bad scene; strict=False collects per-scene errors so
+    that one bad scene does not stop the others.
+    """
+    if not isinstance(doc, Mapping):
+        raise SceneError("scene file must contain a JSON object with a 'scenes' list")
+    unknown = sorted(set(doc) - {"scenes"})
+    if unknown:
+        raise SceneError(f"scene file: unknown top-level field(s) {unknown}")
+    if not isinstance(doc.get("scenes"), list):
+        raise SceneError("scene file: field 'scenes' must be a list")
+    specs: list[SceneSpec] = []
+    errors: list[tuple[str, str]] = []
+    seen: set[str] = set()
+    for i, obj in enumerate(doc["scenes"]):
+        label = obj.get("name") if isinstance(obj, Mapping) and isinstance(obj.get("name"), str) else f"#{i}"
+        try:
+            spec = scene_from_json(obj, index=i, **kwargs)
+            if spec.name in seen:
+                raise SceneError(f"scene {spec.name!r}: field 'name' is a duplicate within the file")
+            seen.add(spec.name)
+            specs.append(spec)
+        except SceneError as exc:
+            if strict:
+                raise
+            errors.append((label, str(exc)))
+    return SceneFileResult(specs, errors)
+
+
+def load_scenes(path: str | Path, *, strict: bool = True, **kwargs: Any) -> SceneFileResult:
+    """Read a scene file; a file that is not JSON raises ``SceneError`` naming the file."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SceneError(f"scene file {str(path)!r} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"scene file {str(path)!r} is not valid JSON: {exc}") from None
+    return parse_scene_document(doc, strict=strict, **kwargs)
+
+
+def scene_to_json(spec: SceneSpec) -> dict[str, Any]:
+    """The exchange-format object for a scene (inverse of ``scene_from_json``)."""
+    s = spec.scene
+    ego = np.asarray(s.ego, dtype=np.float64)
+    lanes = np.asarray(s.lanes, dtype=np.float64)
+    obs = np.asarray(s.obstacles, dtype=np.float64)
+    mask = np.asarray(s.mask) > 0
+    out: dict[str, Any] = {
+        "name": spec.name,
+        "lanes": {"lower": float(lanes[0]), "upper": float(lanes[1])},
+        "ego": {"vx": float(ego[0]), "vy": float(ego[1]), "ax": float(ego[2]), "ay": float(ego[3])},
+        "obstacles": [{"x": float(o[0]), "y": float(o[1]), "vx": float(o[2]), "vy": float(o[3])}
+                      for o in obs[mask]],
+        "v_des": float(np.asarray(s.v_des)),
+    }
+    if spec.behaviour is not None:
+        half = spec.behaviour.shape[1] // 2
+        out["behaviour"] = [{"speeds": [float(v) for v in row[:half]],
+                             "offsets": [float(v) for v in row[half:]]} for row in spec.behaviour]
+    return out
+
+
+def dump_scenes(specs: Iterable[SceneSpec]) -> dict[str, Any]:
+    return {"scenes": [scene_to_json(s) for s in specs]}
+
+
+def builtin_scene_path() -> Path:
+    return Path(__file__).parent / "data" / "scenes.json"
+
+
+def builtin_scenes(**kwargs: Any) -> list[SceneSpec]:
+    """The scenes ``diffproj plan`` uses when no file is given."""
+    return load_scenes(builtin_scene_path(), **kwargs).specs
+
+
+def iter_names(specs: Iterable[SceneSpec]) -> Iterator[str]:
+    return (s.name for s in specs)
