@@ -243,7 +243,7 @@ class ProjectionSolver(eqx.Module):
         num_iter = self.config.iterations if iterations is None else int(iterations)
         prob = self._problem(xi_star, scene)
         c0 = prob.anchor if xi0 is None else jnp.asarray(xi0, dtype).reshape(2, n)
-        lam = jnp.zeros((2, n), dtype) if lam0 is None else jnp.asarray(lam0, dtype).reshape(2, n)
+        lam = jnp.zeros_like(c0) if lam0 is None else jnp.asarray(lam0, dtype).reshape(2, n)
         step = functools.partial(self._step, prob)
         if self.config.checkpoint:
             step = jax.checkpoint(step)

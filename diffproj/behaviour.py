@@ -1,0 +1,36 @@
+"""Behavioural inputs p = [v_1..v_m, y_1..y_m]: layout helpers and the default grid."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import BehaviourConfig
+from .scene import Scene
+
+
+def constant_behaviour(speeds, offsets, num_segments: int = 4) -> np.ndarray:
+    """(B, 2m) inputs holding each (speed, offset) pair constant over all segments."""
+    speeds = np.asarray(speeds, dtype=np.float64).reshape(-1, 1)
+    offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 1)
+    return np.concatenate([np.repeat(speeds, num_segments, 1), np.repeat(offsets, num_segments, 1)], 1)
+
+
+def default_grid(scene: Scene, batch: int, *, speed_span: float = 16.0,
+                 config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:
+    """A speed x offset grid of at most ``batch`` inputs around v_des, across the lanes.
+
+    Speeds span v_des +- speed_span m/s (clipped at 0); offsets span the lane bounds. The
+    split keeps about 2 offsets per speed (batch 1000 -> 20 speeds x 50 offsets).
+    """
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    n_speed = max(1, min(batch, int(round(math.sqrt(batch * 0.4)))))
+    n_off = max(1, batch // n_speed)
+    v_des = float(np.asarray(scene.v_des))
+    lower, upper = (float(v) for v in np.asarray(scene.lanes))
+    speeds = np.clip(np.linspace(v_des - speed_span, v_des + speed_span, n_speed), 0.0, None)
+    offsets = np.linspace(lower, upper, n_off) if n_off > 1 else np.array([0.5 * (lower + upper)])
+    sv, ov = np.meshgrid(speeds, offsets, indexing="ij")
+    return constant_behaviour(sv.ravel(), ov.ravel(), config.num_segments)

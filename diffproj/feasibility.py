@@ -1,0 +1,44 @@
+"""Checks that a scene can be satisfied at all: the initial state is pinned by A xi = b, so
+constraints violated at t = 0 cannot be repaired by any trajectory."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import ProjectionConfig
+from .scene import Scene, SceneError
+
+
+class InfeasibleSceneError(SceneError):
+    """The scene violates a constraint at t = 0 (no trajectory can satisfy it)."""
+
+
+def infeasibility_reasons(scene: Scene, config: ProjectionConfig = ProjectionConfig()) -> list[str]:
+    """Human-readable reasons why the pinned initial state violates a constraint ([] if none)."""
+    reasons = []
+    ego = np.asarray(scene.ego, dtype=np.float64)
+    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
+    if not lower <= 0.0 <= upper:
+        reasons.append(f"the ego (y = 0) is outside the lane bounds [{lower}, {upper}] at t = 0")
+    speed = float(np.hypot(ego[0], ego[1]))
+    if speed > config.v_max:
+        reasons.append(f"initial speed {speed:.3f} m/s exceeds v_max = {config.v_max} m/s")
+    if speed < config.v_min:
+        reasons.append(f"initial speed {speed:.3f} m/s is below v_min = {config.v_min} m/s")
+    accel = float(np.hypot(ego[2], ego[3]))
+    if accel > config.a_max:
+        reasons.append(f"initial acceleration {accel:.3f} m/s^2 exceeds a_max = {config.a_max} m/s^2")
+    obs = np.asarray(scene.obstacles, dtype=np.float64)
+    mask = np.asarray(scene.mask) > 0
+    for i in np.flatnonzero(mask):
+        r2 = (obs[i, 0] / config.ellipse_a) ** 2 + (obs[i, 1] / config.ellipse_b) ** 2
+        if r2 < 1.0:
+            reasons.append(f"obstacle {int(i)} at ({obs[i, 0]:.2f}, {obs[i, 1]:.2f}) m overlaps the ego's "
+                           f"collision ellipse ({config.ellipse_a} x {config.ellipse_b} m) at t = 0")
+    return reasons
+
+
+def check_feasible(scene: Scene, config: ProjectionConfig = ProjectionConfig(), *, name: str = "scene") -> None:
+    reasons = infeasibility_reasons(scene, config)
+    if reasons:
+        raise InfeasibleSceneError(f"scene {name!r} is infeasible: " + "; ".join(reasons))

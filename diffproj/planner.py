@@ -1,0 +1,108 @@
+"""One planning step: behavioural inputs -> QP -> projection -> selection.
+
+``Planner.plan`` is the validated API boundary (clear errors for bad shapes, NaN/inf,
+infeasible scenes); ``plan_step`` is the pure, jit/vmap/grad-able function beneath it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .basis import make_basis
+from .config import PlannerConfig
+from .feasibility import check_feasible
+from .projection import ProjectionSolver, Residuals, project_batch
+from .qp import BehaviouralQP
+from .scene import Scene, validate_scene
+from .selection import Selection, select
+
+
+class PlanResult(NamedTuple):
+    """Everything a planning step computed, batched over the B behavioural inputs."""
+
+    xi_star: jax.Array  # (B, 2n) QP solutions (projection anchors)
+    xi: jax.Array  # (B, 2n) projected
+    lam: jax.Array  # (B, 2n) final multipliers (warm start for the next step)
+    history: Residuals  # fields (B, N + 1)
+    selection: Selection
+
+    @property
+    def residual(self) -> Residuals:
+        return Residuals(*(h[..., -1] for h in self.history))
+
+    @property
+    def chosen(self) -> jax.Array:
+        return self.xi[self.selection.index]
+
+
+def positions(xi, basis_config=None):
+    """(..., num, 2) sampled (x, y) of coefficients xi (..., 2n)."""
+    from .config import BasisConfig
+
+    basis = make_basis(basis_config or BasisConfig())
+    xi = jnp.asarray(xi)
+    n = basis.num_coefficients
+    W = jnp.asarray(basis.W, xi.dtype)
+    return jnp.stack([xi[..., :n] @ W.T, xi[..., n:] @ W.T], axis=-1)
+
+
+class Planner(eqx.Module):
+    config: PlannerConfig = eqx.field(static=True, default=PlannerConfig())
+
+    @property
+    def qp(self) -> BehaviouralQP:
+        return BehaviouralQP(self.config.basis, self.config.behaviour)
+
+    @property
+    def solver(self) -> ProjectionSolver:
+        return ProjectionSolver(self.config.projection, self.config.basis, self.config.behaviour)
+
+    def plan_step(self, scene: Scene, behaviours, lam0=None, iterations: int | None = None) -> PlanResult:
+        """Pure planning step for behaviours (B, 2m); dtype follows ``behaviours``."""
+        behaviours = jnp.asarray(behaviours)
+        scene = scene.astype(behaviours.dtype)
+        xi_star = self.qp.solve(behaviours, scene.ego)
+        state = project_batch(self.solver, xi_star, scene, lam0, iterations=iterations)
+        sel = select(state.xi, state.history.total[..., -1], scene.v_des, self.config.selection,
+                     self.config.basis)
+        return PlanResult(xi_star=xi_star, xi=state.xi, lam=state.lam, history=state.history,
+                          selection=sel)
+
+    def validate_inputs(self, scene: Scene, behaviours, lam0=None, *, name: str = "scene",
+                        require_feasible: bool = True) -> None:
+        """Raise ValueError (SceneError / InfeasibleSceneError) naming the problem."""
+        validate_scene(scene, name=name, max_obstacles=self.config.projection.max_obstacles)
+        if require_feasible:
+            check_feasible(scene, self.config.projection, name=name)
+        p = np.asarray(behaviours)
+        m = self.config.behaviour.num_inputs
+        if p.ndim != 2 or p.shape[1] != m or p.shape[0] < 1:
+            raise ValueError(f"behaviours must have shape (B, {m}) with B >= 1, got {p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError("behaviours contain NaN or inf")
+        if lam0 is not None:
+            lam = np.asarray(lam0)
+            n2 = 2 * self.config.basis.num_coefficients
+            if lam.shape != (p.shape[0], n2):
+                raise ValueError(f"lam0 must have shape ({p.shape[0]}, {n2}), got {lam.shape}")
+            if not np.all(np.isfinite(lam)):
+                raise ValueError("lam0 contains NaN or inf")
+
+    def plan(self, scene: Scene, behaviours, lam0=None, *, name: str = "scene",
+             require_feasible: bool = True, iterations: int | None = None) -> PlanResult:
+        """Validated, jit-compiled planning step (compiled once per shape and dtype)."""
+        self.validate_inputs(scene, behaviours, lam0, name=name, require_feasible=require_feasible)
+        result = _plan_jit(self, scene, jnp.asarray(behaviours), lam0, iterations)
+        if not bool(jnp.all(jnp.isfinite(result.xi))):  # guard: never hand out a NaN plan
+            raise FloatingPointError(f"scene {name!r}: the projection produced non-finite values")
+        return result
+
+
+@eqx.filter_jit
+def _plan_jit(planner: Planner, scene: Scene, behaviours, lam0, iterations):
+    return planner.plan_step(scene, behaviours, lam0, iterations)

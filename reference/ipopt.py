@@ -1,0 +1,198 @@
+"""The non-convex projection NLP in CasADi, solved by Ipopt (MUMPS): a local reference.
+
+    minimize   1/2 ||xi - xi*||^2                                  xi = [c_x, c_y] (22,)
+    subject to A xi - b = 0                                         (me rows)
+               1 - (x - x_o,i)^2 / a^2 - (y - y_o,i)^2 / b^2 <= 0   per obstacle i, sample t
+               xd^2 + yd^2 - v_max^2 <= 0                           per sample
+               v_min^2 - xd^2 - yd^2 <= 0                           per sample, only if v_min > 0
+               xdd^2 + ydd^2 - a_max^2 <= 0                         per sample
+               y - upper <= 0,  lower - y <= 0                      per sample
+
+The ellipse rows are Table I's expression verbatim. The speed/acceleration bounds are
+written squared (same feasible set as Table I's ||.|| <= bound, but smooth at zero
+velocity, where the norm's gradient is undefined); their multipliers therefore belong to
+the squared form (mu_squared = mu_norm / (2 ||v||) at an active bound).
+
+One NLP is built per (number of active obstacles, configs, solver options) and cached;
+xi*, b, the sampled obstacle centres and the lane bounds are NLP parameters, so repeated
+solves reuse the same CasADi function and Ipopt instance. A solve never raises: failures
+(infeasible, time limit, evaluation errors) come back as ``success=False`` with Ipopt's
+status string.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import NamedTuple
+
+import casadi as ca
+import numpy as np
+
+from diffproj.basis import make_basis
+from diffproj.config import BasisConfig, BehaviourConfig, ProjectionConfig
+from diffproj.qp import qp_matrices
+
+from .common import equality_rhs_np, obstacle_trajectories
+
+DEFAULT_MAX_WALL_TIME_S = 10.0
+# Ipopt termination: its defaults (tol 1e-8 on the scaled KKT error) except a larger
+# iteration cap; the wall-time cap is what bounds a solve.
+IPOPT_OPTIONS = {"tol": 1e-8, "constr_viol_tol": 1e-8, "max_iter": 3000}
+
+
+class IpoptResult(NamedTuple):
+    """One Ipopt solve.
+
+    xi: (22,) final iterate (also on failure); lam_g: (m,) constraint multipliers in the
+    row order of ``layout`` (>= 0 for the <= 0 rows at a solution); objective:
+    1/2||xi - xi*||^2 in m^2; status: Ipopt's return_status; success: Ipopt reported success;
+    iterations: Ipopt iterations; wall_time_s: wall time of the call in s;
+    max_violation: largest constraint violation of xi (equality |.|, inequalities max(g, 0));
+    layout: {"equality" | "obstacle" | "speed_max" | "speed_min" | "acceleration" |
+    "lane_upper" | "lane_lower": slice into lam_g}.
+    """
+
+    xi: np.ndarray
+    lam_g: np.ndarray
+    objective: float
+    status: str
+    success: bool
+    iterations: int
+    wall_time_s: float
+    max_violation: float
+    layout: dict
+
+
+class _NLP(NamedTuple):
+    solver: ca.Function
+    lbg: np.ndarray
+    ubg: np.ndarray
+    layout: dict
+    num_params: int
+
+
+def _layout(me: int, k: int, num: int, with_vmin: bool) -> dict:
+    sizes = [("equality", me), ("obstacle", k * num), ("speed_max", num)]
+    if with_vmin:
+        sizes.append(("speed_min", num))
+    sizes += [("acceleration", num), ("lane_upper", num), ("lane_lower", num)]
+    out, start = {}, 0
+    for name, size in sizes:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def _build(num_obstacles: int, basis_config: BasisConfig, behaviour_config: BehaviourConfig,
+           ellipse_a: float, ellipse_b: float, v_min: float, v_max: float, a_max: float,
+           max_wall_time_s: float, warm_multipliers: bool, options: tuple) -> _NLP:
+    basis = make_basis(basis_config)
+    mats = qp_matrices(basis_config, behaviour_config)
+    n, num, me, k = basis.num_coefficients, basis.num_samples, mats.A.shape[0], num_obstacles
+    W, Wd, Wdd, A = (ca.DM(np.array(m)) for m in (basis.W, basis.Wd, basis.Wdd, mats.A))
+
+    xi = ca.SX.sym("xi", 2 * n)
+    xi_star = ca.SX.sym("xi_star", 2 * n)
+    b = ca.SX.sym("b", me)
+    obs_x = ca.SX.sym("obs_x", num, k)  # column i: centre of obstacle i over time
+    obs_y = ca.SX.sym("obs_y", num, k)
+    lower = ca.SX.sym("lower")
+    upper = ca.SX.sym("upper")
+    params = ca.vertcat(xi_star, b, ca.vec(obs_x), ca.vec(obs_y), lower, upper)
+
+    cx, cy = xi[:n], xi[n:]
+    x, y = ca.mtimes(W, cx), ca.mtimes(W, cy)
+    xd, yd = ca.mtimes(Wd, cx), ca.mtimes(Wd, cy)
+    xdd, ydd = ca.mtimes(Wdd, cx), ca.mtimes(Wdd, cy)
+    speed_sq = xd**2 + yd**2
+    rows = [ca.mtimes(A, xi) - b]
+    for i in range(k):  # Table I: -(x - x_o)^2/a^2 - (y - y_o)^2/b^2 + 1 <= 0
+        rows.append(-((x - obs_x[:, i]) ** 2) / ellipse_a**2
+                    - ((y - obs_y[:, i]) ** 2) / ellipse_b**2 + 1.0)
+    rows.append(speed_sq - v_max**2)
+    if v_min > 0:
+        rows.append(v_min**2 - speed_sq)
+    rows += [xdd**2 + ydd**2 - a_max**2, y - upper, lower - y]
+    g = ca.vertcat(*rows)
+    f = 0.5 * ca.sumsqr(xi - xi_star)
+
+    layout = _layout(me, k, num, v_min > 0)
+    m = g.shape[0]
+    lbg = np.full(m, -np.inf)
+    ubg = np.zeros(m)
+    lbg[layout["equality"]] = 0.0
+
+    ipopt = {"print_level": 0, "sb": "yes", "linear_solver": "mumps",
+             "max_wall_time": float(max_wall_time_s)}
+    ipopt.update(IPOPT_OPTIONS)
+    ipopt.update(dict(options))
+    if warm_multipliers:
+        ipopt.update({"warm_start_init_point": "yes", "mu_init": 1e-6,
+                      "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9})
+    solver = ca.nlpsol("projection_nlp", "ipopt", {"x": xi, "p": params, "f": f, "g": g},
+                       {"ipopt": ipopt, "print_time": False, "error_on_fail": False})
+    return _NLP(solver, lbg, ubg, layout, int(params.shape[0]))
+
+
+def _violation(g: np.ndarray, layout: dict) -> float:
+    eq = layout["equality"]
+    ineq = np.delete(g, np.arange(eq.start, eq.stop))
+    v_eq = float(np.max(np.abs(g[eq]))) if eq.stop > eq.start else 0.0
+    v_in = float(np.max(np.maximum(ineq, 0.0))) if ineq.size else 0.0
+    return max(v_eq, v_in)
+
+
+def solve_projection_ipopt(xi_star, scene, config: ProjectionConfig = ProjectionConfig(), *,
+                           xi0=None, lam_g0=None,
+                           max_wall_time_s: float = DEFAULT_MAX_WALL_TIME_S,
+                           basis_config: BasisConfig = BasisConfig(),
+                           behaviour_config: BehaviourConfig = BehaviourConfig(),
+                           options: dict | None = None) -> IpoptResult:
+    """Locally optimal projection of xi* (22,) in ``scene`` (obstacles with mask == 1,
+    constant-velocity prediction, lane bounds, ego state) under ``config``'s limits.
+
+    Cold start from xi* when xi0 is None, else warm start from xi0 (22,) (e.g. the JAX
+    answer). lam_g0 (m,) additionally warm-starts the multipliers (Ipopt's
+    warm_start_init_point, with a small initial barrier). ``options``: extra Ipopt
+    options (a new combination builds a new NLP). Never raises on solver failure.
+    """
+    basis = make_basis(basis_config)
+    ox, oy = obstacle_trajectories(scene, basis.t)
+    k = ox.shape[0]
+    nlp = _build(k, basis_config, behaviour_config, float(config.ellipse_a), float(config.ellipse_b),
+                 float(config.v_min), float(config.v_max), float(config.a_max),
+                 float(max_wall_time_s), lam_g0 is not None,
+                 tuple(sorted((options or {}).items())))
+    xi_star = np.asarray(xi_star, dtype=np.float64).reshape(-1)
+    lanes = np.asarray(scene.lanes, dtype=np.float64)
+    # ox (k, num) flattened row by row = CasADi's column-major vec() of the (num, k) symbol
+    params = np.concatenate([xi_star, equality_rhs_np(scene.ego, behaviour_config),
+                             ox.reshape(-1), oy.reshape(-1), lanes[:1], lanes[1:]])
+    x0 = xi_star if xi0 is None else np.asarray(xi0, dtype=np.float64).reshape(-1)
+    args = {"x0": x0, "p": params, "lbg": nlp.lbg, "ubg": nlp.ubg}
+    if lam_g0 is not None:
+        args["lam_g0"] = np.asarray(lam_g0, dtype=np.float64).reshape(-1)
+    start = time.perf_counter()
+    try:
+        sol = nlp.solver(**args)
+    except RuntimeError as exc:  # evaluation failure that CasADi turns into an exception
+        m = nlp.lbg.shape[0]
+        return IpoptResult(x0.copy(), np.full(m, np.nan), float("nan"), f"exception: {exc}",
+                           False, 0, time.perf_counter() - start, float("nan"), nlp.layout)
+    wall = time.perf_counter() - start
+    stats = nlp.solver.stats()
+    xi = np.array(sol["x"], dtype=np.float64).reshape(-1)
+    g = np.array(sol["g"], dtype=np.float64).reshape(-1)
+    return IpoptResult(
+        xi=xi,
+        lam_g=np.array(sol["lam_g"], dtype=np.float64).reshape(-1),
+        objective=0.5 * float(np.sum((xi - xi_star) ** 2)),
+        status=str(stats.get("return_status", "unknown")),
+        success=bool(stats.get("success", False)),
+        iterations=int(stats.get("iter_count", 0)),
+        wall_time_s=wall,
+        max_violation=_violation(g, nlp.layout),
+        layout=dict(nlp.layout),
+    )

@@ -1,0 +1,61 @@
+"""Strict test set-up: warnings are errors (pyproject), float64 on request via fixture."""
+
+from __future__ import annotations
+
+
+
+
+
+import jax
+import numpy as np
+import pytest
+
+from diffproj.scene import make_scene
+
+
+@pytest.fixture
+def x64():
+    """Enable float64 for the duration of one test."""
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(autouse=True)
+def _x64_for_verification(request):
+    """Verification tests always run with float64 available."""
+    if request.node.get_closest_marker("verification") is not None:
+        with jax.enable_x64(True):
+            yield
+    else:
+        yield
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def dense_scene():
+    return make_scene(lanes=(-7.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0), obstacles=[
+        (14.0, 0.0, 10.5, 0.0), (-12.0, 0.0, 11.0, 0.0), (6.0, 4.0, 11.0, 0.0),
+        (24.0, 4.0, 10.7, 0.0), (-8.0, -4.0, 11.5, 0.0), (18.0, -4.0, 10.9, 0.0),
+    ])
+
+
+@pytest.fixture
+def easy_scene():
+    """Feasible scene where the projection converges: one slow car ahead, one beside."""
+    return make_scene(lanes=(-3.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0),
+                      obstacles=[(25.0, 0.0, 8.0, 0.0), (-20.0, 4.0, 11.0, 0.0)])
+
+
+@pytest.fixture
+def free_scene():
+    return make_scene(lanes=(-7.0, 7.0), ego=(15.0, 0.0, 0.0, 0.0))
+
+
+def random_behaviours(rng, batch, lanes=(-3.0, 3.0), speeds=(5.0, 25.0)):
+    v = rng.uniform(*speeds, size=(batch, 4))
+    y = rng.uniform(*lanes, size=(batch, 4))
+    return np.concatenate([v, y], axis=1)

@@ -1,0 +1,132 @@
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffproj.behaviour import default_grid
+from diffproj.cli import main
+from diffproj.config import PlannerConfig, ProjectionConfig, SelectionConfig
+from diffproj.controls import controls_from_trajectory
+from diffproj.feasibility import InfeasibleSceneError
+from diffproj.planner import Planner
+from diffproj.scene import make_scene
+from diffproj.selection import select
+
+SMALL = PlannerConfig(projection=ProjectionConfig(iterations=20))
+
+
+def test_default_grid_covers_speeds_and_lanes(easy_scene):
+    grid = default_grid(easy_scene, 1000)
+    assert grid.shape == (1000, 8)
+    assert grid[:, 0].min() == pytest.approx(4.0) and grid[:, 0].max() == pytest.approx(36.0)
+    assert grid[:, 4].min() == pytest.approx(-3.0) and grid[:, 4].max() == pytest.approx(7.0)
+    assert default_grid(easy_scene, 7).shape[0] <= 7
+
+
+def test_selection_prefers_low_residual_then_speed():
+    from diffproj.basis import make_basis
+
+    n = 11
+    T = make_basis().horizon
+    ramp = np.arange(n) / (n - 1) * T
+    xi = np.zeros((4, 2 * n))
+    for i, v in enumerate([10.0, 19.0, 21.0, 30.0]):
+        xi[i, :n] = v * ramp  # constant speed v
+    residual = np.array([0.0, 0.5, 0.0, 0.0])
+    sel = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(top_k=3))
+    assert set(np.asarray(sel.top).tolist()) == {0, 2, 3}
+    assert int(sel.index) == 2  # 19 m/s has residual 0.5 and is not in the top 3
+    assert np.isinf(np.asarray(sel.cost)[1])
+
+
+def test_controls_of_straight_and_turning_paths(x64):
+    from diffproj.basis import make_basis
+
+    n = 11
+    T = make_basis().horizon
+    s = np.arange(n) / (n - 1)
+    straight = np.concatenate([10.0 * T * s, np.zeros(n)])
+    c = controls_from_trajectory(jnp.asarray(straight))
+    np.testing.assert_allclose(c.speed, 10.0, atol=1e-9)
+    np.testing.assert_allclose(c.steering, 0.0, atol=1e-12)
+    np.testing.assert_allclose(c.acceleration, 0.0, atol=1e-9)
+    # x = v t, y = k t^2 / 2: curvature at t = 0 is k / v^2
+    k = 0.4
+    y = np.linalg.lstsq(make_basis().W, 0.5 * k * make_basis().t ** 2, rcond=None)[0]
+    curved = np.concatenate([10.0 * T * s, y])
+    c = controls_from_trajectory(jnp.asarray(curved), times=np.array([0.0]))
+    assert float(c.curvature[0]) == pytest.approx(k / 100.0, rel=1e-6)
+    assert float(c.steering[0]) == pytest.approx(np.arctan(k / 100.0 * 5.0), rel=1e-6)
+    # standing still: no NaN
+    still = controls_from_trajectory(jnp.zeros(22))
+    assert np.all(np.isfinite(np.asarray(still.steering))) and np.all(np.asarray(still.speed) == 0)
+
+
+def test_plan_end_to_end(easy_scene):
+    planner = Planner(SMALL)
+    grid = default_grid(easy_scene, 64).astype(np.float32)
+    B = grid.shape[0]
+    out = planner.plan(easy_scene, grid)
+    assert out.xi.shape == (B, 22) and out.xi.dtype == jnp.float32
+    assert out.history.total.shape == (B, 21)
+    idx = int(out.selection.index)
+    assert float(out.residual.total[idx]) <= float(np.sort(np.asarray(out.residual.total))[planner.config.selection.top_k - 1])
+    assert np.all(np.isfinite(np.asarray(out.chosen)))
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros((4, 7)), r"shape \(B, 8\)"),
+    (np.full((4, 8), np.nan), "NaN"),
+    (np.zeros((0, 8)), "B >= 1"),
+])
+def test_plan_rejects_bad_behaviours(easy_scene, bad, match):
+    with pytest.raises(ValueError, match=match):
+        Planner(SMALL).plan(easy_scene, bad)
+
+
+def test_plan_rejects_infeasible_and_bad_scenes(easy_scene):
+    crash = make_scene(lanes=(-3.0, 3.0), obstacles=[(1.0, 0.0, 10.0, 0.0)])
+    with pytest.raises(InfeasibleSceneError, match="obstacle 0"):
+        Planner(SMALL).plan(crash, np.zeros((2, 8)), name="crash")
+    out = Planner(SMALL).plan(crash, np.ones((2, 8)), require_feasible=False)  # MPC fallback
+    assert np.all(np.isfinite(np.asarray(out.xi)))
+    nan_scene = easy_scene._replace(ego=np.array([np.nan, 0, 0, 0]))
+    with pytest.raises(ValueError, match="ego"):
+        Planner(SMALL).plan(nan_scene, np.ones((2, 8)))
+    with pytest.raises(ValueError, match="lam0"):
+        Planner(SMALL).plan(easy_scene, np.ones((2, 8)), lam0=np.zeros((2, 21)))
+
+
+def test_cli_plan_json(tmp_path, capsys):
+    scenes = {"scenes": [
+        {"name": "ok", "lanes": {"lower": -3.0, "upper": 7.0}, "ego": {"vx": 10.0, "vy": 0.0},
+         "obstacles": [{"x": 25.0, "y": 0.0, "vx": 8.0, "vy": 0.0}]},
+        {"name": "crash", "lanes": {"lower": -3.0, "upper": 3.0}, "ego": {"vx": 10.0, "vy": 0.0},
+         "obstacles": [{"x": 1.0, "y": 0.0, "vx": 8.0, "vy": 0.0}]},
+        {"name": "broken", "lanes": {"lower": 3.0, "upper": -3.0}, "ego": {"vx": 10.0, "vy": 0.0}},
+    ]}
+    path = tmp_path / "scenes.json"
+    path.write_text(json.dumps(scenes))
+    out = tmp_path / "out.json"
+    code = main(["plan", "--scenes", str(path), "--iterations", "5", "--batch", "40", "--json", str(out), "--quiet"])
+    assert code == 1  # two scenes failed, but the good one was planned and written
+    result = json.loads(out.read_text())
+    assert list(result) == ["ok"]
+    rec = result["ok"]
+    assert rec["batch"] == 40 and len(rec["trajectory"]["x"]) == 100
+    assert set(rec["chosen_residual"]) == {"obstacle", "velocity", "acceleration", "lane", "total"}
+    assert rec["residual_batch"]["median"] <= rec["residual_batch"]["p90"]
+    err = capsys.readouterr().err
+    assert "crash" in err and "broken" in err
+
+
+def test_cli_builtin_scenes_float64(tmp_path):
+    out = tmp_path / "o.json"
+    try:
+        assert main(["plan", "--iterations", "3", "--batch", "20", "--dtype", "float64", "--json", str(out), "--quiet"]) == 0
+    finally:
+        jax.config.update("jax_enable_x64", False)
+    result = json.loads(out.read_text())
+    assert len(result) >= 5 and all(r["dtype"] == "float64" for r in result.values())

@@ -1,0 +1,154 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffproj.config import ProjectionConfig
+from diffproj.constraints import acceleration_residual, obstacle_residual, velocity_residual
+from diffproj.projection import ProjectionSolver, project_batch
+from diffproj.qp import BehaviouralQP
+from diffproj.scene import make_scene
+from diffproj.tolerances import tolerances_for
+
+# Behaviours in `easy_scene` whose QP output collides or leaves bounds and which the
+# projection repairs: overtake on the left while speeding up, and go faster than the car
+# ahead. Measured (float64): c_res 3.77 -> 0 by iteration 50 for the first; 1.92 -> 0 by
+# iteration 100 for the second. With fixed penalties the iteration is not monotone, and
+# some inputs (driving through the car ahead) stall at a non-zero residual: see docs/.
+CONVERGING = np.array([[12.0, 14.0, 16.0, 16.0, 0.0, 2.0, 4.0, 4.0],
+                       [14.0, 14.0, 14.0, 14.0, 0.0, 4.0, 4.0, 4.0]])
+ITERATIONS_TO_CONVERGE = 100
+
+
+def _project(scene, p, iterations, dtype=None, **cfg):
+    p = jnp.asarray(p) if dtype is None else jnp.asarray(p, dtype)
+    solver = ProjectionSolver(ProjectionConfig(iterations=iterations, **cfg))
+    xs = BehaviouralQP().solve(p, jnp.asarray(scene.ego, p.dtype))
+    return xs, jax.jit(lambda x: project_batch(solver, x, scene))(xs)
+
+
+def test_atan2_form_equals_trig_free_form(rng):
+    """The closed form of reference-facts (atan2, then d) equals the algebraic residual."""
+    a, b = 6.0, 3.2
+    wc = rng.normal(scale=8.0, size=500)
+    ws = rng.normal(scale=4.0, size=500)
+    alpha = np.arctan2(a * ws, b * wc)
+    d = np.maximum(1.0, (a * wc * np.cos(alpha) + b * ws * np.sin(alpha))
+                   / (a**2 * np.cos(alpha) ** 2 + b**2 * np.sin(alpha) ** 2))
+    ref_x = wc - a * d * np.cos(alpha)
+    ref_y = ws - b * d * np.sin(alpha)
+    with jax.enable_x64(True):
+        rx, ry = obstacle_residual(jnp.asarray(wc), jnp.asarray(ws), 0.0, 0.0, a, b)
+    np.testing.assert_allclose(rx, ref_x, atol=1e-10)
+    np.testing.assert_allclose(ry, ref_y, atol=1e-10)
+    # velocity and acceleration: angle form d = clip(|v|), e = d (cos, sin)
+    vx, vy = rng.normal(scale=20, size=(2, 200))
+    av = np.arctan2(vy, vx)
+    dv = np.clip(vx * np.cos(av) + vy * np.sin(av), 0.5, 30.0)
+    with jax.enable_x64(True):
+        rvx, rvy = velocity_residual(jnp.asarray(vx), jnp.asarray(vy), 0.5, 30.0)
+        rax, ray = acceleration_residual(jnp.asarray(vx), jnp.asarray(vy), 8.0)
+    np.testing.assert_allclose(rvx, vx - dv * np.cos(av), atol=1e-10)
+    np.testing.assert_allclose(rvy, vy - dv * np.sin(av), atol=1e-10)
+    da = np.clip(np.hypot(vx, vy), 0.0, 8.0)
+    np.testing.assert_allclose(rax, vx - da * np.cos(av), atol=1e-10)
+    np.testing.assert_allclose(ray, vy - da * np.sin(av), atol=1e-10)
+
+
+def test_residual_zero_outside_and_positive_inside():
+    rx, ry = obstacle_residual(jnp.array([10.0, 1.0, 0.0]), jnp.array([0.0, 0.5, 0.0]), 0.0, 0.0, 6.0, 3.2)
+    assert float(rx[0]) == 0.0 and float(ry[0]) == 0.0
+    assert float(jnp.hypot(rx[1], ry[1])) > 0
+    # exactly on the centre: pushed along +x by the semi-axis, not a NaN
+    assert float(rx[2]) == pytest.approx(-6.0) and float(ry[2]) == 0.0
+
+
+def test_converges_on_feasible_scene(x64, easy_scene):
+    _, st = _project(easy_scene, CONVERGING, ITERATIONS_TO_CONVERGE)
+    total = np.asarray(st.history.total)
+    assert total.shape == (2, ITERATIONS_TO_CONVERGE + 1)
+    assert np.all(total[:, 0] > 0.1)  # the QP output really violates something
+    assert np.all(total[:, -1] <= tolerances_for("float64").projection_residual)
+    # the fields agree with the total and with an independent evaluation
+    res = ProjectionSolver().residuals(st.xi[1], easy_scene)
+    assert float(res.total) == pytest.approx(float(total[1, -1]), abs=1e-12)
+
+
+def test_residual_falls_over_the_batch(x64, easy_scene, rng):
+    from .conftest import random_behaviours
+
+    p = random_behaviours(rng, 64, lanes=(-3, 7))
+    _, st = _project(easy_scene, p, 100)
+    total = np.asarray(st.history.total)
+    assert np.median(total[:, -1]) < 0.2 * np.median(total[:, 0])
+    assert np.all(np.isfinite(total))
+
+
+def test_obstacle_free_scene_converges(x64, free_scene, rng):
+    from .conftest import random_behaviours
+
+    p = random_behaviours(rng, 32, lanes=(-6, 6), speeds=(5, 28))
+    # Measured on these 32 inputs (float64): max c_res 0.12 at 100 iterations, 7.8e-3 at 300,
+    # 6.2e-3 at 1000; fixed-penalty iterations oscillate, so individual samples can
+    # re-violate a bound late (lane residual 0.068 at iteration 600 for one of them).
+    _, st = _project(free_scene, p, 1000)
+    final = np.asarray(st.history.total)[:, -1]
+    assert np.median(final) <= 1e-3
+    assert np.percentile(final, 90) <= 1e-2
+    assert np.all(np.asarray(st.history.obstacle) == 0.0)
+
+
+def test_float32_agrees_with_float64(easy_scene):
+    iters = 100
+    _, st32 = _project(easy_scene, CONVERGING, iters, jnp.float32)
+    assert st32.xi.dtype == jnp.float32
+    with jax.enable_x64(True):
+        _, st64 = _project(easy_scene, CONVERGING, iters, jnp.float64)
+        assert st64.xi.dtype == jnp.float64
+        xi64 = np.asarray(st64.xi)
+    rel = np.max(np.abs(np.asarray(st32.xi, np.float64) - xi64)) / max(1.0, np.max(np.abs(xi64)))
+    assert rel <= tolerances_for("float32").projection_dtype_agreement, rel
+
+
+def test_masked_slots_change_nothing(x64, easy_scene):
+    """A scene with empty slots equals the same scene with fewer slots."""
+    small = make_scene(lanes=(-3.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0),
+                       obstacles=[(25.0, 0.0, 8.0, 0.0), (-20.0, 4.0, 11.0, 0.0)], max_obstacles=2)
+    p = jnp.asarray(CONVERGING)
+    xs = BehaviouralQP().solve(p, jnp.asarray(easy_scene.ego))
+    a = project_batch(ProjectionSolver(ProjectionConfig(iterations=40)), xs, easy_scene)
+    b = project_batch(ProjectionSolver(ProjectionConfig(iterations=40, max_obstacles=2)), xs, small)
+    np.testing.assert_allclose(a.xi, b.xi, rtol=1e-10, atol=1e-9)
+    # garbage in masked slots is ignored
+    dirty = easy_scene._replace(obstacles=easy_scene.obstacles + (1 - easy_scene.mask)[:, None] * 3.0)
+    c = project_batch(ProjectionSolver(ProjectionConfig(iterations=40)), xs, dirty)
+    np.testing.assert_allclose(a.xi, c.xi, rtol=1e-12, atol=1e-12)
+
+
+def test_zero_obstacles_is_valid(free_scene):
+    _, st = _project(free_scene, CONVERGING, 10, jnp.float32)
+    assert np.all(np.isfinite(np.asarray(st.xi)))
+
+
+def test_warm_start_continues_the_run(x64, easy_scene):
+    """(xi, lam) is the whole state: N + M iterations == N, then M warm-started."""
+    xs, full = _project(easy_scene, CONVERGING, 30)
+    solver = ProjectionSolver(ProjectionConfig(iterations=10))
+    first = project_batch(solver, xs, easy_scene, iterations=20)
+    second = project_batch(solver, xs, easy_scene, lam0=first.lam, xi0=first.xi)
+    np.testing.assert_allclose(second.xi, full.xi, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(second.history.total[:, -1], full.history.total[:, -1], atol=1e-9)
+
+
+def test_equalities_hold_after_projection(x64, dense_scene, rng):
+    from diffproj.basis import make_basis
+
+    from .conftest import random_behaviours
+
+    basis = make_basis()
+    p = random_behaviours(rng, 16, lanes=(-7, 7))
+    _, st = _project(dense_scene, p, 50)
+    xi = np.asarray(st.xi)
+    np.testing.assert_allclose(xi[:, :11] @ basis.W[0], 0.0, atol=1e-8)
+    np.testing.assert_allclose(xi[:, :11] @ basis.Wd[0], 10.0, atol=1e-8)
+    np.testing.assert_allclose(xi[:, 11:] @ basis.Wd[-1], 0.0, atol=1e-8)

@@ -1,0 +1,1 @@
+"""Verification helpers: strategies, gradient checks and reference comparisons."""

@@ -1,0 +1,298 @@
+"""Finite-difference checks of JAX gradients, and the training losses they are applied to.
+
+All checks are meant for float64 (enable it with ``jax.enable_x64(True)`` or
+``jax.config.update("jax_enable_x64", True)``): central differences have a truncation error
+O(eps^2) and a rounding error O(ulp(f) / eps), which in float32 swamps anything useful.
+
+Errors are *relative*, in a form that stays meaningful when some components are ~0:
+
+* component-wise: ``|g_i - d_i| / max(||g||_inf, ||d||_inf, atol)`` (relative to the
+  largest component, not to the component itself);
+* norm-wise: ``||g - d||_2 / max(||g||_2, ||d||_2, atol)``;
+* per direction v: ``|g.v - d_v| / max(|g.v|, |d_v|, atol)``.
+
+The losses take behavioural inputs p (2m,) = [v_1..v_m (m/s), y_1..y_m (m)] and projection
+multipliers lam0 (2n,), run the behavioural QP and the unrolled projection, and return a
+scalar; they are what the learned planners differentiate.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffproj.basis import make_basis
+from diffproj.projection import ProjectionSolver, ProjectionState
+from diffproj.scene import Scene
+
+# ------------------------------------------------------------------------------------------
+# finite differences
+
+
+def _steps(x: np.ndarray, eps, relative: bool) -> np.ndarray:
+    """Step per coordinate of flat x: eps (scalar or per coordinate), times max(1, |x_i|) if relative."""
+    eps = np.asarray(eps, dtype=np.float64)
+    h = np.broadcast_to(eps.reshape(-1) if eps.ndim else eps, x.shape)
+    return h * np.maximum(1.0, np.abs(x)) if relative else h
+
+
+@functools.lru_cache(maxsize=256)
+def _compiled(f: Callable, kind: str, num_args: int) -> Callable:
+    """Jitted transforms of f(x, *args), cached per (f, kind) so repeated checks reuse them."""
+    batch_axes = (0,) + (None,) * num_args
+    if kind == "value_and_grad":
+        return jax.jit(jax.value_and_grad(f))
+    if kind == "values":
+        return jax.jit(jax.vmap(f, in_axes=batch_axes))
+    if kind == "jvps":
+        def jvp_along(v, x, *args):
+            return jax.jvp(lambda y: f(y, *args), (x,), (v,))[1]
+        return jax.jit(jax.vmap(jvp_along, in_axes=(0,) + (None,) * (num_args + 1)))
+    raise ValueError(f"unknown transform {kind!r}")
+
+
+def _evaluate_many(f: Callable, xs: np.ndarray, args: tuple, batched: bool) -> np.ndarray:
+    """f(x, *args) at each row x of xs (k, ...) -> (k,) float64; one vmapped call when batched."""
+    if batched:
+        values = _compiled(f, "values", len(args))(jnp.asarray(xs), *args)
+        return np.asarray(values, dtype=np.float64)
+    return np.asarray([float(f(jnp.asarray(x), *args)) for x in xs])
+
+
+def compare_gradients(autodiff, reference, atol: float = 1e-12) -> tuple[float, float]:
+    """(component-wise, norm-wise) relative error of ``autodiff`` against ``reference``.
+
+    component-wise: max_i |g_i - d_i| / max(||g||_inf, ||d||_inf, atol);
+    norm-wise: ||g - d||_2 / max(||g||_2, ||d||_2, atol). inf if anything is non-finite.
+    """
+    g = np.asarray(autodiff, dtype=np.float64).reshape(-1)
+    d = np.asarray(reference, dtype=np.float64).reshape(-1)
+    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(d))):
+        return float("inf"), float("inf")
+    diff = g - d
+    inf_scale = max(np.max(np.abs(g), initial=0.0), np.max(np.abs(d), initial=0.0), atol)
+    two_scale = max(np.linalg.norm(g), np.linalg.norm(d), atol)
+    return float(np.max(np.abs(diff), initial=0.0) / inf_scale), float(np.linalg.norm(diff) / two_scale)
+
+
+def finite_difference_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (),
+                               relative: bool = True, batched: bool = True) -> np.ndarray:
+    """Central-difference gradient of a scalar f(x, *args) at x (any shape), same shape as x.
+
+    Coordinate i is stepped by h_i = eps_i * max(1, |x_i|) (relative=True) or eps_i, where
+    eps is a scalar or an array of x's size (inputs of different scales need different steps); the
+    estimate is (f(x + h_i e_i) - f(x - h_i e_i)) / (2 h_i). ``batched`` evaluates all 2 x.size
+    points with one ``jax.vmap`` over x (f must be vmappable); otherwise one call each.
+    ``args`` are passed through unchanged (arrays in them are traced, not baked in).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    flat = x.reshape(-1)
+    h = _steps(flat, eps, relative)
+    offsets = np.diag(h)  # (size, size)
+    points = np.concatenate([flat + offsets, flat - offsets]).reshape((-1,) + x.shape)
+    values = _evaluate_many(f, points, tuple(args), batched)
+    plus, minus = values[: flat.size], values[flat.size:]
+    return ((plus - minus) / (2.0 * h)).reshape(x.shape)
+
+
+def random_directions(seed: int | jax.Array, num_directions: int, shape) -> np.ndarray:
+    """(num_directions, *shape) float64 directions of unit 2-norm (normalised Gaussians).
+
+    seed: an int (NumPy generator) or a JAX PRNG key.
+    """
+    size = int(np.prod(shape))
+    if isinstance(seed, (int, np.integer)):
+        raw = np.random.default_rng(int(seed)).standard_normal((num_directions, size))
+    else:
+        raw = np.array(jax.random.normal(seed, (num_directions, size)), dtype=np.float64)
+    raw /= np.linalg.norm(raw, axis=1, keepdims=True)
+    return raw.reshape((num_directions,) + tuple(shape))
+
+
+class DirectionalCheck(NamedTuple):
+    """Directional derivatives along unit directions v_j, each (num_directions,).
+
+    reverse: grad(f)(x) . v_j;  forward: jax.jvp of f along v_j;  finite_difference: central
+    difference (f(x + eps v) - f(x - eps v)) / (2 eps);  rel_error: the larger of the two
+    modes' relative errors against the finite difference, per direction.
+    """
+
+    rel_error: np.ndarray
+    reverse: np.ndarray
+    forward: np.ndarray
+    finite_difference: np.ndarray
+
+
+def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: int = 8,
+                      eps: float = 1e-6, *, args: tuple = (), atol: float = 1e-12,
+                      batched: bool = True, details: bool = False):
+    """Relative errors (num_directions,) of reverse- and forward-mode directional derivatives.
+
+    Directions are random unit vectors from ``key`` (an int seed or a PRNG key). The error
+    along v is max(|g.v - d_v|, |jvp_v - d_v|) / max(|g.v|, |d_v|, atol), d_v the central
+    difference with step eps along v. ``details=True`` returns a ``DirectionalCheck``.
+    """
+    args = tuple(args)
+    x = np.asarray(x, dtype=np.float64)
+    dirs = random_directions(key, num_directions, x.shape)
+    xj = jnp.asarray(x)
+    _, grad = _compiled(f, "value_and_grad", len(args))(xj, *args)
+    grad = np.asarray(grad, dtype=np.float64)
+    reverse = np.tensordot(dirs, grad, axes=grad.ndim)
+    forward = np.asarray(_compiled(f, "jvps", len(args))(jnp.asarray(dirs), xj, *args), dtype=np.float64)
+    values = _evaluate_many(f, np.concatenate([x + eps * dirs, x - eps * dirs]), args, batched)
+    fd = (values[:num_directions] - values[num_directions:]) / (2.0 * eps)
+    scale = np.maximum(np.maximum(np.abs(reverse), np.abs(fd)), atol)
+    err = np.maximum(np.abs(reverse - fd), np.abs(forward - fd)) / scale
+    err = np.where(np.isfinite(err), err, np.inf)
+    if details:
+        return DirectionalCheck(rel_error=err, reverse=reverse, forward=forward, finite_difference=fd)
+    return err
+
+
+class GradCheckResult(NamedTuple):
+    """Outcome of ``check_gradient``.
+
+    max_rel_error: max_i |g_i - d_i| / max(||g||_inf, ||d||_inf, atol);
+    norm_rel_error: ||g - d||_2 / max(||g||_2, ||d||_2, atol);
+    finite: value and autodiff gradient free of NaN/inf;
+    value: f(x); autodiff: jax.grad(f)(x); finite_difference: central differences;
+    eps: the step parameter (scalar or per coordinate) given to finite_difference_gradient.
+    """
+
+    max_rel_error: float
+    norm_rel_error: float
+    finite: bool
+    value: float
+    autodiff: np.ndarray
+    finite_difference: np.ndarray
+    eps: float | np.ndarray
+
+    def ok(self, tol: float) -> bool:
+        return bool(self.finite and self.max_rel_error <= tol)
+
+
+def check_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool = True,
+                   atol: float = 1e-12, batched: bool = True) -> GradCheckResult:
+    """Compare ``jax.grad`` of scalar f(x, *args) at x with central differences (float64).
+
+    Pass arrays that are not differentiated (scene, expert, solver) in ``args``: they are
+    traced, so checks at many scenes reuse one compilation of f's transforms.
+    """
+    args = tuple(args)
+    x = np.asarray(x, dtype=np.float64)
+    value, grad = _compiled(f, "value_and_grad", len(args))(jnp.asarray(x), *args)
+    value = float(value)
+    grad = np.asarray(grad, dtype=np.float64)
+    fd = finite_difference_gradient(f, x, eps, args=args, relative=relative, batched=batched)
+    finite = bool(np.isfinite(value) and np.all(np.isfinite(grad)))
+    max_rel, norm_rel = compare_gradients(grad, fd, atol)
+    return GradCheckResult(max_rel_error=max_rel, norm_rel_error=norm_rel, finite=finite, value=value,
+                           autodiff=grad, finite_difference=fd,
+                           eps=float(eps) if np.ndim(eps) == 0 else np.asarray(eps, dtype=np.float64))
+
+
+# ------------------------------------------------------------------------------------------
+# training losses through QP + unrolled projection
+
+
+def project_behaviour(p, lam0, scene: Scene, solver: ProjectionSolver) -> ProjectionState:
+    """QP xi*(p, ego) then the unrolled projection; p (2m,), lam0 (2n,) or None.
+
+    Works in p's dtype (the scene is cast to it). Returns the ``ProjectionState``.
+    """
+    p = jnp.asarray(p)
+    xi_star = solver.qp.solve(p, jnp.asarray(scene.ego, p.dtype))
+    return solver.run(xi_star, scene, lam0=lam0)
+
+
+def trajectory_positions(xi, solver: ProjectionSolver) -> jax.Array:
+    """Sampled positions (2 num,) = [W c_x, W c_y] (m) of coefficients xi (2n,)."""
+    xi = jnp.asarray(xi)
+    W = jnp.asarray(make_basis(solver.basis_config).W, xi.dtype)
+    c = xi.reshape(2, -1)
+    return (c @ W.T).reshape(-1)
+
+
+def reconstruction_loss(p, lam0, scene: Scene, expert_xy, solver: ProjectionSolver) -> jax.Array:
+    """Mean squared error (m^2) between projected positions and an expert trajectory.
+
+    expert_xy: (2 num,) = num x positions then num y positions (the paper's 200-vector).
+    """
+    state = project_behaviour(p, lam0, scene, solver)
+    traj = trajectory_positions(state.xi, solver)
+    return jnp.mean((traj - jnp.asarray(expert_xy, traj.dtype)) ** 2)
+
+
+def residual_sum_loss(p, lam0, scene: Scene, solver: ProjectionSolver) -> jax.Array:
+    """Sum over iterates k = 0..N of c_res_k (``history.total``, the paper's self-supervised loss)."""
+    state = project_behaviour(p, lam0, scene, solver)
+    return jnp.sum(state.history.total)
+
+
+# ------------------------------------------------------------------------------------------
+# smoothness diagnostics
+
+
+@jax.jit
+def _one_step(solver: ProjectionSolver, xi_star, scene: Scene, xi, lam):
+    state = solver.run(xi_star, scene, lam0=lam, xi0=xi, iterations=1)
+    return state.xi, state.lam
+
+
+def iterates(xi_star, scene: Scene, solver: ProjectionSolver, lam0=None) -> tuple[np.ndarray, np.ndarray]:
+    """All iterates of a run: (xi (N + 1, 2n), lam (N + 1, 2n)); row 0 is the start (xi*, lam0).
+
+    Steps ``solver.run(xi*, scene, lam0=lam_k, xi0=xi_k, iterations=1)``, the same update
+    as the unrolled scan, N = solver.config.iterations times.
+    """
+    xi = jnp.asarray(xi_star)
+    lam = jnp.zeros_like(xi) if lam0 is None else jnp.asarray(lam0, xi.dtype)
+    xis, lams = [xi], [lam]
+    for _ in range(solver.config.iterations):
+        xi, lam = _one_step(solver, xis[0], scene, xi, lam)
+        xis.append(xi)
+        lams.append(lam)
+    return np.asarray(jnp.stack(xis)), np.asarray(jnp.stack(lams))
+
+
+def kink_margin(xi, scene: Scene, solver: ProjectionSolver) -> dict[str, float]:
+    """Distance of coefficients xi (..., 2n) from the non-smooth points of the projection step.
+
+    Per constraint type, the smallest over samples (and leading dims) of
+    obstacle: |r - 1| with r the normalised ellipse radius (active obstacles only);
+    velocity: |speed - v_max| (and |speed - v_min| when v_min > 0); acceleration:
+    |accel - a_max|; lane: |y - lower|, |y - upper|. Units: - , m/s, m/s^2, m.
+    A finite-difference check with step h is trustworthy when these exceed h times the
+    sensitivity of the samples, by a wide margin.
+    """
+    cfg = solver.config
+    basis = make_basis(solver.basis_config)
+    xi = np.asarray(xi, dtype=np.float64)
+    n = basis.num_coefficients
+    cx, cy = xi[..., :n], xi[..., n:]
+    x, y = cx @ basis.W.T, cy @ basis.W.T
+    xd, yd = cx @ basis.Wd.T, cy @ basis.Wd.T
+    xdd, ydd = cx @ basis.Wdd.T, cy @ basis.Wdd.T
+    obs = np.asarray(scene.obstacles, dtype=np.float64)[np.asarray(scene.mask) > 0]
+    out = {}
+    if len(obs):
+        ox = obs[:, 0:1] + obs[:, 2:3] * basis.t[None, :]  # (K, num)
+        oy = obs[:, 1:2] + obs[:, 3:4] * basis.t[None, :]
+        r = np.hypot((x[..., None, :] - ox) / cfg.ellipse_a, (y[..., None, :] - oy) / cfg.ellipse_b)
+        out["obstacle"] = float(np.min(np.abs(r - 1.0)))
+    else:
+        out["obstacle"] = float("inf")
+    speed = np.hypot(xd, yd)
+    vel = np.abs(speed - cfg.v_max)
+    if cfg.v_min > 0:
+        vel = np.minimum(vel, np.abs(speed - cfg.v_min))
+    out["velocity"] = float(np.min(vel))
+    out["acceleration"] = float(np.min(np.abs(np.hypot(xdd, ydd) - cfg.a_max)))
+    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
+    out["lane"] = float(min(np.min(np.abs(y - lower)), np.min(np.abs(y - upper))))
+    return out

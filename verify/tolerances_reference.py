@@ -1,0 +1,34 @@
+"""Tolerances of the reference-solver comparisons that diffproj/tolerances.py does not cover.
+
+The QP comparisons use diffproj.tolerances (qp_solution, qp_kkt). "relative" means
+divided by max(1, size of the reference quantity), as there. Objectives are
+1/2 ||xi - xi*||^2 in m^2; violations are max(g, 0) in each constraint's own unit
+(ellipse: dimensionless, speed m/s, acceleration m/s^2, lane m).
+"""
+
+# Obstacle-free projection, JAX (float64, converged) against the Clarabel SOCP optimum:
+# (f_jax - f_socp) / max(1, f_socp). An optimal first-order method would get to ~1e-4 and
+# below; 1e-3 leaves room for the residual constraint violation allowed below.
+SOCP_OBJECTIVE_GAP = 1e-3
+
+# Largest constraint violation accepted for a projection output regarded as converged.
+PROJECTION_VIOLATION = 1e-3
+
+# Two independent references on the same convex problem (Ipopt on an obstacle-free scene
+# vs the Clarabel SOCP): relative max-norm distance of xi. Measured <= 3e-7 (Ipopt's tol
+# 1e-8 is on a scaled KKT error, so its xi is good to ~1e-7 relative).
+REFERENCE_CROSS_AGREEMENT = 1e-5
+
+# An Ipopt "Solve_Succeeded" point judged by verify.kkt: scaled stationarity and
+# complementarity (measured <= 2e-9 and <= 5e-8), and violation (Ipopt's constr_viol_tol 1e-8).
+IPOPT_KKT_STATIONARITY = 1e-6
+IPOPT_KKT_COMPLEMENTARITY = 1e-6
+IPOPT_VIOLATION = 1e-7
+
+# Non-convex scenes: an Ipopt solve warm-started at the JAX answer may move it by at most
+# this relative max-norm distance (JAX answer should already be a local optimum).
+IPOPT_WARM_START_MOVE = 1e-2
+# JAX objective <= IPOPT_OBJECTIVE_RATIO * Ipopt cold-start objective (local optima may
+# differ, so only a fraction of samples has to pass) on at least IPOPT_PASS_FRACTION.
+IPOPT_OBJECTIVE_RATIO = 1.05
+IPOPT_PASS_FRACTION = 0.9
