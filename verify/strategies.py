@@ -265,8 +265,11 @@ def scenes(min_obstacles: int = 0, max_obstacles: int = 10, lanes: Sequence[str]
     if not adversarial:
         return regular
     corners = FEASIBLE_CORNERS if feasible else FEASIBLE_CORNERS + INFEASIBLE_CORNERS
-    usable = [c for c in corners if _OBSTACLE_CORNERS.get(c, 0) <= max_obstacles]
-    return st.one_of(regular, st.one_of(*(build(c) for c in usable)))
+    usable = tuple(c for c in corners if _OBSTACLE_CORNERS.get(c, 0) <= max_obstacles)
+    # one composite for all corners, so that st.one_of (which flattens nested one_ofs and
+    # picks a branch uniformly) draws regular scenes and corner cases equally often
+    corner_cases = st.sampled_from(usable).flatmap(build)
+    return st.one_of(regular, corner_cases)
 
 
 def feasible_scenes(min_obstacles: int = 0, max_obstacles: int = 10, lanes: Sequence[str] = ("two", "four"),
