@@ -192,25 +192,23 @@ class ProjectionSolver(eqx.Module):
         Z = c @ F.T  # (2, 3 num): [pos, vel, acc] for x and y
         x, xd, xdd = Z[0, :num], Z[0, num:2 * num], Z[0, 2 * num:]
         y, yd, ydd = Z[1, :num], Z[1, num:2 * num], Z[1, 2 * num:]
-        rox, roy = obstacle_residual(x, y, prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
-        rox = rox * prob.mask
-        roy = roy * prob.mask
+        obs_x, obs_y, obs_sq = _obstacle_sums(x, y, prob, cfg.ellipse_a, cfg.ellipse_b)
         rvx, rvy = velocity_residual(xd, yd, cfg.v_min, cfg.v_max)
         rax, ray = acceleration_residual(xdd, ydd, cfg.a_max)
         above, below = lane_residual(y, prob.lanes[0], prob.lanes[1])
         norms = Residuals(
-            obstacle=safe_norm(jnp.sum(rox * rox) + jnp.sum(roy * roy)),
+            obstacle=safe_norm(obs_sq),
             velocity=safe_norm(jnp.sum(rvx * rvx + rvy * rvy)),
             acceleration=safe_norm(jnp.sum(rax * rax + ray * ray)),
             lane=safe_norm(jnp.sum(above * above + below * below)),
         )
-        weighted = jnp.stack([
-            jnp.concatenate([cfg.rho_obstacle * jnp.sum(rox, axis=0),
-                             cfg.rho_velocity * rvx, cfg.rho_acceleration * rax]),
-            jnp.concatenate([cfg.rho_obstacle * jnp.sum(roy, axis=0) + cfg.rho_lane * (above - below),
-                             cfg.rho_velocity * rvy, cfg.rho_acceleration * ray]),
-        ])
-        return weighted @ F, norms
+        # rho F^T r without concatenating: one product per block of F = [W; Wd; Wdd]
+        pos = jnp.stack([cfg.rho_obstacle * obs_x,
+                         cfg.rho_obstacle * obs_y + cfg.rho_lane * (above - below)])
+        vel = cfg.rho_velocity * jnp.stack([rvx, rvy])
+        acc = cfg.rho_acceleration * jnp.stack([rax, ray])
+        FtR = pos @ F[:num] + vel @ F[num:2 * num] + acc @ F[2 * num:]
+        return FtR, norms
 
     def _step(self, prob: _Problem, carry, _):
         c, lam = carry
@@ -251,6 +249,24 @@ class ProjectionSolver(eqx.Module):
         final = self._residuals(c, prob)[1]
         history = Residuals(*(jnp.concatenate([h, f[None]]) for h, f in zip(hist, final)))
         return ProjectionState(xi=c.reshape(-1), lam=lam.reshape(-1), history=history)
+
+
+def _add3(a, b):
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2]
+
+
+def _obstacle_sums(x, y, prob: _Problem, a: float, b: float):
+    """(sum_i r_x,i (num,), sum_i r_y,i (num,), sum_i,t ||r_i(t)||^2 ()) over active obstacles.
+
+    One variadic reduction over the obstacle axis, so the (K, num) residuals are computed
+    once and never stored (three separate sums made XLA recompute or store them).
+    """
+    rx, ry = obstacle_residual(x, y, prob.obs_x, prob.obs_y, a, b)
+    rx = rx * prob.mask
+    ry = ry * prob.mask
+    zero = jnp.zeros((), x.dtype)
+    sx, sy, sq = jax.lax.reduce((rx, ry, rx * rx + ry * ry), (zero, zero, zero), _add3, (0,))
+    return sx, sy, jnp.sum(sq)
 
 
 def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi0=None,

@@ -5,13 +5,20 @@ from __future__ import annotations
 import numpy as np
 
 from diffproj.config import BehaviourConfig
-from diffproj.qp import equality_rhs
 
 
 def equality_rhs_np(ego, behaviour_config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:
-    """b (7,) = [0, vx, ax, 0, vy, ay, 0] for ego (4,) [vx, vy, ax, ay], as float64 NumPy."""
-    b = equality_rhs(np.asarray(ego, dtype=np.float64), behaviour_config.terminal_lateral_velocity)
-    return np.asarray(b, dtype=np.float64)
+    """b (7,) = [0, vx, ax, 0, vy, ay, 0] for ego (4,) [vx, vy, ax, ay] (m/s, m/s^2).
+
+    Same layout as diffproj.qp.equality_rhs (x(0), xd(0), xdd(0), y(0), yd(0), ydd(0),
+    yd(T)), but pure NumPy float64: that one goes through jnp and would round to float32
+    when JAX's x64 mode is off. The last entry exists only with terminal_lateral_velocity.
+    """
+    vx, vy, ax, ay = np.asarray(ego, dtype=np.float64).reshape(4)
+    b = [0.0, vx, ax, 0.0, vy, ay]
+    if behaviour_config.terminal_lateral_velocity:
+        b.append(0.0)
+    return np.array(b, dtype=np.float64)
 
 
 def obstacle_trajectories(scene, t) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,9 @@ import cvxpy as cp
 import numpy as np
 
 from diffproj.config import BasisConfig, BehaviourConfig
-from diffproj.qp import equality_rhs, qp_matrices
+from diffproj.qp import qp_matrices
+
+from .common import equality_rhs_np
 
 SOLVERS = ("OSQP", "CLARABEL")
 
@@ -52,7 +54,7 @@ class ReferenceResult(NamedTuple):
 
     @property
     def success(self) -> bool:
-        return self.status.startswith(cp.OPTIMAL) and self.xi is not None
+        return self.status.split(" ")[0] == cp.OPTIMAL and self.xi is not None
 
 
 class _QPProblem(NamedTuple):
@@ -102,8 +104,7 @@ def solve_qp_reference(p, ego, solver: str = "OSQP", *,
     p = np.asarray(p, dtype=np.float64)
     ego = np.asarray(ego, dtype=np.float64)
     prob.q.value = mats.L @ p
-    prob.b.value = np.asarray(equality_rhs(ego, behaviour_config.terminal_lateral_velocity),
-                              dtype=np.float64)
+    prob.b.value = equality_rhs_np(ego, behaviour_config)
     opts = dict(OSQP_OPTIONS if name == "OSQP" else CLARABEL_OPTIONS)
     opts.update(options or {})
     start = time.perf_counter()

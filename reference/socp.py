@@ -26,7 +26,9 @@ import numpy as np
 
 from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, BehaviourConfig, ProjectionConfig
-from diffproj.qp import equality_rhs, qp_matrices
+from diffproj.qp import qp_matrices
+
+from .common import equality_rhs_np
 
 # Interior-point tolerances, tighter than Clarabel's 1e-8 defaults (reached in ~20-30 steps).
 CLARABEL_SOCP_OPTIONS = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 500}
@@ -97,9 +99,7 @@ def solve_projection_socp(xi_star, scene, config: ProjectionConfig = ProjectionC
     prob = _build(basis_config, behaviour_config, float(config.v_max), float(config.a_max))
     xi_star = np.asarray(xi_star, dtype=np.float64).reshape(-1)
     prob.xi_star.value = xi_star
-    prob.b.value = np.asarray(equality_rhs(np.asarray(scene.ego, dtype=np.float64),
-                                           behaviour_config.terminal_lateral_velocity),
-                              dtype=np.float64)
+    prob.b.value = equality_rhs_np(scene.ego, behaviour_config)
     lanes = np.asarray(scene.lanes, dtype=np.float64)
     prob.lower.value = float(lanes[0])
     prob.upper.value = float(lanes[1])

@@ -2,7 +2,7 @@
 
 Unmarked tests are fast smoke/hand-checked tests of the reference and KKT code. Tests
 marked ``verification`` compare the JAX solvers with OSQP, Clarabel and Ipopt on random
-inputs: ``pytest -m verification tests/test_reference.py`` (a few minutes on 2 cores).
+inputs: ``pytest -m verification tests/test_reference.py`` (about 20 s on 2 cores).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import scipy.linalg
 from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, ProjectionConfig
 from diffproj.projection import ProjectionSolver, project_batch
-from diffproj.qp import BehaviouralQP, qp_matrices
+from diffproj.qp import BehaviouralQP, equality_rhs, qp_matrices
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
 from reference.common import equality_rhs_np
@@ -33,9 +33,9 @@ TOL32 = tolerances_for("float32")
 CFG = ProjectionConfig()
 BASIS = make_basis(BasisConfig())
 
-# JAX iterations for the obstacle-free comparison: the smallest round count after which
-# every anchor of the set below has violation <= tol.PROJECTION_VIOLATION was 2000
-# (1000: 1.8e-3); 3000 leaves margin.
+# JAX iterations for the obstacle-free comparison. Measured max violation over the 15
+# anchors below: 100 it 0.55, 500 it 9.0e-3, 1000 it 1.8e-3, 1500 it 3.2e-4, 2000 it 5.1e-5,
+# 3000 it 9.8e-6; so 1500 meet tol.PROJECTION_VIOLATION and 3000 leave margin.
 OBSTACLE_FREE_ITERATIONS = 3000
 # JAX iterations for the non-convex comparison (most samples reach c_res < 1e-2 by then).
 NONCONVEX_ITERATIONS = 1000
@@ -102,6 +102,7 @@ def test_qp_one_input_matches_clarabel(x64):
     assert _rel(xi, ref.xi) <= TOL64.qp_solution
     assert _rel(nu, ref.nu) <= TOL64.qp_solution
     assert qp_problem() is qp_problem()  # built once, reused
+    np.testing.assert_array_equal(equality_rhs_np(ego), np.asarray(equality_rhs(jnp.asarray(ego))))
     with pytest.raises(ValueError, match="solver"):
         solve_qp_reference(p, ego, "GUROBI")
 

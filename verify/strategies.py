@@ -31,7 +31,8 @@ import numpy as np
 from hypothesis import note
 from hypothesis import strategies as st
 
-from diffproj.config import ProjectionConfig
+from diffproj.basis import make_basis
+from diffproj.config import BasisConfig, ProjectionConfig
 from diffproj.scene import Scene, SceneSpec, make_scene, scene_to_json
 
 #: half-width (m) of the band the ego centre may occupy, per road kind
@@ -133,6 +134,19 @@ def start_violations(scene: Scene, config: ProjectionConfig = ProjectionConfig()
 def is_feasible_at_start(scene: Scene, config: ProjectionConfig = ProjectionConfig()) -> bool:
     """True when ``start_violations`` finds nothing."""
     return not start_violations(scene, config)
+
+
+def cruise_conflicts(scene: Scene, config: ProjectionConfig = ProjectionConfig(),
+                     basis_config: BasisConfig = BasisConfig(), margin: float = FEASIBILITY_MARGIN) -> np.ndarray:
+    """(K,) bool: active obstacles that come within the ellipse (normalised radius 1 + margin)
+    of the cruise trajectory x = vx t, y = 0 at some sample time of the horizon."""
+    t = make_basis(basis_config).t
+    obs = np.asarray(scene.obstacles, dtype=np.float64)
+    vx = float(np.asarray(scene.ego, dtype=np.float64)[0])
+    dx = vx * t[None, :] - (obs[:, 0:1] + obs[:, 2:3] * t[None, :])
+    dy = -(obs[:, 1:2] + obs[:, 3:4] * t[None, :])
+    r2 = (dx / config.ellipse_a) ** 2 + (dy / config.ellipse_b) ** 2
+    return np.any(r2 <= (1.0 + margin) ** 2, axis=1) & (np.asarray(scene.mask) > 0)
 
 
 def _push_outside(x: float, y: float, config: ProjectionConfig) -> tuple[float, float]:
@@ -277,6 +291,35 @@ def feasible_scenes(min_obstacles: int = 0, max_obstacles: int = 10, lanes: Sequ
                     config: ProjectionConfig = ProjectionConfig()) -> st.SearchStrategy[GeneratedScene]:
     """``scenes(..., feasible=True)``: every scene satisfies all constraints at t = 0."""
     return scenes(min_obstacles, max_obstacles, lanes, feasible=True, adversarial=adversarial, config=config)
+
+
+def _to_cruise(scene: GeneratedScene, config: ProjectionConfig, basis_config: BasisConfig) -> GeneratedScene:
+    """Ego set to (vx, 0, 0, 0); obstacles that conflict with the cruise x = vx t dropped."""
+    ego = np.asarray(scene.ego, dtype=np.float64)
+    cruising = scene._replace(ego=np.array([ego[0], 0.0, 0.0, 0.0]))
+    keep = (np.asarray(scene.mask) > 0) & ~cruise_conflicts(cruising, config, basis_config)
+    name = f"{scene.name}-cruise"
+    out = GeneratedScene(*make_scene(lanes=tuple(np.asarray(scene.lanes, dtype=np.float64)),
+                                     ego=tuple(cruising.ego), obstacles=np.asarray(scene.obstacles)[keep],
+                                     v_des=float(np.asarray(scene.v_des)), max_obstacles=config.max_obstacles,
+                                     name=name))
+    out.name = name
+    return out
+
+
+def cruise_scenes(min_obstacles: int = 0, max_obstacles: int = 10, lanes: Sequence[str] = ("two", "four"), *,
+                  adversarial: bool = True, config: ProjectionConfig = ProjectionConfig(),
+                  basis_config: BasisConfig = BasisConfig()) -> st.SearchStrategy[GeneratedScene]:
+    """Scenes whose whole planning problem is feasible, with a known witness.
+
+    From ``feasible_scenes``: the ego drives straight (vy = ax = ay = 0) and neighbours whose
+    path comes near the cruise trajectory x = vx t, y = 0 at any sample time are dropped,
+    so that trajectory satisfies every constraint at every sample (a feasible point of the
+    projection exists). Scenes left with fewer than min_obstacles neighbours are rejected.
+    """
+    base = feasible_scenes(0, max_obstacles, lanes, adversarial=adversarial, config=config)
+    return base.map(lambda s: _to_cruise(s, config, basis_config)).filter(
+        lambda s: int(np.sum(s.mask)) >= min_obstacles)
 
 
 def behaviours(scene: Scene | None = None, *, lanes: tuple[float, float] | None = None,

@@ -1,0 +1,226 @@
+"""Gradients of the training losses through the behavioural QP and the unrolled projection.
+
+The losses are functions of z = [p (8,), lam0 (22,)]. Central differences (float64) are
+compared with reverse mode (``jax.grad``) and, along random directions, forward mode
+(``jax.jvp``). Steps: eps = 1e-6 relative for p (speeds ~10 m/s, offsets ~1 m) and 1e-4
+for lam0, whose effect on the losses is ~1e-3 of p's, so a smaller step is rounding noise
+(measured: lam0 block error 2.8e-6 at 1e-6, 1.5e-7 at 1e-5, 2.7e-8 at 1e-4).
+
+The projection is piecewise smooth (max/clip at the ellipse, speed, acceleration and lane
+bounds), so each check first asserts that no sample of any iterate sits near a kink.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffproj.basis import make_basis
+from diffproj.config import ProjectionConfig
+from diffproj.projection import ProjectionSolver
+from diffproj.scene import builtin_scenes, make_scene
+from diffproj.tolerances import tolerances_for
+from verify.gradcheck import (
+    check_gradient,
+    compare_gradients,
+    directional_check,
+    iterates,
+    kink_margin,
+    reconstruction_loss,
+    residual_sum_loss,
+    trajectory_positions,
+)
+
+NUM_P = 8
+NUM_LAM = 22
+FAST_ITERATIONS = 10
+# per-coordinate central-difference steps for z = [p, lam0] (see module docstring)
+EPS = np.concatenate([np.full(NUM_P, 1e-6), np.full(NUM_LAM, 1e-4)])
+# directions for the directional check: 30 gives 60 evaluations, the same batch as the
+# coordinate differences (2 x 30), so the vmapped loss is compiled once for both
+NUM_DIRECTIONS = 30
+# smallest distance from a kink (normalised radius, m/s, m/s^2, m) accepted for a check;
+# the p steps move samples by ~1e-5 m, so kinks closer than this could be crossed
+MIN_KINK_MARGIN = 1e-4
+
+SCENES = {
+    # ego slightly drifting and accelerating; a slow car ahead, a faster one behind-left
+    "two-lane": make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.3, 0.5, 0.1),
+                           obstacles=[(20.0, 0.0, 5.0, 0.0), (-15.0, 2.0, 12.0, 0.0)]),
+    # ego off the road centre; three neighbours, one of them changing lanes
+    "four-lane": make_scene(lanes=(-5.0, 9.0), ego=(15.0, 0.0, 0.0, 0.0),
+                            obstacles=[(25.0, 0.5, 8.0, 0.0), (10.0, 4.0, 14.0, 0.0),
+                                       (-20.0, -3.5, 18.0, 0.2)]),
+}
+P = np.array([12.0, 13.0, 14.0, 14.0, 0.2, 0.5, 1.0, 1.5])
+LAM0 = 0.1 * np.sin(np.arange(NUM_LAM, dtype=np.float64))
+
+
+def _expert(dtype=np.float64) -> np.ndarray:
+    """A smooth expert trajectory (200,): 12 m/s, drifting 1.5 m left over the horizon."""
+    t = make_basis().t
+    return np.concatenate([12.0 * t, 1.5 * t / t[-1]]).astype(dtype)
+
+
+def rec_z(z, scene, expert, solver):
+    return reconstruction_loss(z[:NUM_P], z[NUM_P:], scene, expert, solver)
+
+
+def res_z(z, scene, expert, solver):
+    del expert  # same signature as rec_z, so both share the check code
+    return residual_sum_loss(z[:NUM_P], z[NUM_P:], scene, solver)
+
+
+LOSSES = {"reconstruction": rec_z, "residual_sum": res_z}
+
+
+def _z(p=P, lam0=LAM0) -> np.ndarray:
+    return np.concatenate([np.asarray(p, np.float64), np.asarray(lam0, np.float64)])
+
+
+def _min_kink_margin(scene, solver, p=P, lam0=LAM0) -> dict[str, float]:
+    xi_star = solver.qp.solve(jnp.asarray(p), jnp.asarray(scene.ego))
+    xis, _ = iterates(xi_star, scene, solver, lam0=jnp.asarray(lam0))
+    return kink_margin(xis, scene, solver)
+
+
+def _check(loss_name, scene, solver, eps=EPS):
+    f = LOSSES[loss_name]
+    result = check_gradient(f, _z(), eps, args=(scene, _expert(), solver))
+    p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])
+    lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])
+    return result, p_err, lam_err
+
+
+@pytest.mark.parametrize("loss_name", sorted(LOSSES))
+@pytest.mark.parametrize("scene_name", sorted(SCENES))
+def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
+    # Measured (10 iterations, float64): component-wise relative errors below 1e-8 for p
+    # and 3e-7 for lam0 on both scenes; directional errors below 1e-7.
+    scene = SCENES[scene_name]
+    solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
+    margins = _min_kink_margin(scene, solver)
+    assert min(margins.values()) > MIN_KINK_MARGIN, margins
+    tol = tolerances_for("float64").gradient
+    result, (p_err, _), (lam_err, _) = _check(loss_name, scene, solver)
+    assert result.finite
+    assert np.linalg.norm(result.autodiff[:NUM_P]) > 1e-3  # the check is not vacuous
+    assert np.linalg.norm(result.autodiff[NUM_P:]) > 1e-6
+    assert p_err <= tol, (p_err, result.autodiff[:NUM_P], result.finite_difference[:NUM_P])
+    assert lam_err <= tol, (lam_err, result.autodiff[NUM_P:], result.finite_difference[NUM_P:])
+    errors = directional_check(LOSSES[loss_name], _z(), key=7, num_directions=NUM_DIRECTIONS,
+                               eps=1e-6, args=(scene, _expert(), solver))
+    assert np.max(errors) <= tol, errors
+
+
+def _on_top_of_the_ego_scene(k: int = 40) -> tuple:
+    """A parked car exactly where the QP trajectory for P is at sample k (t = k * 15/99 s)."""
+    ego = (10.0, 0.0, 0.0, 0.0)
+    basis = make_basis()
+    xi = np.asarray(ProjectionSolver().qp.solve(jnp.asarray(P), jnp.asarray(ego)))
+    x_k, y_k = basis.W[k] @ xi[:11], basis.W[k] @ xi[11:]
+    return make_scene(lanes=(-3.0, 3.0), ego=ego, obstacles=[(x_k, y_k, 0.0, 0.0)])
+
+
+DEGENERATE = {
+    "zero-speed": lambda: make_scene(lanes=(-3.0, 3.0), ego=(0.0, 0.0, 0.0, 0.0),
+                                     obstacles=[(20.0, 0.0, 0.0, 0.0)]),
+    "zero-acceleration": lambda: make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.0, 0.0, 0.0),
+                                            obstacles=[(20.0, 0.0, 5.0, 0.0)]),
+    "on-top-at-t0": lambda: make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.0, 0.0, 0.0),
+                                       obstacles=[(0.0, 0.0, 10.0, 0.0)]),
+    "on-top-later": _on_top_of_the_ego_scene,
+    "duplicates": lambda: make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.0, 0.0, 0.0),
+                                     obstacles=[(15.0, 0.5, 8.0, 0.0)] * 4),
+    "no-obstacles": lambda: make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.0, 0.0, 0.0)),
+    "all-slots": lambda: make_scene(lanes=(-7.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0),
+                                    obstacles=[(-40.0 + 12.0 * i, 4.0 * ((i % 3) - 1), 10.0, 0.0)
+                                               for i in range(10)]),
+}
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_gradients_finite_on_degenerate_inputs(dtype):
+    solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
+    inputs = {"p": P, "p-at-rest": np.zeros(NUM_P)}
+    with jax.enable_x64(dtype == "float64"):
+        expert = jnp.asarray(_expert(dtype))
+        for name, build in DEGENERATE.items():
+            scene = build()
+            for label, p in inputs.items():
+                z = jnp.asarray(_z(p), dtype)
+                for loss_name, f in LOSSES.items():
+                    value, grad = jax.jit(jax.value_and_grad(f))(z, scene, expert, solver)
+                    assert grad.dtype == jnp.dtype(dtype)
+                    assert np.isfinite(float(value)), (name, label, loss_name)
+                    assert np.all(np.isfinite(np.asarray(grad))), (name, label, loss_name, grad)
+
+
+def test_on_top_scene_really_is_degenerate(x64):
+    """The parked car of 'on-top-later' sits on the anchor's sample to rounding accuracy."""
+    scene = _on_top_of_the_ego_scene()
+    solver = ProjectionSolver(ProjectionConfig(iterations=0))
+    xi = solver.qp.solve(jnp.asarray(P), jnp.asarray(scene.ego))
+    pos = np.asarray(trajectory_positions(xi, solver)).reshape(2, -1)[:, 40]
+    assert np.max(np.abs(pos - scene.obstacles[0, :2])) < 1e-12
+
+
+def test_checkpoint_gives_the_same_gradient(x64):
+    scene = SCENES["two-lane"]
+    z, expert = jnp.asarray(_z()), jnp.asarray(_expert())
+    plain = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
+    remat = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS, checkpoint=True))
+    vg = jax.jit(jax.value_and_grad(rec_z))
+    v0, g0 = vg(z, scene, expert, plain)
+    v1, g1 = vg(z, scene, expert, remat)
+    assert float(v1) == float(v0)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-12, atol=1e-15)
+
+
+# ------------------------------------------------------------------------------------------
+# verification: the documented iteration count, more scenes and directions
+
+
+def _verification_cases():
+    cases = [(name, scene, P) for name, scene in SCENES.items()]
+    for spec in builtin_scenes():
+        if spec.behaviour is not None:
+            cases += [(f"{spec.name}[{i}]", spec.scene, row) for i, row in enumerate(spec.behaviour)]
+        else:
+            ego_speed = float(spec.scene.ego[0])
+            cases.append((spec.name, spec.scene, np.array([ego_speed + 1.0, ego_speed + 2.0, ego_speed + 3.0,
+                                                           ego_speed + 3.0, 0.0, 0.5, 1.0, 1.0])))
+    return cases
+
+
+@pytest.mark.verification
+@pytest.mark.parametrize("loss_name", sorted(LOSSES))
+def test_gradient_matches_finite_differences_long(loss_name):
+    """100 iterations (the config default), built-in scenes, 30 directions per case.
+
+    Cases whose iterates come within MIN_KINK_MARGIN of a kink are skipped (counted), since
+    there a difference quotient measures a jump, not a derivative.
+    """
+    solver = ProjectionSolver(ProjectionConfig())
+    tol = tolerances_for("float64").gradient
+    f = LOSSES[loss_name]
+    checked, skipped, worst = 0, [], {}
+    for name, scene, p in _verification_cases():
+        margins = _min_kink_margin(scene, solver, p=p)
+        if min(margins.values()) <= MIN_KINK_MARGIN:
+            skipped.append((name, margins))
+            continue
+        z = _z(p)
+        result = check_gradient(f, z, EPS, args=(scene, _expert(), solver))
+        assert result.finite, name
+        p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])[0]
+        lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])[0]
+        dir_err = float(np.max(directional_check(f, z, key=11, num_directions=NUM_DIRECTIONS, eps=1e-6,
+                                                 args=(scene, _expert(), solver))))
+        worst[name] = (p_err, lam_err, dir_err)
+        checked += 1
+    assert checked >= 3, (worst, skipped)
+    bad = {k: v for k, v in worst.items() if max(v) > tol}
+    assert not bad, (bad, skipped)
