@@ -1,23 +1,30 @@
 """The projection optimizer: the one implementation shared by every planner and by training.
 
-Solves (approximately, by alternating minimisation on an augmented Lagrangian)
+Solves, for one problem (``jax.vmap`` it, or use ``project_batch``),
 
     minimize 1/2 ||xi - xi*||^2   s.t.  A xi = b,  collision ellipses,  speed and
                                         acceleration norm bounds,  lane bounds
 
-for one problem; ``jax.vmap`` it over a batch (``project_batch`` does this for the common
-case of one scene and many anchors). Each iteration
+in the paper's reformulation ``F xi = e, e in C`` (F = [W; Wd; Wdd] per constraint block,
+C the product of the constraint sets, whose projections are closed form: constraints.py)
+by **scaled ADMM** with fixed penalties rho:
 
-    r_k        = F xi_k - e(xi_k)                 closed-form projections (constraints.py)
-    lam_{k+1}  = lam_k - rho F^T r_k
-    xi_{k+1}   = argmin 1/2||xi - xi*||^2 - lam_{k+1}^T xi + rho/2 ||F xi - e(xi_k)||^2, A xi = b
+    e_k      = Pi_C(F xi_k + u_{k-1})
+    u_k      = u_{k-1} + F xi_k - e_k
+    xi_{k+1} = argmin w/2 ||xi - xi*||^2 + 1/2 ||F xi - e_k + u_k||^2_rho   s.t. A xi = b
 
-The last line is an equality-constrained least squares whose KKT matrix depends only on
-the configuration and the number of active obstacles, so its inverse is computed once, in
-float64 with refinement, for every count 0..K. It is applied in *correction form*,
-``xi_{k+1} = xi_k + M (g_k; b - A xi_k)`` with ``g_k = w (xi* - xi_k) + lam_{k+1} - rho F^T r_k``,
-so float32 only ever multiplies small quantities (no cancellation of ~1e5-sized terms).
-Sums over obstacles are taken before the single product with [W; Wd; Wdd].
+The paper's iteration keeps its multiplier only in coefficient space and projects F xi
+itself; then every feasible xi is a fixed point, and the answer can be far from the
+closest feasible trajectory (measured: cost 6x to 1100x Ipopt's; docs/convergence.md).
+With the dual u in constraint space, fixed points are KKT points of the projection.
+
+The xi-step's KKT matrix depends only on the configuration and the number of active
+obstacles, so its inverse is computed once, in float64 with refinement, for every count
+0..K, and applied in *correction form* ``xi_{k+1} = xi_k + M (g_k; b - A xi_k)`` with
+``g_k = w (xi* - xi_k) + F^T rho (u_{k-1} - 2 u_k)``, so float32 only multiplies small
+quantities. Obstacle sums are taken before the product with W. The coefficient-space
+multiplier ``lam = -F^T rho u`` (2n,) is returned and accepted as a warm start (lifted to
+duals by a least-squares map), as the learned planners need; ``dual`` is the exact state.
 """
 
 from __future__ import annotations
@@ -63,12 +70,14 @@ class ProjectionState(NamedTuple):
 
     xi: (2n,) coefficients [c_x, c_y];  lam: (2n,) multipliers (warm start for a next run);
     history: Residuals with fields of shape (N + 1,): entry k is the residual of iterate k
-    (0 = the anchor xi* or the given start, N = the returned xi).
+    (0 = the anchor xi* or the given start, N = the returned xi), each the violation
+    ||F xi - Pi_C(F xi)|| of that iterate;  dual: the ADMM duals (exact warm start).
     """
 
     xi: jax.Array
     lam: jax.Array
     history: Residuals
+    dual: "Duals"
 
     @property
     def iterations(self) -> int:
@@ -90,6 +99,8 @@ class ProjectionMatrices(NamedTuple):
     Mx_eq: np.ndarray  # (K + 1, n, mx) x block acting on the equality defect
     My: np.ndarray
     My_eq: np.ndarray
+    lift_x: np.ndarray  # (K + 1, n, n) pinv(F^T rho F), multipliers -> duals
+    lift_y: np.ndarray
     t: np.ndarray  # (num,)
 
 
@@ -105,7 +116,7 @@ def projection_matrices(basis_config: BasisConfig, behaviour_config: BehaviourCo
     base = (config.rho_anchor * np.eye(n) + config.rho_velocity * Wd.T @ Wd
             + config.rho_acceleration * Wdd.T @ Wdd)
     lane = 2.0 * config.rho_lane * W.T @ W  # G^T G with G = [W; -W]
-    out = {"x": ([], []), "y": ([], [])}
+    out = {"x": ([], [], []), "y": ([], [], [])}
     for count in range(config.max_obstacles + 1):
         H_obs = base + count * config.rho_obstacle * W.T @ W
         for axis, H, A in (("x", H_obs, A_x), ("y", H_obs + lane, A_y)):
@@ -113,14 +124,29 @@ def projection_matrices(basis_config: BasisConfig, behaviour_config: BehaviourCo
             X = refined_solve(kkt_matrix(H, A), np.eye(n + me))
             out[axis][0].append(X[:n, :n])
             out[axis][1].append(X[:n, n:])
+            out[axis][2].append(np.linalg.pinv(H - config.rho_anchor * np.eye(n), rcond=1e-12))
     mats = ProjectionMatrices(
         F=basis.stacked, A_x=A_x, A_y=A_y,
         Mx=np.stack(out["x"][0]), Mx_eq=np.stack(out["x"][1]),
-        My=np.stack(out["y"][0]), My_eq=np.stack(out["y"][1]), t=basis.t,
+        My=np.stack(out["y"][0]), My_eq=np.stack(out["y"][1]),
+        lift_x=np.stack(out["x"][2]), lift_y=np.stack(out["y"][2]), t=basis.t,
     )
     for a in mats:
         a.setflags(write=False)
     return mats
+
+
+class Duals(NamedTuple):
+    """Scaled ADMM duals, one per constraint row (units of the row: m, m/s, m/s^2).
+
+    obstacle (2, K, num): x and y rows per obstacle slot; velocity, acceleration (2, num):
+    x and y; lane (2, num): the rows y <= upper and -y <= -lower.
+    """
+
+    obstacle: jax.Array
+    velocity: jax.Array
+    acceleration: jax.Array
+    lane: jax.Array
 
 
 class _Problem(NamedTuple):
@@ -137,6 +163,8 @@ class _Problem(NamedTuple):
     Mx_eq: jax.Array
     My: jax.Array
     My_eq: jax.Array
+    lift_x: jax.Array  # (n, n) pinv(F^T rho F) for the x axis
+    lift_y: jax.Array
 
 
 class ProjectionSolver(eqx.Module):
@@ -181,56 +209,97 @@ class ProjectionSolver(eqx.Module):
             mask=scene.mask[:, None], lanes=scene.lanes,
             Mx=cast(mats.Mx)[count], Mx_eq=cast(mats.Mx_eq)[count],
             My=cast(mats.My)[count], My_eq=cast(mats.My_eq)[count],
+            lift_x=cast(mats.lift_x)[count], lift_y=cast(mats.lift_y)[count],
         )
 
-    # ---------------------------------------------------------------- one evaluation
-    def _residuals(self, c, prob: _Problem):
-        """(rho F^T r (2, n), Residuals of scalars) at coefficients c (2, n)."""
-        cfg = self.config
+    def _blocks(self, c):
         F = jnp.asarray(self.matrices.F, c.dtype)
         num = F.shape[0] // 3
         Z = c @ F.T  # (2, 3 num): [pos, vel, acc] for x and y
-        x, xd, xdd = Z[0, :num], Z[0, num:2 * num], Z[0, 2 * num:]
-        y, yd, ydd = Z[1, :num], Z[1, num:2 * num], Z[1, 2 * num:]
-        obs_x, obs_y, obs_sq = _obstacle_sums(x, y, prob, cfg.ellipse_a, cfg.ellipse_b)
-        rvx, rvy = velocity_residual(xd, yd, cfg.v_min, cfg.v_max)
-        rax, ray = acceleration_residual(xdd, ydd, cfg.a_max)
-        above, below = lane_residual(y, prob.lanes[0], prob.lanes[1])
-        norms = Residuals(
-            obstacle=safe_norm(obs_sq),
+        return F, num, Z[:, :num], Z[:, num:2 * num], Z[:, 2 * num:]
+
+    def _violation(self, pos, vel, acc, prob: _Problem) -> Residuals:
+        """Norms of F xi - Pi_C(F xi) per constraint type: the constraint violation."""
+        cfg = self.config
+        rox, roy = obstacle_residual(pos[0], pos[1], prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
+        rvx, rvy = velocity_residual(vel[0], vel[1], cfg.v_min, cfg.v_max)
+        rax, ray = acceleration_residual(acc[0], acc[1], cfg.a_max)
+        above, below = lane_residual(pos[1], prob.lanes[0], prob.lanes[1])
+        return Residuals(
+            obstacle=safe_norm(jnp.sum(prob.mask * (rox * rox + roy * roy))),
             velocity=safe_norm(jnp.sum(rvx * rvx + rvy * rvy)),
             acceleration=safe_norm(jnp.sum(rax * rax + ray * ray)),
             lane=safe_norm(jnp.sum(above * above + below * below)),
         )
-        # rho F^T r without concatenating: one product per block of F = [W; Wd; Wdd]
-        pos = jnp.stack([cfg.rho_obstacle * obs_x,
-                         cfg.rho_obstacle * obs_y + cfg.rho_lane * (above - below)])
-        vel = cfg.rho_velocity * jnp.stack([rvx, rvy])
-        acc = cfg.rho_acceleration * jnp.stack([rax, ray])
-        FtR = pos @ F[:num] + vel @ F[num:2 * num] + acc @ F[2 * num:]
-        return FtR, norms
 
     def _step(self, prob: _Problem, carry, _):
-        c, lam = carry
-        FtR, norms = self._residuals(c, prob)
-        lam = lam - FtR
-        g = self.config.rho_anchor * (prob.anchor - c) + lam - FtR
+        c, u = carry
+        cfg = self.config
+        F, num, pos, vel, acc = self._blocks(c)
+        norms = self._violation(pos, vel, acc, prob)
+        # e = Pi_C(F xi + u); new dual q = (F xi + u) - e, i.e. the residual of the shifted point
+        qox, qoy = obstacle_residual(pos[0] + u.obstacle[0], pos[1] + u.obstacle[1],
+                                     prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
+        q_obs = jnp.stack([qox, qoy]) * prob.mask
+        qv = jnp.stack(velocity_residual(vel[0] + u.velocity[0], vel[1] + u.velocity[1], cfg.v_min, cfg.v_max))
+        qa = jnp.stack(acceleration_residual(acc[0] + u.acceleration[0], acc[1] + u.acceleration[1], cfg.a_max))
+        q_up = jnp.maximum(pos[1] + u.lane[0] - prob.lanes[1], 0.0)
+        q_low = jnp.maximum(-pos[1] + u.lane[1] + prob.lanes[0], 0.0)
+        q = Duals(q_obs, qv, qa, jnp.stack([q_up, q_low]))
+        # F^T rho (u - 2 q): the xi-step's right-hand side in correction form
+        d_obs = jnp.sum(u.obstacle - 2.0 * q.obstacle, axis=1)  # (2, num), summed over slots
+        d_lane = (u.lane[0] - 2.0 * q.lane[0]) - (u.lane[1] - 2.0 * q.lane[1])
+        pos_term = cfg.rho_obstacle * d_obs + cfg.rho_lane * jnp.stack([jnp.zeros_like(d_lane), d_lane])
+        T = (pos_term @ F[:num] + cfg.rho_velocity * (u.velocity - 2.0 * q.velocity) @ F[num:2 * num]
+             + cfg.rho_acceleration * (u.acceleration - 2.0 * q.acceleration) @ F[2 * num:])
+        g = cfg.rho_anchor * (prob.anchor - c) + T
         A_x = jnp.asarray(self.matrices.A_x, c.dtype)
         A_y = jnp.asarray(self.matrices.A_y, c.dtype)
         dx = prob.Mx @ g[0] + prob.Mx_eq @ (prob.b_x - A_x @ c[0])
         dy = prob.My @ g[1] + prob.My_eq @ (prob.b_y - A_y @ c[1])
-        return (c + jnp.stack([dx, dy]), lam), norms
+        return (c + jnp.stack([dx, dy]), q), norms
+
+    # ---------------------------------------------------------------- multipliers
+    def zero_duals(self, dtype=jnp.float32) -> Duals:
+        K, num = self.config.max_obstacles, self.basis_config.num_samples
+        return Duals(jnp.zeros((2, K, num), dtype), jnp.zeros((2, num), dtype),
+                     jnp.zeros((2, num), dtype), jnp.zeros((2, num), dtype))
+
+    def _coefficient_multiplier(self, u: Duals, prob: _Problem, dtype) -> jax.Array:
+        """lam = -F^T rho u (2, n): the duals' net pull in coefficient space."""
+        cfg = self.config
+        F = jnp.asarray(self.matrices.F, dtype)
+        num = F.shape[0] // 3
+        lane = u.lane[0] - u.lane[1]
+        pos = cfg.rho_obstacle * jnp.sum(u.obstacle * prob.mask[None], axis=1) + cfg.rho_lane * jnp.stack(
+            [jnp.zeros_like(lane), lane])
+        return -(pos @ F[:num] + cfg.rho_velocity * u.velocity @ F[num:2 * num]
+                 + cfg.rho_acceleration * u.acceleration @ F[2 * num:])
+
+    def _lift(self, lam, prob: _Problem, dtype) -> Duals:
+        """Duals u = -F pinv(F^T rho F) lam, so that -F^T rho u = lam (least-squares lift)."""
+        F = jnp.asarray(self.matrices.F, dtype)
+        num = F.shape[0] // 3
+        d = jnp.stack([prob.lift_x @ lam[0], prob.lift_y @ lam[1]])  # (2, n)
+        pos, vel, acc = -d @ F[:num].T, -d @ F[num:2 * num].T, -d @ F[2 * num:].T
+        K = self.config.max_obstacles
+        obstacle = jnp.broadcast_to(pos[:, None, :], (2, K, num)) * prob.mask[None]
+        return Duals(obstacle, vel, acc, jnp.stack([pos[1], -pos[1]]))
 
     # ---------------------------------------------------------------- public API
     def residuals(self, xi, scene: Scene) -> Residuals:
-        """Constraint residual norms of coefficients xi (2n,) in a scene (no iteration)."""
+        """Constraint violation norms of coefficients xi (2n,) in a scene (no iteration)."""
         xi = jnp.asarray(xi)
         prob = self._problem(xi, scene)
-        return self._residuals(xi.reshape(2, -1), prob)[1]
+        _, _, pos, vel, acc = self._blocks(xi.reshape(2, -1))
+        return self._violation(pos, vel, acc, prob)
 
-    def run(self, xi_star, scene: Scene, lam0=None, xi0=None, iterations: int | None = None) -> ProjectionState:
-        """Project anchor xi* (2n,) in ``scene``; optional warm start lam0, xi0 (2n,).
+    def run(self, xi_star, scene: Scene, lam0=None, xi0=None, iterations: int | None = None,
+            dual0: Duals | None = None) -> ProjectionState:
+        """Project anchor xi* (2n,) in ``scene``.
 
+        Warm starts: ``xi0`` (2n,) initial iterate (default xi*); ``dual0`` exact duals from
+        a previous state; or ``lam0`` (2n,) coefficient-space multipliers, lifted to duals.
         ``iterations`` overrides the config (it is static: a new value recompiles).
         """
         xi_star = jnp.asarray(xi_star)
@@ -241,41 +310,49 @@ class ProjectionSolver(eqx.Module):
         num_iter = self.config.iterations if iterations is None else int(iterations)
         prob = self._problem(xi_star, scene)
         c0 = prob.anchor if xi0 is None else jnp.asarray(xi0, dtype).reshape(2, n)
-        lam = jnp.zeros_like(c0) if lam0 is None else jnp.asarray(lam0, dtype).reshape(2, n)
+        if dual0 is not None:
+            u0 = Duals(*(jnp.asarray(a, dtype) for a in dual0))
+        elif lam0 is not None:
+            u0 = self._lift(jnp.asarray(lam0, dtype).reshape(2, n), prob, dtype)
+        else:
+            u0 = jax.tree_util.tree_map(lambda a: a + 0.0 * c0[0, 0], self.zero_duals(dtype))
         step = functools.partial(self._step, prob)
-        if self.config.checkpoint:
-            step = jax.checkpoint(step)
-        (c, lam), hist = jax.lax.scan(step, (c0, lam), None, length=num_iter)
-        final = self._residuals(c, prob)[1]
+        (c, u), hist = _scan(step, (c0, u0), num_iter, self.config.checkpoint)
+        _, _, pos, vel, acc = self._blocks(c)
+        final = self._violation(pos, vel, acc, prob)
         history = Residuals(*(jnp.concatenate([h, f[None]]) for h, f in zip(hist, final)))
-        return ProjectionState(xi=c.reshape(-1), lam=lam.reshape(-1), history=history)
+        lam = self._coefficient_multiplier(u, prob, dtype)
+        return ProjectionState(xi=c.reshape(-1), lam=lam.reshape(-1), history=history, dual=u)
 
 
-def _add3(a, b):
-    return a[0] + b[0], a[1] + b[1], a[2] + b[2]
+def _scan(step, carry, length: int, checkpoint: bool):
+    """lax.scan of ``step``; with checkpoint, segments of ~sqrt(N) iterations are
+    rematerialised in reverse mode, so memory holds ~2 sqrt(N) carries instead of N."""
+    if not checkpoint or length < 4:
+        return jax.lax.scan(step, carry, None, length=length)
+    seg = max(1, int(round(length ** 0.5)))
+    outer, rest = divmod(length, seg)
 
+    @jax.checkpoint
+    def segment(c, _):
+        return jax.lax.scan(step, c, None, length=seg)
 
-def _obstacle_sums(x, y, prob: _Problem, a: float, b: float):
-    """(sum_i r_x,i (num,), sum_i r_y,i (num,), sum_i,t ||r_i(t)||^2 ()) over active obstacles.
-
-    One variadic reduction over the obstacle axis, so the (K, num) residuals are computed
-    once and never stored (three separate sums made XLA recompute or store them).
-    """
-    rx, ry = obstacle_residual(x, y, prob.obs_x, prob.obs_y, a, b)
-    rx = rx * prob.mask
-    ry = ry * prob.mask
-    zero = jnp.zeros((), x.dtype)
-    sx, sy, sq = jax.lax.reduce((rx, ry, rx * rx + ry * ry), (zero, zero, zero), _add3, (0,))
-    return sx, sy, jnp.sum(sq)
+    carry, hist = jax.lax.scan(segment, carry, None, length=outer)
+    hist = jax.tree_util.tree_map(lambda h: h.reshape((outer * seg,) + h.shape[2:]), hist)
+    if rest:
+        carry, tail = jax.lax.scan(jax.checkpoint(step), carry, None, length=rest)
+        hist = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), hist, tail)
+    return carry, hist
 
 
 def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi0=None,
-                  iterations: int | None = None) -> ProjectionState:
-    """Project a batch of anchors xi* (B, 2n) in one scene (lam0, xi0: (B, 2n) or None)."""
-    def one(x, l0, x0):
-        return solver.run(x, scene, l0, x0, iterations)
+                  iterations: int | None = None, dual0: Duals | None = None) -> ProjectionState:
+    """Project a batch of anchors xi* (B, 2n) in one scene (lam0, xi0: (B, 2n); dual0
+    batched Duals; or None)."""
+    def one(x, l0, x0, d0):
+        return solver.run(x, scene, l0, x0, iterations, d0)
 
     def axes(v):
         return None if v is None else 0
 
-    return jax.vmap(one, in_axes=(0, axes(lam0), axes(xi0)))(xi_star, lam0, xi0)
+    return jax.vmap(one, in_axes=(0, axes(lam0), axes(xi0), axes(dual0)))(xi_star, lam0, xi0, dual0)

@@ -23,11 +23,15 @@ from diffproj.projection import ProjectionSolver
 from diffproj.scene import builtin_scenes, make_scene
 from diffproj.tolerances import tolerances_for
 from verify.gradcheck import (
+    branch_changes,
     check_gradient,
     compare_gradients,
+    compiled_value_and_grad,
+    difference_stencil,
     directional_check,
     iterates,
     kink_margin,
+    random_directions,
     reconstruction_loss,
     residual_sum_loss,
     trajectory_positions,
@@ -41,10 +45,11 @@ EPS = np.concatenate([np.full(NUM_P, 1e-6), np.full(NUM_LAM, 1e-4)])
 # directions for the directional check: 30 gives 60 evaluations, the same batch as the
 # coordinate differences (2 x 30), so the vmapped loss is compiled once for both
 NUM_DIRECTIONS = 30
-# smallest distance from a kink (normalised radius, m/s, m/s^2, m) accepted for a check;
-# the p steps move samples by ~1e-5 m, so kinks closer than this could be crossed
-MIN_KINK_MARGIN = 1e-4
-
+# step along a unit direction in z; per-direction errors are relative to |grad . v|, which
+# is small for directions nearly orthogonal to the gradient, so rounding noise matters more
+# than truncation (measured on two-lane-sparse, 100 iterations: worst error 1.1e-5 at 1e-6,
+# 3.6e-6 at 3e-6, 4.4e-7 at 1e-5, for a direction with |grad . v| = 0.045 vs a median of 7)
+DIRECTION_EPS = 1e-5
 SCENES = {
     # ego slightly drifting and accelerating; a slow car ahead, a faster one behind-left
     "two-lane": make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.3, 0.5, 0.1),
@@ -86,6 +91,15 @@ def _min_kink_margin(scene, solver, p=P, lam0=LAM0) -> dict[str, float]:
     return kink_margin(xis, scene, solver)
 
 
+def _kinks_crossed(scene, solver, z, direction_key) -> int:
+    """How many stencil points (coordinate and directional) of the checks at z lie in a
+    different smooth piece than z: then a difference quotient measures a jump."""
+    coord, _ = difference_stencil(z, EPS)
+    dirs = random_directions(direction_key, NUM_DIRECTIONS, z.shape)
+    points = np.concatenate([z[None], coord, z + DIRECTION_EPS * dirs, z - DIRECTION_EPS * dirs])
+    return int(np.count_nonzero(branch_changes(points[:, :NUM_P], points[:, NUM_P:], scene, solver)))
+
+
 def _check(loss_name, scene, solver, eps=EPS):
     f = LOSSES[loss_name]
     result = check_gradient(f, _z(), eps, args=(scene, _expert(), solver))
@@ -97,12 +111,12 @@ def _check(loss_name, scene, solver, eps=EPS):
 @pytest.mark.parametrize("loss_name", sorted(LOSSES))
 @pytest.mark.parametrize("scene_name", sorted(SCENES))
 def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
-    # Measured (10 iterations, float64): component-wise relative errors below 1e-8 for p
-    # and 3e-7 for lam0 on both scenes; directional errors below 1e-7.
+    # Measured (10 iterations, float64, both scenes and losses): component-wise relative
+    # errors <= 2.2e-9 for p and <= 1.3e-7 for lam0; directional (30) <= 1.4e-6. Smallest
+    # kink margins: obstacle radius 1.8e-4 (two-lane), 6.2e-4 (four-lane).
     scene = SCENES[scene_name]
     solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
-    margins = _min_kink_margin(scene, solver)
-    assert min(margins.values()) > MIN_KINK_MARGIN, margins
+    assert _kinks_crossed(scene, solver, _z(), direction_key=7) == 0, _min_kink_margin(scene, solver)
     tol = tolerances_for("float64").gradient
     result, (p_err, _), (lam_err, _) = _check(loss_name, scene, solver)
     assert result.finite
@@ -111,7 +125,7 @@ def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
     assert p_err <= tol, (p_err, result.autodiff[:NUM_P], result.finite_difference[:NUM_P])
     assert lam_err <= tol, (lam_err, result.autodiff[NUM_P:], result.finite_difference[NUM_P:])
     errors = directional_check(LOSSES[loss_name], _z(), key=7, num_directions=NUM_DIRECTIONS,
-                               eps=1e-6, args=(scene, _expert(), solver))
+                               eps=DIRECTION_EPS, args=(scene, _expert(), solver))
     assert np.max(errors) <= tol, errors
 
 
@@ -152,7 +166,7 @@ def test_gradients_finite_on_degenerate_inputs(dtype):
             for label, p in inputs.items():
                 z = jnp.asarray(_z(p), dtype)
                 for loss_name, f in LOSSES.items():
-                    value, grad = jax.jit(jax.value_and_grad(f))(z, scene, expert, solver)
+                    value, grad = compiled_value_and_grad(f, 3)(z, scene, expert, solver)
                     assert grad.dtype == jnp.dtype(dtype)
                     assert np.isfinite(float(value)), (name, label, loss_name)
                     assert np.all(np.isfinite(np.asarray(grad))), (name, label, loss_name, grad)
@@ -172,7 +186,7 @@ def test_checkpoint_gives_the_same_gradient(x64):
     z, expert = jnp.asarray(_z()), jnp.asarray(_expert())
     plain = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
     remat = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS, checkpoint=True))
-    vg = jax.jit(jax.value_and_grad(rec_z))
+    vg = compiled_value_and_grad(rec_z, 3)
     v0, g0 = vg(z, scene, expert, plain)
     v1, g1 = vg(z, scene, expert, remat)
     assert float(v1) == float(v0)
@@ -200,27 +214,27 @@ def _verification_cases():
 def test_gradient_matches_finite_differences_long(loss_name):
     """100 iterations (the config default), built-in scenes, 30 directions per case.
 
-    Cases whose iterates come within MIN_KINK_MARGIN of a kink are skipped (counted), since
-    there a difference quotient measures a jump, not a derivative.
+    Cases where a stencil point lies in another smooth piece (a kink between it and z in
+    some iterate) are skipped and counted: there a difference quotient measures a jump.
     """
     solver = ProjectionSolver(ProjectionConfig())
     tol = tolerances_for("float64").gradient
     f = LOSSES[loss_name]
     checked, skipped, worst = 0, [], {}
     for name, scene, p in _verification_cases():
-        margins = _min_kink_margin(scene, solver, p=p)
-        if min(margins.values()) <= MIN_KINK_MARGIN:
-            skipped.append((name, margins))
-            continue
         z = _z(p)
+        if _kinks_crossed(scene, solver, z, direction_key=11):
+            skipped.append((name, _min_kink_margin(scene, solver, p=p)))
+            continue
         result = check_gradient(f, z, EPS, args=(scene, _expert(), solver))
         assert result.finite, name
         p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])[0]
         lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])[0]
-        dir_err = float(np.max(directional_check(f, z, key=11, num_directions=NUM_DIRECTIONS, eps=1e-6,
+        dir_err = float(np.max(directional_check(f, z, key=11, num_directions=NUM_DIRECTIONS, eps=DIRECTION_EPS,
                                                  args=(scene, _expert(), solver))))
         worst[name] = (p_err, lam_err, dir_err)
         checked += 1
+    print({k: tuple(f"{e:.1e}" for e in v) for k, v in worst.items()}, "skipped:", [s[0] for s in skipped])
     assert checked >= 3, (worst, skipped)
     bad = {k: v for k, v in worst.items() if max(v) > tol}
     assert not bad, (bad, skipped)

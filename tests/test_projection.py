@@ -131,13 +131,27 @@ def test_zero_obstacles_is_valid(free_scene):
 
 
 def test_warm_start_continues_the_run(x64, easy_scene):
-    """(xi, lam) is the whole state: N + M iterations == N, then M warm-started."""
+    """(xi, dual) is the whole state: N + M iterations == N, then M warm-started."""
     xs, full = _project(easy_scene, CONVERGING, 30)
     solver = ProjectionSolver(ProjectionConfig(iterations=10))
     first = project_batch(solver, xs, easy_scene, iterations=20)
-    second = project_batch(solver, xs, easy_scene, lam0=first.lam, xi0=first.xi)
+    second = project_batch(solver, xs, easy_scene, xi0=first.xi, dual0=first.dual)
     np.testing.assert_allclose(second.xi, full.xi, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(second.history.total[:, -1], full.history.total[:, -1], atol=1e-9)
+
+
+def test_multiplier_warm_start_is_an_exact_lift(x64, easy_scene, rng):
+    """lam0 (coefficient space) is lifted to duals u with -F^T rho u = lam0."""
+    solver = ProjectionSolver(ProjectionConfig(iterations=0))
+    xs = BehaviouralQP().solve(jnp.asarray(CONVERGING[0]), jnp.asarray(easy_scene.ego))
+    lam0 = jnp.asarray(rng.normal(size=22))
+    st = solver.run(xs, easy_scene, lam0=lam0)
+    np.testing.assert_allclose(st.lam, lam0, rtol=1e-8, atol=1e-8)
+    # and a warm start from a converged run's lam reaches a low residual faster than cold
+    ref = solver.run(xs, easy_scene, iterations=200)
+    cold = solver.run(xs, easy_scene, iterations=10)
+    warm = solver.run(xs, easy_scene, lam0=ref.lam, xi0=ref.xi, iterations=10)
+    assert float(warm.history.total[-1]) < float(cold.history.total[-1])
 
 
 def test_equalities_hold_after_projection(x64, dense_scene, rng):

@@ -52,8 +52,9 @@ NOT_OPTIMAL = pytest.mark.xfail(
 
 
 @pytest.fixture(scope="module")
-def x64():
-    """Enable float64 in JAX for the tests of this module (restored afterwards)."""
+def x64_module():
+    """float64 in JAX for the module-scoped reference data below (restored afterwards).
+    Single tests use the function-scoped ``x64`` fixture of conftest.py."""
     with jax.enable_x64(True):
         yield
 
@@ -107,7 +108,7 @@ def test_qp_one_input_matches_clarabel(x64):
         solve_qp_reference(p, ego, "GUROBI")
 
 
-def test_socp_small_against_ipopt():
+def test_socp_small_against_ipopt(x64):
     """Two independent references agree on an obstacle-free projection that is active."""
     scene = make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0))
     xi_star = _anchors(scene, np.array([[20.0, 38.0, 6.0, 38.0, -3.4, -1.4, 5.9, -1.6]]))[0]
@@ -120,7 +121,7 @@ def test_socp_small_against_ipopt():
     assert abs(ipopt.objective - socp.objective) <= 1e-5 * max(1.0, socp.objective)
 
 
-def test_socp_feasible_anchor_is_returned_and_vmin_rejected():
+def test_socp_feasible_anchor_is_returned_and_vmin_rejected(x64):
     scene = make_scene(lanes=(-7.0, 7.0), ego=(15.0, 0.0, 0.0, 0.0))
     xi_star = _anchors(scene, np.array([[15.0] * 4 + [0.0] * 4]))[0]
     res = solve_projection_socp(xi_star, scene, CFG)
@@ -130,7 +131,7 @@ def test_socp_feasible_anchor_is_returned_and_vmin_rejected():
         solve_projection_socp(xi_star, scene, CFG.replace(v_min=0.1))
 
 
-def test_ipopt_solve_returns_a_kkt_point():
+def test_ipopt_solve_returns_a_kkt_point(x64):
     scene = make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)])
     xi_star = _anchors(scene, np.array([[14.0, 14.0, 14.0, 14.0, 0.0, 0.0, 0.0, 0.0]]))[0]
     assert projection_constraints(xi_star, scene, CFG).obstacle.max() > 0  # anchor collides
@@ -146,7 +147,7 @@ def test_ipopt_solve_returns_a_kkt_point():
     assert kkt["num_active"] >= 1
 
 
-def test_ipopt_infeasible_scene_reports_failure_without_raising():
+def test_ipopt_infeasible_scene_reports_failure_without_raising(x64):
     # A parked car 2 m ahead: x(0) = y(0) = 0 is fixed by A xi = b and lies inside its
     # ellipse (g = 1 - 2^2/6^2 > 0 at t = 0), so no trajectory is feasible.
     scene = make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(2.0, 0.0, 0.0, 0.0)])
@@ -247,7 +248,7 @@ def test_projection_kkt_residual_hand_checkable():
 
 # ====================================================================== verification: QP
 @pytest.fixture(scope="module")
-def qp_cases(x64):
+def qp_cases(x64_module):
     """20 random inputs with the JAX float64/float32 answers and both references."""
     qp = BehaviouralQP()
     cases = []
@@ -302,7 +303,7 @@ OBSTACLE_FREE_SCENES = [
 
 
 @pytest.fixture(scope="module")
-def obstacle_free_cases(x64):
+def obstacle_free_cases(x64_module):
     """Per scene: anchors (high speeds and out-of-lane offsets), SOCP optima, JAX answers."""
     rng = np.random.default_rng(11)
     solver = ProjectionSolver(CFG)
@@ -358,7 +359,7 @@ NONCONVEX_SCENES = [
 
 
 @pytest.fixture(scope="module")
-def nonconvex_cases(x64):
+def nonconvex_cases(x64_module):
     """Per scene 5 anchors: JAX answer, Ipopt cold start (from xi*), Ipopt warm (from JAX)."""
     rng = np.random.default_rng(3)
     solver = ProjectionSolver(CFG)

@@ -37,21 +37,22 @@ def test_dtype_preserved(dtype, easy_scene):
         assert g.dtype == jnp.dtype(dtype)
 
 
-def test_jit_vmap_grad_compose(easy_scene):
+def test_jit_vmap_grad_compose(x64, easy_scene):
+    """In float64, so that differences are those of the transforms, not of rounding."""
     solver = ProjectionSolver(ProjectionConfig(iterations=8))
     loss = _loss(solver, easy_scene)
-    p = jnp.asarray(P, jnp.float32)
-    lam = jnp.zeros((3, 22), jnp.float32)
+    p = jnp.asarray(P)
+    lam = jnp.zeros((3, 22))
     eager = jnp.stack([jax.grad(loss)(p[i], lam[i]) for i in range(3)])
     for f in (jax.vmap(jax.grad(loss)), jax.jit(jax.vmap(jax.grad(loss))), jax.vmap(jax.jit(jax.grad(loss)))):
-        np.testing.assert_allclose(f(p, lam), eager, rtol=2e-3, atol=2e-3)
+        np.testing.assert_allclose(f(p, lam), eager, rtol=1e-9, atol=1e-9)
     # gradient w.r.t. both arguments, and value_and_grad under jit
     val, (gp, gl) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(p[0], lam[0])
     assert np.isfinite(float(val)) and gp.shape == (8,) and gl.shape == (22,)
     assert float(jnp.max(jnp.abs(gp))) > 0 and float(jnp.max(jnp.abs(gl))) > 0
     # forward mode agrees with reverse mode
     jf = jax.jacfwd(loss)(p[0], lam[0])
-    np.testing.assert_allclose(jf, gp, rtol=5e-3, atol=5e-3)
+    np.testing.assert_allclose(jf, gp, rtol=1e-9, atol=1e-9)
 
 
 def test_vmap_over_scenes(easy_scene, dense_scene):

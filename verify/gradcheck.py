@@ -55,6 +55,12 @@ def _compiled(f: Callable, kind: str, num_args: int) -> Callable:
     raise ValueError(f"unknown transform {kind!r}")
 
 
+def compiled_value_and_grad(f: Callable, num_args: int = 0) -> Callable:
+    """``jax.jit(jax.value_and_grad(f))`` for f(x, *args) with num_args extra arguments,
+    shared with the checks below (one compilation per f, shapes and dtype)."""
+    return _compiled(f, "value_and_grad", num_args)
+
+
 def _evaluate_many(f: Callable, xs: np.ndarray, args: tuple, batched: bool) -> np.ndarray:
     """f(x, *args) at each row x of xs (k, ...) -> (k,) float64; one vmapped call when batched."""
     if batched:
@@ -90,13 +96,20 @@ def finite_difference_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (),
     ``args`` are passed through unchanged (arrays in them are traced, not baked in).
     """
     x = np.asarray(x, dtype=np.float64)
+    points, h = difference_stencil(x, eps, relative=relative)
+    values = _evaluate_many(f, points, tuple(args), batched)
+    plus, minus = values[: x.size], values[x.size:]
+    return ((plus - minus) / (2.0 * h)).reshape(x.shape)
+
+
+def difference_stencil(x, eps=1e-6, *, relative: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(points (2 x.size, *x.shape), steps h (x.size,)) of ``finite_difference_gradient``:
+    rows i and x.size + i are x + h_i e_i and x - h_i e_i."""
+    x = np.asarray(x, dtype=np.float64)
     flat = x.reshape(-1)
     h = _steps(flat, eps, relative)
-    offsets = np.diag(h)  # (size, size)
-    points = np.concatenate([flat + offsets, flat - offsets]).reshape((-1,) + x.shape)
-    values = _evaluate_many(f, points, tuple(args), batched)
-    plus, minus = values[: flat.size], values[flat.size:]
-    return ((plus - minus) / (2.0 * h)).reshape(x.shape)
+    offsets = np.diag(h)
+    return np.concatenate([flat + offsets, flat - offsets]).reshape((-1,) + x.shape), h
 
 
 def random_directions(seed: int | jax.Array, num_directions: int, shape) -> np.ndarray:
@@ -238,26 +251,112 @@ def residual_sum_loss(p, lam0, scene: Scene, solver: ProjectionSolver) -> jax.Ar
 # smoothness diagnostics
 
 
-@jax.jit
-def _one_step(solver: ProjectionSolver, xi_star, scene: Scene, xi, lam):
-    state = solver.run(xi_star, scene, lam0=lam, xi0=xi, iterations=1)
-    return state.xi, state.lam
+def _path(solver: ProjectionSolver, xi_star, scene: Scene, lam0):
+    """(xi (N + 1, 2n), lam (N + 1, 2n)): start, then N single-iteration runs chained.
+
+    The solver's full state is carried: ``dual`` when its states have one (then lam0 only
+    seeds the first run), else the coefficient-space multipliers ``lam``.
+    """
+    first = solver.run(xi_star, scene, lam0=lam0, xi0=xi_star, iterations=1)
+    exact = getattr(first, "dual", None)
+
+    def body(carry, _):
+        xi, lam, dual = carry
+        if exact is None:
+            state = solver.run(xi_star, scene, lam0=lam, xi0=xi, iterations=1)
+        else:
+            state = solver.run(xi_star, scene, xi0=xi, iterations=1, dual0=dual)
+        return (state.xi, state.lam, getattr(state, "dual", None)), (state.xi, state.lam)
+
+    carry = (first.xi, first.lam, exact)
+    _, (xis, lams) = jax.lax.scan(body, carry, None, length=max(solver.config.iterations - 1, 0))
+    xis = jnp.concatenate([xi_star[None], first.xi[None], xis])[: solver.config.iterations + 1]
+    lams = jnp.concatenate([lam0[None], first.lam[None], lams])[: solver.config.iterations + 1]
+    return xis, lams
+
+
+_batched_path = jax.jit(jax.vmap(_path, in_axes=(None, 0, None, 0)))
 
 
 def iterates(xi_star, scene: Scene, solver: ProjectionSolver, lam0=None) -> tuple[np.ndarray, np.ndarray]:
-    """All iterates of a run: (xi (N + 1, 2n), lam (N + 1, 2n)); row 0 is the start (xi*, lam0).
+    """All iterates of runs: (xi (..., N + 1, 2n), lam (..., N + 1, 2n)); index 0 is (xi*, lam0).
 
-    Steps ``solver.run(xi*, scene, lam0=lam_k, xi0=xi_k, iterations=1)``, the same update
-    as the unrolled scan, N = solver.config.iterations times.
+    xi_star: (2n,) or (B, 2n); lam0: None (zeros), (2n,) or (B, 2n). Chains N =
+    solver.config.iterations calls of ``solver.run(xi*, scene, lam0=lam_k, xi0=xi_k,
+    iterations=1)``, i.e. the same update as the unrolled scan.
     """
-    xi = jnp.asarray(xi_star)
-    lam = jnp.zeros_like(xi) if lam0 is None else jnp.asarray(lam0, xi.dtype)
-    xis, lams = [xi], [lam]
-    for _ in range(solver.config.iterations):
-        xi, lam = _one_step(solver, xis[0], scene, xi, lam)
-        xis.append(xi)
-        lams.append(lam)
-    return np.asarray(jnp.stack(xis)), np.asarray(jnp.stack(lams))
+    xi_star = jnp.asarray(xi_star)
+    single = xi_star.ndim == 1
+    xs = jnp.atleast_2d(xi_star)
+    lam = jnp.zeros_like(xs) if lam0 is None else jnp.broadcast_to(jnp.asarray(lam0, xs.dtype), xs.shape)
+    xis, lams = _batched_path(solver, xs, scene, lam)
+    xis, lams = np.asarray(xis), np.asarray(lams)
+    return (xis[0], lams[0]) if single else (xis, lams)
+
+
+class _Samples(NamedTuple):
+    x: np.ndarray
+    y: np.ndarray
+    xd: np.ndarray
+    yd: np.ndarray
+    xdd: np.ndarray
+    ydd: np.ndarray
+    obs_x: np.ndarray  # (K active, num)
+    obs_y: np.ndarray
+
+
+def _samples(xi, scene: Scene, solver: ProjectionSolver) -> _Samples:
+    basis = make_basis(solver.basis_config)
+    xi = np.asarray(xi, dtype=np.float64)
+    n = basis.num_coefficients
+    cx, cy = xi[..., :n], xi[..., n:]
+    obs = np.asarray(scene.obstacles, dtype=np.float64)[np.asarray(scene.mask) > 0]
+    t = basis.t[None, :]
+    return _Samples(cx @ basis.W.T, cy @ basis.W.T, cx @ basis.Wd.T, cy @ basis.Wd.T,
+                    cx @ basis.Wdd.T, cy @ basis.Wdd.T,
+                    obs[:, 0:1] + obs[:, 2:3] * t, obs[:, 1:2] + obs[:, 3:4] * t)
+
+
+def active_pattern(xi, scene: Scene, solver: ProjectionSolver) -> np.ndarray:
+    """(..., P) bool: which branch of every non-smooth operation each sample of xi (..., 2n) is in.
+
+    Per sample: inside each active ellipse (r < 1) and at its centre (r^2 <= 1e-12);
+    speed above v_max, below v_min (when v_min > 0), ~0; acceleration above a_max, ~0;
+    y above the upper and below the lower lane bound. Two inputs with equal patterns for
+    all iterates lie in the same smooth piece of the unrolled map.
+    """
+    from diffproj.constraints import TINY_SQUARED_NORM
+
+    cfg = solver.config
+    s = _samples(xi, scene, solver)
+    parts = []
+    if s.obs_x.shape[0]:
+        r2 = (((s.x[..., None, :] - s.obs_x) / cfg.ellipse_a) ** 2
+              + ((s.y[..., None, :] - s.obs_y) / cfg.ellipse_b) ** 2)
+        flat = r2.reshape(r2.shape[:-2] + (-1,))
+        parts += [flat < 1.0, flat <= TINY_SQUARED_NORM]
+    speed2 = s.xd ** 2 + s.yd ** 2
+    accel2 = s.xdd ** 2 + s.ydd ** 2
+    parts += [speed2 > cfg.v_max ** 2, speed2 <= TINY_SQUARED_NORM, accel2 > cfg.a_max ** 2,
+              accel2 <= TINY_SQUARED_NORM]
+    if cfg.v_min > 0:
+        parts.append(speed2 < cfg.v_min ** 2)
+    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
+    parts += [s.y > upper, s.y < lower]
+    return np.concatenate(parts, axis=-1)
+
+
+def branch_changes(p_points, lam_points, scene: Scene, solver: ProjectionSolver, centre: int = 0) -> np.ndarray:
+    """(B,) number of (iterate, sample, constraint) branches in which run b differs from run
+    ``centre``, for inputs p (B, 2m) and lam0 (B, 2n) through QP + projection (float64).
+
+    All zeros for a finite-difference stencil means no kink was crossed between its points.
+    """
+    p = jnp.asarray(p_points)
+    xi_star = solver.qp.solve(p, jnp.asarray(scene.ego, p.dtype))
+    xis, _ = iterates(xi_star, scene, solver, lam0=lam_points)
+    pattern = active_pattern(xis, scene, solver)  # (B, N + 1, P)
+    return np.sum(pattern != pattern[centre][None], axis=(1, 2))
 
 
 def kink_margin(xi, scene: Scene, solver: ProjectionSolver) -> dict[str, float]:
@@ -267,32 +366,22 @@ def kink_margin(xi, scene: Scene, solver: ProjectionSolver) -> dict[str, float]:
     obstacle: |r - 1| with r the normalised ellipse radius (active obstacles only);
     velocity: |speed - v_max| (and |speed - v_min| when v_min > 0); acceleration:
     |accel - a_max|; lane: |y - lower|, |y - upper|. Units: - , m/s, m/s^2, m.
-    A finite-difference check with step h is trustworthy when these exceed h times the
-    sensitivity of the samples, by a wide margin.
+    A diagnostic: ``branch_changes`` tells whether a stencil actually crosses a kink.
     """
     cfg = solver.config
-    basis = make_basis(solver.basis_config)
-    xi = np.asarray(xi, dtype=np.float64)
-    n = basis.num_coefficients
-    cx, cy = xi[..., :n], xi[..., n:]
-    x, y = cx @ basis.W.T, cy @ basis.W.T
-    xd, yd = cx @ basis.Wd.T, cy @ basis.Wd.T
-    xdd, ydd = cx @ basis.Wdd.T, cy @ basis.Wdd.T
-    obs = np.asarray(scene.obstacles, dtype=np.float64)[np.asarray(scene.mask) > 0]
+    s = _samples(xi, scene, solver)
     out = {}
-    if len(obs):
-        ox = obs[:, 0:1] + obs[:, 2:3] * basis.t[None, :]  # (K, num)
-        oy = obs[:, 1:2] + obs[:, 3:4] * basis.t[None, :]
-        r = np.hypot((x[..., None, :] - ox) / cfg.ellipse_a, (y[..., None, :] - oy) / cfg.ellipse_b)
+    if s.obs_x.shape[0]:
+        r = np.hypot((s.x[..., None, :] - s.obs_x) / cfg.ellipse_a, (s.y[..., None, :] - s.obs_y) / cfg.ellipse_b)
         out["obstacle"] = float(np.min(np.abs(r - 1.0)))
     else:
         out["obstacle"] = float("inf")
-    speed = np.hypot(xd, yd)
+    speed = np.hypot(s.xd, s.yd)
     vel = np.abs(speed - cfg.v_max)
     if cfg.v_min > 0:
         vel = np.minimum(vel, np.abs(speed - cfg.v_min))
     out["velocity"] = float(np.min(vel))
-    out["acceleration"] = float(np.min(np.abs(np.hypot(xdd, ydd) - cfg.a_max)))
+    out["acceleration"] = float(np.min(np.abs(np.hypot(s.xdd, s.ydd) - cfg.a_max)))
     lower, upper = np.asarray(scene.lanes, dtype=np.float64)
-    out["lane"] = float(min(np.min(np.abs(y - lower)), np.min(np.abs(y - upper))))
+    out["lane"] = float(min(np.min(np.abs(s.y - lower)), np.min(np.abs(s.y - upper))))
     return out
