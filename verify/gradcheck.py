@@ -85,31 +85,55 @@ def compare_gradients(autodiff, reference, atol: float = 1e-12) -> tuple[float, 
     return float(np.max(np.abs(diff), initial=0.0) / inf_scale), float(np.linalg.norm(diff) / two_scale)
 
 
-def finite_difference_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (),
-                               relative: bool = True, batched: bool = True) -> np.ndarray:
+def _offsets_points(x: np.ndarray, offsets: np.ndarray, richardson: bool) -> np.ndarray:
+    """Evaluation points x +- o (and x +- o / 2 with Richardson) for offsets o (k, *x.shape)."""
+    blocks = [x + offsets, x - offsets]
+    if richardson:
+        blocks += [x + 0.5 * offsets, x - 0.5 * offsets]
+    return np.concatenate(blocks)
+
+
+def _central(f: Callable, x: np.ndarray, offsets: np.ndarray, steps: np.ndarray, args: tuple,
+             batched: bool, richardson: bool) -> np.ndarray:
+    """Central-difference derivatives (k,) of f along offsets (k, *x.shape) of lengths steps (k,).
+
+    D(h) = (f(x + o) - f(x - o)) / (2 h); with Richardson, (4 D(h/2) - D(h)) / 3, which
+    cancels the O(h^2) truncation term (useful where f is strongly curved).
+    """
+    k = offsets.shape[0]
+    values = _evaluate_many(f, _offsets_points(x, offsets, richardson), args, batched)
+    d_full = (values[:k] - values[k:2 * k]) / (2.0 * steps)
+    if not richardson:
+        return d_full
+    d_half = (values[2 * k:3 * k] - values[3 * k:]) / steps
+    return (4.0 * d_half - d_full) / 3.0
+
+
+def difference_stencil(x, eps=1e-6, *, relative: bool = True,
+                       richardson: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(points, steps h (x.size,)) that ``finite_difference_gradient`` evaluates f at:
+    x +- h_i e_i (rows i and x.size + i), then x +- h_i e_i / 2 with Richardson."""
+    x = np.asarray(x, dtype=np.float64)
+    h = _steps(x.reshape(-1), eps, relative)
+    offsets = np.diag(h).reshape((x.size,) + x.shape)
+    return _offsets_points(x, offsets, richardson), h
+
+
+def finite_difference_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool = True,
+                               richardson: bool = False, batched: bool = True) -> np.ndarray:
     """Central-difference gradient of a scalar f(x, *args) at x (any shape), same shape as x.
 
     Coordinate i is stepped by h_i = eps_i * max(1, |x_i|) (relative=True) or eps_i, where
-    eps is a scalar or an array of x's size (inputs of different scales need different steps); the
-    estimate is (f(x + h_i e_i) - f(x - h_i e_i)) / (2 h_i). ``batched`` evaluates all 2 x.size
-    points with one ``jax.vmap`` over x (f must be vmappable); otherwise one call each.
-    ``args`` are passed through unchanged (arrays in them are traced, not baked in).
+    eps is a scalar or an array of x's size (inputs of different scales need different
+    steps); the estimate is (f(x + h_i e_i) - f(x - h_i e_i)) / (2 h_i), Richardson-
+    extrapolated with the half step when ``richardson``. ``batched`` evaluates all points
+    with one ``jax.vmap`` over x (f must be vmappable); otherwise one call each. ``args``
+    are passed through unchanged (arrays in them are traced, not baked in).
     """
     x = np.asarray(x, dtype=np.float64)
-    points, h = difference_stencil(x, eps, relative=relative)
-    values = _evaluate_many(f, points, tuple(args), batched)
-    plus, minus = values[: x.size], values[x.size:]
-    return ((plus - minus) / (2.0 * h)).reshape(x.shape)
-
-
-def difference_stencil(x, eps=1e-6, *, relative: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(points (2 x.size, *x.shape), steps h (x.size,)) of ``finite_difference_gradient``:
-    rows i and x.size + i are x + h_i e_i and x - h_i e_i."""
-    x = np.asarray(x, dtype=np.float64)
-    flat = x.reshape(-1)
-    h = _steps(flat, eps, relative)
-    offsets = np.diag(h)
-    return np.concatenate([flat + offsets, flat - offsets]).reshape((-1,) + x.shape), h
+    h = _steps(x.reshape(-1), eps, relative)
+    offsets = np.diag(h).reshape((x.size,) + x.shape)
+    return _central(f, x, offsets, h, tuple(args), batched, richardson).reshape(x.shape)
 
 
 def random_directions(seed: int | jax.Array, num_directions: int, shape) -> np.ndarray:
@@ -142,12 +166,13 @@ class DirectionalCheck(NamedTuple):
 
 def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: int = 8,
                       eps: float = 1e-6, *, args: tuple = (), atol: float = 1e-12,
-                      batched: bool = True, details: bool = False):
+                      richardson: bool = False, batched: bool = True, details: bool = False):
     """Relative errors (num_directions,) of reverse- and forward-mode directional derivatives.
 
-    Directions are random unit vectors from ``key`` (an int seed or a PRNG key). The error
-    along v is max(|g.v - d_v|, |jvp_v - d_v|) / max(|g.v|, |d_v|, atol), d_v the central
-    difference with step eps along v. ``details=True`` returns a ``DirectionalCheck``.
+    Directions are random unit vectors from ``key`` (an int seed or a PRNG key;
+    ``random_directions``). The error along v is max(|g.v - d_v|, |jvp_v - d_v|) /
+    max(|g.v|, |d_v|, atol), d_v the central difference with step eps along v (Richardson-
+    extrapolated if asked). ``details=True`` returns a ``DirectionalCheck``.
     """
     args = tuple(args)
     x = np.asarray(x, dtype=np.float64)
@@ -157,8 +182,7 @@ def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: 
     grad = np.asarray(grad, dtype=np.float64)
     reverse = np.tensordot(dirs, grad, axes=grad.ndim)
     forward = np.asarray(_compiled(f, "jvps", len(args))(jnp.asarray(dirs), xj, *args), dtype=np.float64)
-    values = _evaluate_many(f, np.concatenate([x + eps * dirs, x - eps * dirs]), args, batched)
-    fd = (values[:num_directions] - values[num_directions:]) / (2.0 * eps)
+    fd = _central(f, x, eps * dirs, np.full(num_directions, float(eps)), args, batched, richardson)
     scale = np.maximum(np.maximum(np.abs(reverse), np.abs(fd)), atol)
     err = np.maximum(np.abs(reverse - fd), np.abs(forward - fd)) / scale
     err = np.where(np.isfinite(err), err, np.inf)
@@ -190,7 +214,7 @@ class GradCheckResult(NamedTuple):
 
 
 def check_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool = True,
-                   atol: float = 1e-12, batched: bool = True) -> GradCheckResult:
+                   richardson: bool = False, atol: float = 1e-12, batched: bool = True) -> GradCheckResult:
     """Compare ``jax.grad`` of scalar f(x, *args) at x with central differences (float64).
 
     Pass arrays that are not differentiated (scene, expert, solver) in ``args``: they are
@@ -201,7 +225,8 @@ def check_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool
     value, grad = _compiled(f, "value_and_grad", len(args))(jnp.asarray(x), *args)
     value = float(value)
     grad = np.asarray(grad, dtype=np.float64)
-    fd = finite_difference_gradient(f, x, eps, args=args, relative=relative, batched=batched)
+    fd = finite_difference_gradient(f, x, eps, args=args, relative=relative, richardson=richardson,
+                                    batched=batched)
     finite = bool(np.isfinite(value) and np.all(np.isfinite(grad)))
     max_rel, norm_rel = compare_gradients(grad, fd, atol)
     return GradCheckResult(max_rel_error=max_rel, norm_rel_error=norm_rel, finite=finite, value=value,
