@@ -66,12 +66,14 @@ class Residuals(NamedTuple):
 
 
 class ProjectionState(NamedTuple):
-    """Result of a run: final iterate and multipliers, and the residual history.
+    """Result of a run.
 
-    xi: (2n,) coefficients [c_x, c_y];  lam: (2n,) multipliers (warm start for a next run);
-    history: Residuals with fields of shape (N + 1,): entry k is the residual of iterate k
-    (0 = the anchor xi* or the given start, N = the returned xi), each the violation
-    ||F xi - Pi_C(F xi)|| of that iterate;  dual: the ADMM duals (exact warm start).
+    xi: (2n,) coefficients [c_x, c_y] of the returned iterate;
+    lam: (2n,) coefficient-space multipliers -F^T rho u (warm start for a next run);
+    history: Residuals with fields (N + 1,): entry k is the constraint violation
+      ||F xi_k - Pi_C(F xi_k)|| of iterate k per constraint type (0 = the start, e.g. the QP
+      output; N = the returned xi);
+    dual: the ADMM duals (exact warm start).
     """
 
     xi: jax.Array
@@ -85,7 +87,7 @@ class ProjectionState(NamedTuple):
 
     @property
     def residual(self) -> Residuals:
-        """Residuals of the returned iterate."""
+        """Constraint violation of the returned iterate."""
         return Residuals(*(h[..., -1] for h in self.history))
 
 
@@ -139,14 +141,19 @@ def projection_matrices(basis_config: BasisConfig, behaviour_config: BehaviourCo
 class Duals(NamedTuple):
     """Scaled ADMM duals, one per constraint row (units of the row: m, m/s, m/s^2).
 
-    obstacle (2, K, num): x and y rows per obstacle slot; velocity, acceleration (2, num):
-    x and y; lane (2, num): the rows y <= upper and -y <= -lower.
+    obstacle_x, obstacle_y (K, num): per obstacle slot; velocity_x/_y, acceleration_x/_y
+    (num,); lane_upper (num,) for y <= upper, lane_lower (num,) for -y <= -lower.
+    Kept as separate arrays: stacking them made XLA copy and transpose every iteration.
     """
 
-    obstacle: jax.Array
-    velocity: jax.Array
-    acceleration: jax.Array
-    lane: jax.Array
+    obstacle_x: jax.Array
+    obstacle_y: jax.Array
+    velocity_x: jax.Array
+    velocity_y: jax.Array
+    acceleration_x: jax.Array
+    acceleration_y: jax.Array
+    lane_upper: jax.Array
+    lane_lower: jax.Array
 
 
 class _Problem(NamedTuple):
@@ -236,45 +243,53 @@ class ProjectionSolver(eqx.Module):
         c, u = carry
         cfg = self.config
         F, num, pos, vel, acc = self._blocks(c)
+        x, y = pos[0], pos[1]
         norms = self._violation(pos, vel, acc, prob)
-        # e = Pi_C(F xi + u); new dual q = (F xi + u) - e, i.e. the residual of the shifted point
-        qox, qoy = obstacle_residual(pos[0] + u.obstacle[0], pos[1] + u.obstacle[1],
+        # e = Pi_C(F xi + u); the new dual q = (F xi + u) - e is the shifted point's residual
+        qox, qoy = obstacle_residual(x + u.obstacle_x, y + u.obstacle_y,
                                      prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
-        q_obs = jnp.stack([qox, qoy]) * prob.mask
-        qv = jnp.stack(velocity_residual(vel[0] + u.velocity[0], vel[1] + u.velocity[1], cfg.v_min, cfg.v_max))
-        qa = jnp.stack(acceleration_residual(acc[0] + u.acceleration[0], acc[1] + u.acceleration[1], cfg.a_max))
-        q_up = jnp.maximum(pos[1] + u.lane[0] - prob.lanes[1], 0.0)
-        q_low = jnp.maximum(-pos[1] + u.lane[1] + prob.lanes[0], 0.0)
-        q = Duals(q_obs, qv, qa, jnp.stack([q_up, q_low]))
+        qox = qox * prob.mask
+        qoy = qoy * prob.mask
+        qvx, qvy = velocity_residual(vel[0] + u.velocity_x, vel[1] + u.velocity_y, cfg.v_min, cfg.v_max)
+        qax, qay = acceleration_residual(acc[0] + u.acceleration_x, acc[1] + u.acceleration_y, cfg.a_max)
+        q_up = jnp.maximum(y + u.lane_upper - prob.lanes[1], 0.0)
+        q_low = jnp.maximum(u.lane_lower - y + prob.lanes[0], 0.0)
+        q = Duals(qox, qoy, qvx, qvy, qax, qay, q_up, q_low)
         # F^T rho (u - 2 q): the xi-step's right-hand side in correction form
-        d_obs = jnp.sum(u.obstacle - 2.0 * q.obstacle, axis=1)  # (2, num), summed over slots
-        d_lane = (u.lane[0] - 2.0 * q.lane[0]) - (u.lane[1] - 2.0 * q.lane[1])
-        pos_term = cfg.rho_obstacle * d_obs + cfg.rho_lane * jnp.stack([jnp.zeros_like(d_lane), d_lane])
-        T = (pos_term @ F[:num] + cfg.rho_velocity * (u.velocity - 2.0 * q.velocity) @ F[num:2 * num]
-             + cfg.rho_acceleration * (u.acceleration - 2.0 * q.acceleration) @ F[2 * num:])
-        g = cfg.rho_anchor * (prob.anchor - c) + T
+        px = cfg.rho_obstacle * jnp.sum(u.obstacle_x - 2.0 * qox, axis=0)
+        py = (cfg.rho_obstacle * jnp.sum(u.obstacle_y - 2.0 * qoy, axis=0)
+              + cfg.rho_lane * ((u.lane_upper - 2.0 * q_up) - (u.lane_lower - 2.0 * q_low)))
+        vx = cfg.rho_velocity * (u.velocity_x - 2.0 * qvx)
+        vy = cfg.rho_velocity * (u.velocity_y - 2.0 * qvy)
+        ax = cfg.rho_acceleration * (u.acceleration_x - 2.0 * qax)
+        ay = cfg.rho_acceleration * (u.acceleration_y - 2.0 * qay)
+        W, Wd, Wdd = F[:num], F[num:2 * num], F[2 * num:]
+        Tx = px @ W + vx @ Wd + ax @ Wdd
+        Ty = py @ W + vy @ Wd + ay @ Wdd
         A_x = jnp.asarray(self.matrices.A_x, c.dtype)
         A_y = jnp.asarray(self.matrices.A_y, c.dtype)
-        dx = prob.Mx @ g[0] + prob.Mx_eq @ (prob.b_x - A_x @ c[0])
-        dy = prob.My @ g[1] + prob.My_eq @ (prob.b_y - A_y @ c[1])
+        w = cfg.rho_anchor
+        dx = prob.Mx @ (w * (prob.anchor[0] - c[0]) + Tx) + prob.Mx_eq @ (prob.b_x - A_x @ c[0])
+        dy = prob.My @ (w * (prob.anchor[1] - c[1]) + Ty) + prob.My_eq @ (prob.b_y - A_y @ c[1])
         return (c + jnp.stack([dx, dy]), q), norms
 
     # ---------------------------------------------------------------- multipliers
     def zero_duals(self, dtype=jnp.float32) -> Duals:
         K, num = self.config.max_obstacles, self.basis_config.num_samples
-        return Duals(jnp.zeros((2, K, num), dtype), jnp.zeros((2, num), dtype),
-                     jnp.zeros((2, num), dtype), jnp.zeros((2, num), dtype))
+        return Duals(jnp.zeros((K, num), dtype), jnp.zeros((K, num), dtype),
+                     *(jnp.zeros(num, dtype) for _ in range(6)))
 
     def _coefficient_multiplier(self, u: Duals, prob: _Problem, dtype) -> jax.Array:
         """lam = -F^T rho u (2, n): the duals' net pull in coefficient space."""
         cfg = self.config
         F = jnp.asarray(self.matrices.F, dtype)
         num = F.shape[0] // 3
-        lane = u.lane[0] - u.lane[1]
-        pos = cfg.rho_obstacle * jnp.sum(u.obstacle * prob.mask[None], axis=1) + cfg.rho_lane * jnp.stack(
-            [jnp.zeros_like(lane), lane])
-        return -(pos @ F[:num] + cfg.rho_velocity * u.velocity @ F[num:2 * num]
-                 + cfg.rho_acceleration * u.acceleration @ F[2 * num:])
+        W, Wd, Wdd = F[:num], F[num:2 * num], F[2 * num:]
+        px = cfg.rho_obstacle * jnp.sum(u.obstacle_x * prob.mask, axis=0)
+        py = cfg.rho_obstacle * jnp.sum(u.obstacle_y * prob.mask, axis=0) + cfg.rho_lane * (u.lane_upper - u.lane_lower)
+        lx = px @ W + cfg.rho_velocity * u.velocity_x @ Wd + cfg.rho_acceleration * u.acceleration_x @ Wdd
+        ly = py @ W + cfg.rho_velocity * u.velocity_y @ Wd + cfg.rho_acceleration * u.acceleration_y @ Wdd
+        return -jnp.stack([lx, ly])
 
     def _lift(self, lam, prob: _Problem, dtype) -> Duals:
         """Duals u = -F pinv(F^T rho F) lam, so that -F^T rho u = lam (least-squares lift)."""
@@ -283,8 +298,9 @@ class ProjectionSolver(eqx.Module):
         d = jnp.stack([prob.lift_x @ lam[0], prob.lift_y @ lam[1]])  # (2, n)
         pos, vel, acc = -d @ F[:num].T, -d @ F[num:2 * num].T, -d @ F[2 * num:].T
         K = self.config.max_obstacles
-        obstacle = jnp.broadcast_to(pos[:, None, :], (2, K, num)) * prob.mask[None]
-        return Duals(obstacle, vel, acc, jnp.stack([pos[1], -pos[1]]))
+        ox = jnp.broadcast_to(pos[0][None], (K, num)) * prob.mask
+        oy = jnp.broadcast_to(pos[1][None], (K, num)) * prob.mask
+        return Duals(ox, oy, vel[0], vel[1], acc[0], acc[1], pos[1], -pos[1])
 
     # ---------------------------------------------------------------- public API
     def residuals(self, xi, scene: Scene) -> Residuals:

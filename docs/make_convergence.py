@@ -50,7 +50,7 @@ from diffproj.scene import Scene  # noqa: E402
 from reference.ipopt import solve_projection_ipopt  # noqa: E402
 from reference.socp import solve_projection_socp  # noqa: E402
 from reference.suite import builtin_suite  # noqa: E402
-from verify.gradcheck import branch_changes, check_gradient, compare_gradients, difference_stencil  # noqa: E402,E501
+from verify.gradcheck import check_gradient, compare_gradients  # noqa: E402
 from verify.gradcheck import reconstruction_loss, residual_sum_loss  # noqa: E402
 
 # Subset of the built-in suite: every traffic category, every adversarial corner, and
@@ -63,18 +63,21 @@ FULL_SCENES = [
     "adversarial-boxed-in", "obstacle-free-00", "obstacle-free-03",
 ]
 QUICK_SCENES = ["2-lane-medium-00", "adversarial-cut-in", "obstacle-free-00"]
-FULL_CHECKPOINTS = [0, 1, 2, 3, 5, 7, 10, 15, 20, 30, 50, 70, 100, 150, 200, 300, 500, 700,
-                    1000, 1500, 2000]
-QUICK_CHECKPOINTS = [0, 1, 2, 5, 10, 20, 50, 100, 200]
+# iterates are kept at every iteration up to 100, then every 10th (two compiled segment lengths)
+FULL_CHECKPOINTS = list(range(0, 100)) + list(range(100, 2001, 10))
+QUICK_CHECKPOINTS = list(range(0, 20)) + list(range(20, 201, 10))
 RHOS = [10.0, 30.0, 100.0, 300.0, 1000.0]
 RHO_BUDGETS_FULL = [100, 1000]
 RHO_BUDGETS_QUICK = [50, 200]
 GRAD_ITERATIONS_FULL = [1, 5, 10, 20, 50, 100]
 GRAD_ITERATIONS_QUICK = [1, 5, 10]
-GRAD_SCENES_FULL = ["2-lane-medium-00", "4-lane-dense-00", "adversarial-cut-in", "obstacle-free-00"]
+GRAD_SCENES_FULL = ["2-lane-medium-00", "4-lane-dense-00", "adversarial-cut-in"]
 GRAD_SCENES_QUICK = ["2-lane-medium-00"]
 # central-difference steps for z = [p (8,), lam0 (22,)], as in tests/test_gradients.py
 GRAD_EPS = np.concatenate([np.full(8, 1e-6), np.full(22, 1e-4)])
+# finite differences whose steps h and h/2 disagree by more than this (relative to the
+# gradient) do not resolve a derivative (same limit as tests/test_gradients.py)
+SPREAD_LIMIT = 1e-2
 VIOLATION_TARGET = 1e-3  # diffproj.tolerances float64 projection_residual
 PLOT_FLOOR = 1e-12  # exact zeros (constraint satisfied) are drawn here on log axes
 TYPES = ("obstacle", "velocity", "acceleration", "lane")
@@ -180,14 +183,16 @@ def reference_solutions(specs, xi_star, cache, use_cache: bool, max_wall_time_s:
         for j in range(xi_star.shape[1]):
             xs = xi_star[i, j]
             prev = old[j] if j < len(old) else None
-            if prev is not None and np.max(np.abs(np.asarray(prev["xi_star"]) - xs)) <= 1e-12:
+            if (prev is not None and prev.get("max_wall_time_s") == max_wall_time_s
+                    and np.max(np.abs(np.asarray(prev["xi_star"]) - xs)) <= 1e-12):
                 recs.append(prev)
                 reused += 1
                 continue
             ip = solve_projection_ipopt(xs, spec.scene, BASE, max_wall_time_s=max_wall_time_s)
             rec = {"xi_star": xs.tolist(), "ipopt_xi": ip.xi.tolist(), "ipopt_objective": fl(ip.objective),
                    "ipopt_success": bool(ip.success), "ipopt_status": ip.status,
-                   "ipopt_time_s": float(ip.wall_time_s), "ipopt_violation": fl(ip.max_violation)}
+                   "ipopt_time_s": float(ip.wall_time_s), "ipopt_violation": fl(ip.max_violation),
+                   "ipopt_iterations": int(ip.iterations), "max_wall_time_s": max_wall_time_s}
             if float(np.sum(spec.scene.mask)) == 0:
                 so = solve_projection_socp(xs, spec.scene, BASE)
                 rec.update({"socp_success": bool(so.success), "socp_status": so.status,
@@ -202,89 +207,104 @@ def reference_solutions(specs, xi_star, cache, use_cache: bool, max_wall_time_s:
 
 
 # ------------------------------------------------------------------------------ figures
-def band(ax, x, values, label, color, floor=PLOT_FLOOR, lw=1.6):
+def band(ax, x, values, label, color, floor=PLOT_FLOOR, ls="-", p90_line=True):
+    """Median (line), 10-90 % band and a thin p90 line of values (n, len(x))."""
     lo, med, hi = pct(np.maximum(values, floor), axis=0)
-    ax.plot(x, med, color=color, lw=lw, label=f"{label} median")
-    ax.fill_between(x, lo, hi, color=color, alpha=0.2, label=f"{label} 10-90 %")
+    ax.fill_between(x, lo, hi, color=color, alpha=0.15, lw=0, label=f"{label} 10-90 %")
+    ax.plot(x, med, color=color, lw=1.8, ls=ls, label=f"{label} median")
+    if p90_line:
+        ax.plot(x, hi, color=color, lw=0.8, ls=":", label=f"{label} p90")
 
 
-def fig_residual(out, iters, hist64, n_problems, n_scenes, total_iter):
-    units = {"obstacle": "- (normalised ellipse radius)", "velocity": "m/s",
+def _iter_axis(ax, n_max, log_x=True):
+    if log_x:
+        ax.set_xscale("symlog", linthresh=1, linscale=0.3)
+    ax.set_xlim(0, n_max)
+    ax.set_xlabel("ADMM iteration k")
+    ax.grid(True, which="major", alpha=0.3)
+
+
+def fig_residual(out, iters, h64, tot64, n_problems, n_scenes):
+    units = {"obstacle": "-  (normalised ellipse radius)", "velocity": "m/s",
              "acceleration": "m/s$^2$", "lane": "m"}
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
-    for ax, t, c in zip(axes.ravel(), TYPES, ("C0", "C1", "C2", "C3")):
-        band(ax, iters, hist64[t], t, c)
+    N = int(iters[-1])
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    panels = [(t, h64[t], f"violation norm [{units[t]}]", f"{t} constraint") for t in TYPES]
+    panels.append(("total", tot64, "$c_{res}$ = sum of the four norms [mixed units]", "total violation"))
+    for ax, (name, values, ylabel, title), c in zip(axes.ravel(), panels, ("C0", "C1", "C2", "C3", "C4")):
+        band(ax, iters, values, name, c)
         ax.axhline(VIOLATION_TARGET, color="k", ls="--", lw=0.8, label=f"target {VIOLATION_TARGET:g}")
-        ax.set_xscale("symlog", linthresh=1)
         ax.set_yscale("log")
-        ax.set_title(f"{t} constraint")
-        ax.set_ylabel(f"violation norm [{units[t]}]")
-        ax.grid(True, which="major", alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
-    for ax in axes[1]:
-        ax.set_xlabel("ADMM iteration k")
-    fig.suptitle(f"a. Constraint violation $\\|F\\xi_k - \\Pi_C(F\\xi_k)\\|$ per type, float64 "
-                 f"({n_problems} problems, {n_scenes} suite scenes)\n"
-                 f"zero violations are drawn at {PLOT_FLOOR:g}", fontsize=11)
+        ax.set_ylim(PLOT_FLOOR / 3, None)
+        ax.set_title(title)
+        ax.set_ylabel(ylabel)
+        _iter_axis(ax, N)
+        ax.legend(fontsize=7, loc="upper right")
+    ax = axes[1, 2]
+    for name, c in zip(TYPES + ("total",), ("C0", "C1", "C2", "C3", "C4")):
+        values = tot64 if name == "total" else h64[name]
+        ax.plot(iters, 100 * np.mean(values > VIOLATION_TARGET, axis=0), color=c, lw=1.5, label=name)
+    ax.set_ylabel(f"samples with violation > {VIOLATION_TARGET:g}  [%]")
+    ax.set_title("fraction not yet within the target")
+    ax.set_ylim(0, 100)
+    _iter_axis(ax, N)
+    ax.legend(fontsize=8)
+    fig.suptitle(f"a. Constraint violation $\\|F\\xi_k - \\Pi_C(F\\xi_k)\\|$ of iterate k, float64, "
+                 f"default $\\rho$ = 100 ({n_problems} problems: {n_scenes} suite scenes x "
+                 f"{n_problems // n_scenes} inputs); exact zeros drawn at {PLOT_FLOOR:g}", fontsize=11)
     fig.tight_layout()
     fig.savefig(out / "convergence_residual.png", dpi=110)
     plt.close(fig)
 
 
 def fig_ipopt(out, cps, dist, ratio, n_ok, n_total):
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5))
     x = np.asarray(cps, float)
     ax = axes[0]
     band(ax, x, dist, "distance", "C0")
-    ax.set_xscale("symlog", linthresh=1)
     ax.set_yscale("log")
-    ax.set_xlabel("ADMM iteration k")
-    ax.set_ylabel("$\\max|\\xi_k - \\xi_{Ipopt}| / \\max(1, \\max|\\xi_{Ipopt}|)$  [-]")
-    ax.set_title("relative max-norm distance to Ipopt (cold start)")
-    ax.grid(True, alpha=0.3)
+    _iter_axis(ax, cps[-1])
+    ax.set_ylabel("$\\max_i|\\xi_{k,i} - \\xi_{Ipopt,i}|\\, /\\, \\max(1, \\max_i|\\xi_{Ipopt,i}|)$  [-]")
+    ax.set_title("relative max-norm distance to Ipopt's cold-start solution")
     ax.legend(fontsize=8)
     ax = axes[1]
-    band(ax, x, ratio, "ratio", "C1", floor=1e-6)
+    band(ax, x[1:], ratio[:, 1:], "ratio", "C1", floor=1e-6)
     ax.axhline(1.0, color="k", lw=0.8, label="equal objective")
     ax.axhline(1.05, color="k", ls="--", lw=0.8, label="1.05 (reference.compare tolerance)")
-    ax.set_xscale("symlog", linthresh=1)
     ax.set_yscale("log")
-    ax.set_xlabel("ADMM iteration k")
-    ax.set_ylabel("$J(\\xi_k) / J(\\xi_{Ipopt})$,  $J = \\frac{1}{2}\\|\\xi - \\xi^*\\|^2$  [-]")
-    ax.set_title("JAX objective / Ipopt objective")
-    ax.grid(True, alpha=0.3)
+    _iter_axis(ax, cps[-1])
+    ax.set_xlim(1, cps[-1])
+    ax.set_ylabel("$J(\\xi_k)\\, /\\, J(\\xi_{Ipopt})$,   $J = \\frac{1}{2}\\|\\xi - \\xi^*\\|^2$  [-]")
+    ax.set_title("JAX objective / Ipopt objective (from k = 1; J($\\xi_0$) = 0)")
     ax.legend(fontsize=8)
-    fig.suptitle(f"b. JAX iterates vs Ipopt, float64 ({n_ok} of {n_total} problems: Ipopt succeeded "
-                 f"and J(Ipopt) > 1e-6)", fontsize=11)
+    fig.suptitle(f"b. JAX iterates vs Ipopt (float64): {n_ok} of {n_total} problems, those where Ipopt "
+                 f"succeeded and J(Ipopt) > 1e-6 m$^2$", fontsize=11)
     fig.tight_layout()
     fig.savefig(out / "convergence_ipopt.png", dpi=110)
     plt.close(fig)
 
 
 def fig_dtype(out, iters, tot64, tot32, cps, d3264, n_problems):
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5))
     ax = axes[0]
-    band(ax, iters, tot64, "float64", "C0")
-    band(ax, iters, tot32, "float32", "C3")
-    ax.axhline(VIOLATION_TARGET, color="k", ls="--", lw=0.8, label=f"target {VIOLATION_TARGET:g}")
-    ax.set_xscale("symlog", linthresh=1)
+    band(ax, iters, tot64, "float64", "C0", p90_line=False)
+    band(ax, iters, tot32, "float32", "C3", ls="--", p90_line=False)
+    ax.axhline(VIOLATION_TARGET, color="k", ls=":", lw=0.8, label=f"target {VIOLATION_TARGET:g}")
     ax.set_yscale("log")
-    ax.set_xlabel("ADMM iteration k")
-    ax.set_ylabel("total violation $c_{res}$ (sum of the four norms) [mixed: m, m/s, m/s$^2$]")
-    ax.set_title("total constraint violation")
-    ax.grid(True, alpha=0.3)
+    ax.set_ylim(PLOT_FLOOR / 3, None)
+    _iter_axis(ax, int(iters[-1]))
+    ax.set_ylabel("$c_{res}$ = sum of the four violation norms [mixed units]")
+    ax.set_title(f"total constraint violation (exact zeros drawn at {PLOT_FLOOR:g})")
     ax.legend(fontsize=8)
     ax = axes[1]
     band(ax, np.asarray(cps, float), d3264, "distance", "C2")
-    ax.plot(cps, np.max(d3264, axis=0), color="C2", ls=":", label="distance max")
-    ax.set_xscale("symlog", linthresh=1)
+    ax.plot(cps, np.max(d3264, axis=0), color="k", lw=0.8, label="distance max")
     ax.set_yscale("log")
-    ax.set_xlabel("ADMM iteration k")
-    ax.set_ylabel("$\\max|\\xi^{32}_k - \\xi^{64}_k| / \\max(1, \\max|\\xi^{64}_k|)$  [-]")
-    ax.set_title("relative distance float32 vs float64 iterate")
-    ax.grid(True, alpha=0.3)
+    _iter_axis(ax, cps[-1])
+    ax.set_ylabel("$\\max_i|\\xi^{32}_{k,i} - \\xi^{64}_{k,i}|\\, /\\, \\max(1, \\max_i|\\xi^{64}_{k,i}|)$  [-]")
+    ax.set_title("relative distance between the float32 and float64 iterates")
     ax.legend(fontsize=8)
-    fig.suptitle(f"c. float32 vs float64, same inputs ({n_problems} problems)", fontsize=11)
+    fig.suptitle(f"c. float32 vs float64 from the same anchors xi* ({n_problems} problems)", fontsize=11)
     fig.tight_layout()
     fig.savefig(out / "convergence_dtype.png", dpi=110)
     plt.close(fig)
@@ -328,7 +348,7 @@ def fig_rho(out, rho_res):
 
 
 def fig_gradient(out, grad_rows):
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5), sharey=True)
     for ax, loss in zip(axes, ("residual_sum", "reconstruction")):
         rows = [r for r in grad_rows if r["loss"] == loss]
         scenes = sorted({r["scene"] for r in rows})
@@ -337,33 +357,64 @@ def fig_gradient(out, grad_rows):
             it = [r["iterations"] for r in rr]
             err = [max(r["max_rel_error"], 1e-16) for r in rr]
             ax.plot(it, err, "o-", color=f"C{si}", label=s)
-            kinked = [(i, e) for i, e, r in zip(it, err, rr) if r["stencil_points_crossing_kinks"] > 0]
-            if kinked:
-                ax.plot(*zip(*kinked), "x", color="k", ms=10, mew=2)
-        ax.plot([], [], "x", color="k", ms=10, mew=2, label="stencil crosses a kink")
+            bad = [(i, e) for i, e, r in zip(it, err, rr) if not r["resolved"]]
+            if bad:
+                ax.plot(*zip(*bad), "x", color="k", ms=11, mew=2)
+        ax.plot([], [], "x", color="k", ms=11, mew=2,
+                label=f"FD not resolved (h vs h/2 spread > {SPREAD_LIMIT:g})")
         ax.axhline(1e-5, color="k", ls="--", lw=0.8, label="float64 gradient tolerance 1e-5")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("unrolled iterations N")
+        ax.set_xlabel("unrolled projection iterations N")
         ax.set_title(f"{loss.replace('_', ' ')} loss")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    axes[0].set_ylabel("max$_i |g_i - d_i|$ / max($\\|g\\|_\\infty, \\|d\\|_\\infty$)  [-]")
-    fig.suptitle("e. jax.grad vs central differences w.r.t. z = [p (8), $\\lambda_0$ (22)], float64",
-                 fontsize=11)
+    axes[0].set_ylabel("$\\max_i |g_i - d_i|\\, /\\, \\max(\\|g\\|_\\infty, \\|d\\|_\\infty)$  [-]")
+    fig.suptitle("e. jax.grad (g) vs Richardson central differences (d) w.r.t. z = [p (8), "
+                 "$\\lambda_0$ (22)], float64", fontsize=11)
     fig.tight_layout()
     fig.savefig(out / "convergence_gradient.png", dpi=110)
     plt.close(fig)
 
 
 # ------------------------------------------------------------------------------ main
+def headline(nb):
+    """Print the numbers docs/convergence.md quotes."""
+    a, b, c, d = nb["a_residual"], nb["b_ipopt"], nb["c_dtype"], nb["d_rho"]
+    print(f"a. median c_res stays <= {VIOLATION_TARGET:g} from iteration "
+          f"{a['median_total_first_stays_below_target']}; p90 from {a['p90_total_first_stays_below_target']}; "
+          f"by category {a['median_total_first_stays_below_target_by_category']}")
+    for k, v in a["at"].items():
+        print(f"   k={k:>5}: median c_res {v['total']['median']:.2e}, p90 {v['total']['p90']:.2e}, "
+              f"fraction <= target {v['fraction_total_le_target']:.3f}")
+    print(f"b. Ipopt succeeded on {b['ipopt_success']} of {nb['problems']}; used {b['samples_used']}")
+    for k, v in b["at"].items():
+        print(f"   k={k:>5}: distance median {v['distance']['median']:.2e} p90 {v['distance']['p90']:.2e}; "
+              f"J/J_ipopt median {v['objective_ratio']['median']:.4f} p90 {v['objective_ratio']['p90']:.3f}; "
+              f"converged and ratio <= 1.05: {v['fraction_converged_and_ratio_le_1.05']:.3f}")
+    for k, v in c["at"].items():
+        dd = v["distance_32_64"]
+        print(f"c. k={k:>5}: |xi32 - xi64| median {dd['median']:.2e} p90 {dd['p90']:.2e} max {dd['max']:.2e}; "
+              f"float32 median c_res {v['float32_total']['median']:.2e}")
+    for r, per in d["results"].items():
+        for bb, v in per.items():
+            print(f"d. rho={float(r):6g} N={bb:>5}: median c_res {v['violation']['median']:.2e}, "
+                  f"converged {v['fraction_converged']:.3f}, median gap {v['objective_gap']['median']:.3e}, "
+                  f"converged and gap <= 5 %: {v['fraction_converged_and_gap_le_0.05']:.3f}")
+    print(f"d. best rho {d['best_rho_by_fraction_converged_and_gap_le_5pct']}")
+    for row in nb["e_gradient"]["rows"]:
+        print(f"e. {row['scene']:20s} {row['loss']:15s} N={row['iterations']:4d} "
+              f"err {row['max_rel_error']:.2e} spread {row['relative_spread']:.1e}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None,
                     help="output folder (default docs/figures, or docs/figures/quick with --quick)")
     ap.add_argument("--quick", action="store_true", help="small smoke version")
     ap.add_argument("--no-cache", action="store_true", help="ignore cached reference solutions")
-    ap.add_argument("--max-wall-time", type=float, default=10.0, help="Ipopt time limit per solve (s)")
+    ap.add_argument("--max-wall-time", type=float, default=5.0,
+                    help="Ipopt time limit per solve (s; default 5, reference.compare uses 10)")
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else ROOT / "docs" / "figures" / ("quick" if args.quick else "")
     out.mkdir(parents=True, exist_ok=True)
@@ -425,7 +476,7 @@ def main(argv=None) -> int:
                      "config": BASE.to_dict(), "timing_s": {"float64_chain": t64, "float32_chain": t32}}
 
     # ---- a. residuals
-    fig_residual(out, iters, h64, S * B, S, N)
+    fig_residual(out, iters, h64, tot64, S * B, S)
     med_tot = np.median(tot64, axis=0)
     p90_tot = np.percentile(tot64, 90, axis=0)
     a = {"violation_target": VIOLATION_TARGET,
@@ -438,6 +489,14 @@ def main(argv=None) -> int:
         a["at"][str(k)] = {"total": summary(tot64[:, k]),
                            "fraction_total_le_target": float(np.mean(tot64[:, k] <= VIOLATION_TARGET)),
                            **{t: summary(h64[t][:, k]) for t in TYPES}}
+    category = np.repeat([("obstacle-free" if n.startswith("obstacle-free") else
+                          "adversarial" if n.startswith("adversarial") else "traffic") for n in names], B)
+    a["median_total_first_stays_below_target_by_category"] = {
+        cat: first_stay_below(np.median(tot64[category == cat], axis=0), VIOLATION_TARGET)
+        for cat in ("traffic", "adversarial", "obstacle-free") if np.any(category == cat)}
+    a["fraction_total_le_target_at_end_by_category"] = {
+        cat: float(np.mean(tot64[category == cat, -1] <= VIOLATION_TARGET))
+        for cat in ("traffic", "adversarial", "obstacle-free") if np.any(category == cat)}
     a["not_converged_at_end_by_scene"] = {
         n: int(np.sum(hist64_tot > VIOLATION_TARGET)) for n, hist64_tot in
         zip(names, sum(hist64[t][..., -1] for t in TYPES))}
@@ -450,7 +509,6 @@ def main(argv=None) -> int:
     obj64 = objective(X64, flat(xi_star)[None])  # (C, S B)
     ratio = obj64[:, use] / flat(ip_obj)[use][None]
     fig_ipopt(out, cps, dist.T, ratio.T, int(use.sum()), S * B)
-    conv_end = tot64[:, -1] <= VIOLATION_TARGET
     b = {"ipopt_success": int(flat(ip_ok).sum()),
          "ipopt_objective_le_1e-6": int(np.sum(flat(ip_ok) & (flat(ip_obj) <= 1e-6))),
          "samples_used": int(use.sum()),
@@ -549,23 +607,24 @@ def main(argv=None) -> int:
         expert = jnp.asarray(np.concatenate([max(v0, 5.0) * t_basis, t_basis / t_basis[-1]]))
         for n_it in grad_iters:
             solver = ProjectionSolver(BASE.replace(iterations=n_it))
-            pts, _ = difference_stencil(z, GRAD_EPS)
-            pts = np.concatenate([z[None], pts])
-            crossing = int(np.count_nonzero(branch_changes(pts[:, :8], pts[:, 8:], scene, solver)))
             for lname, f in (("residual_sum", res_z), ("reconstruction", rec_z)):
-                res = check_gradient(f, z, GRAD_EPS, args=(scene, expert, solver))
+                res = check_gradient(f, z, GRAD_EPS, args=(scene, expert, solver), richardson=True)
                 p_err = compare_gradients(res.autodiff[:8], res.finite_difference[:8])[0]
                 l_err = compare_gradients(res.autodiff[8:], res.finite_difference[8:])[0]
+                spread = res.relative_spread()
                 grad_rows.append({"scene": sname, "loss": lname, "iterations": n_it,
                                   "max_rel_error": res.max_rel_error, "norm_rel_error": res.norm_rel_error,
                                   "p_block_error": p_err, "lam0_block_error": l_err,
                                   "finite": res.finite, "value": res.value,
-                                  "stencil_points_crossing_kinks": crossing})
+                                  "grad_inf_norm": float(np.max(np.abs(res.autodiff))),
+                                  "relative_spread": spread, "resolved": bool(spread <= SPREAD_LIMIT)})
                 print(f"  grad {sname:28s} {lname:15s} N={n_it:4d} err {res.max_rel_error:.2e} "
-                      f"kink-crossing stencil points {crossing}", flush=True)
+                      f"spread {spread:.1e}", flush=True)
     t_grad = time.perf_counter() - t0
     fig_gradient(out, grad_rows)
-    numbers["e_gradient"] = {"eps_p": 1e-6, "eps_lam0": 1e-4, "relative_steps": True, "lam0": "zeros",
+    numbers["e_gradient"] = {"eps_p": 1e-6, "eps_lam0": 1e-4, "relative_steps": True, "richardson": True,
+                             "spread_limit": SPREAD_LIMIT, "lam0": "zeros",
+                             "expert": "constant speed max(v0, 5) m/s, y drifting 0 -> 1 m",
                              "behaviour": "first input of each scene",
                              "rows": grad_rows, "time_s": t_grad}
     print(f"gradient checks {t_grad:.1f} s", flush=True)
@@ -573,7 +632,7 @@ def main(argv=None) -> int:
     numbers["timing_s"]["total"] = time.perf_counter() - t_start
     numbers["references"] = refs
     atomic_write_json(numbers_path, numbers)
-    print(json.dumps({k: v for k, v in numbers.items() if k not in ("references",)}, indent=1)[:6000])
+    headline(numbers)
     print(f"wrote {numbers_path} and 5 figures in {out} ({numbers['timing_s']['total']:.0f} s)")
     return 0
 

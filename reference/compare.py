@@ -236,7 +236,8 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=1000,
                     help="JAX projection iterations (default 1000: the obstacle-free tolerance needs them)")
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float64")
-    ap.add_argument("--samples", type=int, default=8, help="inputs per scene when a scene gives none")
+    ap.add_argument("--samples", type=int, default=4,
+                    help="behavioural inputs per scene (built-in suite, or scenes that give none)")
     ap.add_argument("--max-wall-time", type=float, default=10.0, help="Ipopt time limit per solve (s)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N scenes")
     ap.add_argument("--seed", type=int, default=0)
@@ -262,7 +263,7 @@ def main(argv=None) -> int:
             return 2
         specs, skipped = loaded.specs, list(loaded.errors)
     else:
-        specs = builtin_suite()
+        specs = builtin_suite(samples_per_scene=args.samples)
     if args.limit is not None:
         specs = specs[: args.limit]
     for label, msg in skipped:

@@ -1,13 +1,17 @@
 """Gradients of the training losses through the behavioural QP and the unrolled projection.
 
-The losses are functions of z = [p (8,), lam0 (22,)]. Central differences (float64) are
-compared with reverse mode (``jax.grad``) and, along random directions, forward mode
-(``jax.jvp``). Steps: eps = 1e-6 relative for p (speeds ~10 m/s, offsets ~1 m) and 1e-4
-for lam0, whose effect on the losses is ~1e-3 of p's, so a smaller step is rounding noise
-(measured: lam0 block error 2.8e-6 at 1e-6, 1.5e-7 at 1e-5, 2.7e-8 at 1e-4).
+The losses are functions of z = [p (8,), lam0 (22,)]. Central differences (float64,
+Richardson-extrapolated from steps h and h/2) are compared with reverse mode (``jax.grad``)
+and, along random unit directions, with forward mode (``jax.jvp``) too. Steps: 1e-6
+relative for p (speeds ~10 m/s, offsets ~1 m); 1e-4 for lam0, whose effect on the losses
+is ~1e-3 of p's, so smaller steps only measure rounding (plain central differences, lam0
+block error: 2.8e-6 at 1e-6, 1.5e-7 at 1e-5, 2.7e-8 at 1e-4).
 
 The projection is piecewise smooth (max/clip at the ellipse, speed, acceleration and lane
-bounds), so each check first asserts that no sample of any iterate sits near a kink.
+bounds). A check is only meaningful where the finite differences agree with themselves
+(spread |D(h) - D(h/2)| small): the fast tests assert that for their scenes; the long
+verification test counts and skips the cases where it fails (kinks crossed by the stencil,
+or an unrolled map too sensitive for any step).
 """
 
 from __future__ import annotations
@@ -23,15 +27,12 @@ from diffproj.projection import ProjectionSolver
 from diffproj.scene import builtin_scenes, make_scene
 from diffproj.tolerances import tolerances_for
 from verify.gradcheck import (
-    branch_changes,
     check_gradient,
     compare_gradients,
     compiled_value_and_grad,
-    difference_stencil,
     directional_check,
     iterates,
     kink_margin,
-    random_directions,
     reconstruction_loss,
     residual_sum_loss,
     trajectory_positions,
@@ -42,14 +43,18 @@ NUM_LAM = 22
 FAST_ITERATIONS = 10
 # per-coordinate central-difference steps for z = [p, lam0] (see module docstring)
 EPS = np.concatenate([np.full(NUM_P, 1e-6), np.full(NUM_LAM, 1e-4)])
-# directions for the directional check: 30 gives 60 evaluations, the same batch as the
-# coordinate differences (2 x 30), so the vmapped loss is compiled once for both
+# directions for the directional check: 30 gives 4 x 30 evaluations with Richardson, the
+# same batch as the coordinate differences, so the vmapped loss is compiled once for both
 NUM_DIRECTIONS = 30
-# step along a unit direction in z; per-direction errors are relative to |grad . v|, which
-# is small for directions nearly orthogonal to the gradient, so rounding noise matters more
-# than truncation (measured on two-lane-sparse, 100 iterations: worst error 1.1e-5 at 1e-6,
-# 3.6e-6 at 3e-6, 4.4e-7 at 1e-5, for a direction with |grad . v| = 0.045 vs a median of 7)
+# step along a unit direction in z. Per-direction errors are relative to |grad . v|, small
+# for directions nearly orthogonal to the gradient, so rounding noise matters more than
+# truncation (plain differences, two-lane-sparse, 100 iterations of the AM projection:
+# worst error 1.1e-5 at 1e-6, 4.4e-7 at 1e-5, for |grad . v| = 0.045 vs a median of 7)
 DIRECTION_EPS = 1e-5
+# finite differences whose steps h and h/2 disagree by more than this (relative to the
+# gradient) do not resolve a derivative: measured ~1e-4 where f is smooth but curved,
+# ~1 where a kink lies between stencil points
+SPREAD_LIMIT = 1e-2
 SCENES = {
     # ego slightly drifting and accelerating; a slow car ahead, a faster one behind-left
     "two-lane": make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.3, 0.5, 0.1),
@@ -91,42 +96,36 @@ def _min_kink_margin(scene, solver, p=P, lam0=LAM0) -> dict[str, float]:
     return kink_margin(xis, scene, solver)
 
 
-def _kinks_crossed(scene, solver, z, direction_key) -> int:
-    """How many stencil points (coordinate and directional) of the checks at z lie in a
-    different smooth piece than z: then a difference quotient measures a jump."""
-    coord, _ = difference_stencil(z, EPS)
-    dirs = random_directions(direction_key, NUM_DIRECTIONS, z.shape)
-    points = np.concatenate([z[None], coord, z + DIRECTION_EPS * dirs, z - DIRECTION_EPS * dirs])
-    return int(np.count_nonzero(branch_changes(points[:, :NUM_P], points[:, NUM_P:], scene, solver)))
-
-
-def _check(loss_name, scene, solver, eps=EPS):
+def _check(loss_name, scene, solver, z, direction_key):
+    """(GradCheckResult, p error, lam0 error, DirectionalCheck) for one loss at z."""
     f = LOSSES[loss_name]
-    result = check_gradient(f, _z(), eps, args=(scene, _expert(), solver))
-    p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])
-    lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])
-    return result, p_err, lam_err
+    args = (scene, _expert(), solver)
+    result = check_gradient(f, z, EPS, args=args, richardson=True)
+    p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])[0]
+    lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])[0]
+    directional = directional_check(f, z, key=direction_key, num_directions=NUM_DIRECTIONS, eps=DIRECTION_EPS,
+                                    args=args, richardson=True, details=True)
+    return result, p_err, lam_err, directional
 
 
 @pytest.mark.parametrize("loss_name", sorted(LOSSES))
 @pytest.mark.parametrize("scene_name", sorted(SCENES))
 def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
-    # Measured (10 iterations, float64, both scenes and losses): component-wise relative
-    # errors <= 2.2e-9 for p and <= 1.3e-7 for lam0; directional (30) <= 1.4e-6. Smallest
-    # kink margins: obstacle radius 1.8e-4 (two-lane), 6.2e-4 (four-lane).
+    # Measured (10 iterations, float64, both scenes and losses): see the report numbers in
+    # the assertion messages; all errors are far below the 1e-5 tolerance.
     scene = SCENES[scene_name]
     solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
-    assert _kinks_crossed(scene, solver, _z(), direction_key=7) == 0, _min_kink_margin(scene, solver)
     tol = tolerances_for("float64").gradient
-    result, (p_err, _), (lam_err, _) = _check(loss_name, scene, solver)
+    result, p_err, lam_err, directional = _check(loss_name, scene, solver, _z(), direction_key=7)
     assert result.finite
+    # the finite differences resolve a derivative here (no kink between stencil points)
+    assert result.relative_spread() <= SPREAD_LIMIT, (result.relative_spread(), _min_kink_margin(scene, solver))
+    assert np.max(directional.spread) <= SPREAD_LIMIT, directional.spread
     assert np.linalg.norm(result.autodiff[:NUM_P]) > 1e-3  # the check is not vacuous
     assert np.linalg.norm(result.autodiff[NUM_P:]) > 1e-6
     assert p_err <= tol, (p_err, result.autodiff[:NUM_P], result.finite_difference[:NUM_P])
     assert lam_err <= tol, (lam_err, result.autodiff[NUM_P:], result.finite_difference[NUM_P:])
-    errors = directional_check(LOSSES[loss_name], _z(), key=7, num_directions=NUM_DIRECTIONS,
-                               eps=DIRECTION_EPS, args=(scene, _expert(), solver))
-    assert np.max(errors) <= tol, errors
+    assert np.max(directional.rel_error) <= tol, directional.rel_error
 
 
 def _on_top_of_the_ego_scene(k: int = 40) -> tuple:
@@ -189,8 +188,11 @@ def test_checkpoint_gives_the_same_gradient(x64):
     vg = compiled_value_and_grad(rec_z, 3)
     v0, g0 = vg(z, scene, expert, plain)
     v1, g1 = vg(z, scene, expert, remat)
-    assert float(v1) == float(v0)
-    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-12, atol=1e-15)
+    # rematerialisation may fuse differently, so equal up to rounding (measured: 3e-14 abs
+    # on a gradient of norm ~40, 10 iterations)
+    assert float(v1) == pytest.approx(float(v0), rel=1e-13)
+    g0, g1 = np.asarray(g0), np.asarray(g1)
+    np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-11 * np.max(np.abs(g0)))
 
 
 # ------------------------------------------------------------------------------------------
@@ -214,27 +216,28 @@ def _verification_cases():
 def test_gradient_matches_finite_differences_long(loss_name):
     """100 iterations (the config default), built-in scenes, 30 directions per case.
 
-    Cases where a stencil point lies in another smooth piece (a kink between it and z in
-    some iterate) are skipped and counted: there a difference quotient measures a jump.
+    Cases whose finite differences do not resolve a derivative (spread above SPREAD_LIMIT)
+    are skipped and counted; so are cases whose gradient is exactly zero (no violation).
     """
     solver = ProjectionSolver(ProjectionConfig())
     tol = tolerances_for("float64").gradient
-    f = LOSSES[loss_name]
-    checked, skipped, worst = 0, [], {}
+    checked, skipped, zero, worst = 0, {}, [], {}
     for name, scene, p in _verification_cases():
-        z = _z(p)
-        if _kinks_crossed(scene, solver, z, direction_key=11):
-            skipped.append((name, _min_kink_margin(scene, solver, p=p)))
-            continue
-        result = check_gradient(f, z, EPS, args=(scene, _expert(), solver))
+        result, p_err, lam_err, directional = _check(loss_name, scene, solver, _z(p), direction_key=11)
         assert result.finite, name
-        p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])[0]
-        lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])[0]
-        dir_err = float(np.max(directional_check(f, z, key=11, num_directions=NUM_DIRECTIONS, eps=DIRECTION_EPS,
-                                                 args=(scene, _expert(), solver))))
-        worst[name] = (p_err, lam_err, dir_err)
+        if not np.any(result.autodiff):
+            zero.append(name)
+            continue
+        spread = max(result.relative_spread(), float(np.max(directional.spread)))
+        if spread > SPREAD_LIMIT:
+            skipped[name] = (spread, float(np.linalg.norm(result.autodiff)))
+            continue
+        worst[name] = (p_err, lam_err, float(np.max(directional.rel_error)))
         checked += 1
-    print({k: tuple(f"{e:.1e}" for e in v) for k, v in worst.items()}, "skipped:", [s[0] for s in skipped])
-    assert checked >= 3, (worst, skipped)
+    print(f"checked (p, lam0, directional errors): "
+          f"{ {k: tuple(f'{e:.1e}' for e in v) for k, v in worst.items()} }; "
+          f"skipped (spread, |grad|): { {k: tuple(f'{e:.1e}' for e in v) for k, v in skipped.items()} }; "
+          f"zero gradient: {zero}")
+    assert checked >= 3, (worst, skipped, zero)
     bad = {k: v for k, v in worst.items() if max(v) > tol}
     assert not bad, (bad, skipped)

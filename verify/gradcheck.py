@@ -2,14 +2,20 @@
 
 All checks are meant for float64 (enable it with ``jax.enable_x64(True)`` or
 ``jax.config.update("jax_enable_x64", True)``): central differences have a truncation error
-O(eps^2) and a rounding error O(ulp(f) / eps), which in float32 swamps anything useful.
+O(h^2) and a rounding error O(ulp(f) / h), which in float32 swamps anything useful.
+``richardson=True`` combines the steps h and h/2 as (4 D(h/2) - D(h)) / 3, cancelling the
+h^2 term, and reports the *spread* |D(h) - D(h/2)|: a spread that is not small means f is
+not smooth at the scale of the step (a kink between the stencil points, or a map so
+sensitive that no step resolves it); the comparison is then meaningless, not failed.
 
 Errors are *relative*, in a form that stays meaningful when some components are ~0:
 
 * component-wise: ``|g_i - d_i| / max(||g||_inf, ||d||_inf, atol)`` (relative to the
   largest component, not to the component itself);
 * norm-wise: ``||g - d||_2 / max(||g||_2, ||d||_2, atol)``;
-* per direction v: ``|g.v - d_v| / max(|g.v|, |d_v|, atol)``.
+* per unit direction v: ``|g.v - d_v| / max(||g||_2, |d_v|, atol)`` (relative to the
+  largest directional derivative there is, so that directions nearly orthogonal to g,
+  where g.v is small and d_v is mostly rounding, do not dominate).
 
 The losses take behavioural inputs p (2m,) = [v_1..v_m (m/s), y_1..y_m (m)] and projection
 multipliers lam0 (2n,), run the behavioural QP and the unrolled projection, and return a
@@ -94,29 +100,26 @@ def _offsets_points(x: np.ndarray, offsets: np.ndarray, richardson: bool) -> np.
 
 
 def _central(f: Callable, x: np.ndarray, offsets: np.ndarray, steps: np.ndarray, args: tuple,
-             batched: bool, richardson: bool) -> np.ndarray:
-    """Central-difference derivatives (k,) of f along offsets (k, *x.shape) of lengths steps (k,).
+             batched: bool, richardson: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(derivatives (k,), spread (k,)) of f along offsets (k, *x.shape) of lengths steps (k,).
 
-    D(h) = (f(x + o) - f(x - o)) / (2 h); with Richardson, (4 D(h/2) - D(h)) / 3, which
-    cancels the O(h^2) truncation term (useful where f is strongly curved).
+    D(h) = (f(x + o) - f(x - o)) / (2 h); with Richardson the estimate is (4 D(h/2) - D(h)) / 3
+    and spread = |D(h) - D(h/2)|; without, spread is NaN (not measured).
     """
     k = offsets.shape[0]
     values = _evaluate_many(f, _offsets_points(x, offsets, richardson), args, batched)
     d_full = (values[:k] - values[k:2 * k]) / (2.0 * steps)
     if not richardson:
-        return d_full
+        return d_full, np.full(k, np.nan)
     d_half = (values[2 * k:3 * k] - values[3 * k:]) / steps
-    return (4.0 * d_half - d_full) / 3.0
+    return (4.0 * d_half - d_full) / 3.0, np.abs(d_full - d_half)
 
 
-def difference_stencil(x, eps=1e-6, *, relative: bool = True,
-                       richardson: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """(points, steps h (x.size,)) that ``finite_difference_gradient`` evaluates f at:
-    x +- h_i e_i (rows i and x.size + i), then x +- h_i e_i / 2 with Richardson."""
-    x = np.asarray(x, dtype=np.float64)
+def _coordinate_differences(f, x, eps, args, relative, richardson, batched):
     h = _steps(x.reshape(-1), eps, relative)
     offsets = np.diag(h).reshape((x.size,) + x.shape)
-    return _offsets_points(x, offsets, richardson), h
+    d, spread = _central(f, x, offsets, h, tuple(args), batched, richardson)
+    return d.reshape(x.shape), spread.reshape(x.shape)
 
 
 def finite_difference_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool = True,
@@ -131,9 +134,7 @@ def finite_difference_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), re
     are passed through unchanged (arrays in them are traced, not baked in).
     """
     x = np.asarray(x, dtype=np.float64)
-    h = _steps(x.reshape(-1), eps, relative)
-    offsets = np.diag(h).reshape((x.size,) + x.shape)
-    return _central(f, x, offsets, h, tuple(args), batched, richardson).reshape(x.shape)
+    return _coordinate_differences(f, x, eps, args, relative, richardson, batched)[0]
 
 
 def random_directions(seed: int | jax.Array, num_directions: int, shape) -> np.ndarray:
@@ -154,14 +155,16 @@ class DirectionalCheck(NamedTuple):
     """Directional derivatives along unit directions v_j, each (num_directions,).
 
     reverse: grad(f)(x) . v_j;  forward: jax.jvp of f along v_j;  finite_difference: central
-    difference (f(x + eps v) - f(x - eps v)) / (2 eps);  rel_error: the larger of the two
-    modes' relative errors against the finite difference, per direction.
+    difference along v_j;  rel_error: the larger of the two modes' errors against it,
+    divided by max(||g||_2, |d_v|, atol);  spread: |D(h) - D(h/2)| on the same scale (NaN
+    without Richardson).
     """
 
     rel_error: np.ndarray
     reverse: np.ndarray
     forward: np.ndarray
     finite_difference: np.ndarray
+    spread: np.ndarray
 
 
 def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: int = 8,
@@ -171,7 +174,7 @@ def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: 
 
     Directions are random unit vectors from ``key`` (an int seed or a PRNG key;
     ``random_directions``). The error along v is max(|g.v - d_v|, |jvp_v - d_v|) /
-    max(|g.v|, |d_v|, atol), d_v the central difference with step eps along v (Richardson-
+    max(||g||_2, |d_v|, atol), d_v the central difference with step eps along v (Richardson-
     extrapolated if asked). ``details=True`` returns a ``DirectionalCheck``.
     """
     args = tuple(args)
@@ -182,12 +185,13 @@ def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: 
     grad = np.asarray(grad, dtype=np.float64)
     reverse = np.tensordot(dirs, grad, axes=grad.ndim)
     forward = np.asarray(_compiled(f, "jvps", len(args))(jnp.asarray(dirs), xj, *args), dtype=np.float64)
-    fd = _central(f, x, eps * dirs, np.full(num_directions, float(eps)), args, batched, richardson)
-    scale = np.maximum(np.maximum(np.abs(reverse), np.abs(fd)), atol)
+    fd, spread = _central(f, x, eps * dirs, np.full(num_directions, float(eps)), args, batched, richardson)
+    scale = np.maximum(np.maximum(np.linalg.norm(grad), np.abs(fd)), atol)
     err = np.maximum(np.abs(reverse - fd), np.abs(forward - fd)) / scale
     err = np.where(np.isfinite(err), err, np.inf)
     if details:
-        return DirectionalCheck(rel_error=err, reverse=reverse, forward=forward, finite_difference=fd)
+        return DirectionalCheck(rel_error=err, reverse=reverse, forward=forward, finite_difference=fd,
+                                spread=spread / scale)
     return err
 
 
@@ -198,7 +202,8 @@ class GradCheckResult(NamedTuple):
     norm_rel_error: ||g - d||_2 / max(||g||_2, ||d||_2, atol);
     finite: value and autodiff gradient free of NaN/inf;
     value: f(x); autodiff: jax.grad(f)(x); finite_difference: central differences;
-    eps: the step parameter (scalar or per coordinate) given to finite_difference_gradient.
+    eps: the step parameter (scalar or per coordinate);
+    spread: per coordinate |D(h) - D(h/2)| (NaN without Richardson), same shape as x.
     """
 
     max_rel_error: float
@@ -208,9 +213,17 @@ class GradCheckResult(NamedTuple):
     autodiff: np.ndarray
     finite_difference: np.ndarray
     eps: float | np.ndarray
+    spread: np.ndarray
 
     def ok(self, tol: float) -> bool:
         return bool(self.finite and self.max_rel_error <= tol)
+
+    def relative_spread(self, atol: float = 1e-12) -> float:
+        """max_i spread_i / max(||g||_inf, ||d||_inf, atol): the finite differences' own
+        disagreement between steps h and h/2, on the scale of ``max_rel_error``."""
+        scale = max(np.max(np.abs(self.autodiff), initial=0.0),
+                    np.max(np.abs(self.finite_difference), initial=0.0), atol)
+        return float(np.max(self.spread, initial=0.0) / scale)
 
 
 def check_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool = True,
@@ -225,13 +238,13 @@ def check_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool
     value, grad = _compiled(f, "value_and_grad", len(args))(jnp.asarray(x), *args)
     value = float(value)
     grad = np.asarray(grad, dtype=np.float64)
-    fd = finite_difference_gradient(f, x, eps, args=args, relative=relative, richardson=richardson,
-                                    batched=batched)
+    fd, spread = _coordinate_differences(f, x, eps, args, relative, richardson, batched)
     finite = bool(np.isfinite(value) and np.all(np.isfinite(grad)))
     max_rel, norm_rel = compare_gradients(grad, fd, atol)
     return GradCheckResult(max_rel_error=max_rel, norm_rel_error=norm_rel, finite=finite, value=value,
                            autodiff=grad, finite_difference=fd,
-                           eps=float(eps) if np.ndim(eps) == 0 else np.asarray(eps, dtype=np.float64))
+                           eps=float(eps) if np.ndim(eps) == 0 else np.asarray(eps, dtype=np.float64),
+                           spread=spread)
 
 
 # ------------------------------------------------------------------------------------------
@@ -342,48 +355,6 @@ def _samples(xi, scene: Scene, solver: ProjectionSolver) -> _Samples:
                     obs[:, 0:1] + obs[:, 2:3] * t, obs[:, 1:2] + obs[:, 3:4] * t)
 
 
-def active_pattern(xi, scene: Scene, solver: ProjectionSolver) -> np.ndarray:
-    """(..., P) bool: which branch of every non-smooth operation each sample of xi (..., 2n) is in.
-
-    Per sample: inside each active ellipse (r < 1) and at its centre (r^2 <= 1e-12);
-    speed above v_max, below v_min (when v_min > 0), ~0; acceleration above a_max, ~0;
-    y above the upper and below the lower lane bound. Two inputs with equal patterns for
-    all iterates lie in the same smooth piece of the unrolled map.
-    """
-    from diffproj.constraints import TINY_SQUARED_NORM
-
-    cfg = solver.config
-    s = _samples(xi, scene, solver)
-    parts = []
-    if s.obs_x.shape[0]:
-        r2 = (((s.x[..., None, :] - s.obs_x) / cfg.ellipse_a) ** 2
-              + ((s.y[..., None, :] - s.obs_y) / cfg.ellipse_b) ** 2)
-        flat = r2.reshape(r2.shape[:-2] + (-1,))
-        parts += [flat < 1.0, flat <= TINY_SQUARED_NORM]
-    speed2 = s.xd ** 2 + s.yd ** 2
-    accel2 = s.xdd ** 2 + s.ydd ** 2
-    parts += [speed2 > cfg.v_max ** 2, speed2 <= TINY_SQUARED_NORM, accel2 > cfg.a_max ** 2,
-              accel2 <= TINY_SQUARED_NORM]
-    if cfg.v_min > 0:
-        parts.append(speed2 < cfg.v_min ** 2)
-    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
-    parts += [s.y > upper, s.y < lower]
-    return np.concatenate(parts, axis=-1)
-
-
-def branch_changes(p_points, lam_points, scene: Scene, solver: ProjectionSolver, centre: int = 0) -> np.ndarray:
-    """(B,) number of (iterate, sample, constraint) branches in which run b differs from run
-    ``centre``, for inputs p (B, 2m) and lam0 (B, 2n) through QP + projection (float64).
-
-    All zeros for a finite-difference stencil means no kink was crossed between its points.
-    """
-    p = jnp.asarray(p_points)
-    xi_star = solver.qp.solve(p, jnp.asarray(scene.ego, p.dtype))
-    xis, _ = iterates(xi_star, scene, solver, lam0=lam_points)
-    pattern = active_pattern(xis, scene, solver)  # (B, N + 1, P)
-    return np.sum(pattern != pattern[centre][None], axis=(1, 2))
-
-
 def kink_margin(xi, scene: Scene, solver: ProjectionSolver) -> dict[str, float]:
     """Distance of coefficients xi (..., 2n) from the non-smooth points of the projection step.
 
@@ -391,7 +362,8 @@ def kink_margin(xi, scene: Scene, solver: ProjectionSolver) -> dict[str, float]:
     obstacle: |r - 1| with r the normalised ellipse radius (active obstacles only);
     velocity: |speed - v_max| (and |speed - v_min| when v_min > 0); acceleration:
     |accel - a_max|; lane: |y - lower|, |y - upper|. Units: - , m/s, m/s^2, m.
-    A diagnostic: ``branch_changes`` tells whether a stencil actually crosses a kink.
+    These are kinks of the step when it projects F xi itself; a solver that projects
+    shifted points (ADMM: F xi + u) has its kinks elsewhere, so this is only a diagnostic.
     """
     cfg = solver.config
     s = _samples(xi, scene, solver)
