@@ -342,9 +342,13 @@ class ProjectionSolver(eqx.Module):
 
 
 def _scan(step, carry, length: int, checkpoint: bool):
-    """lax.scan of ``step``; with checkpoint, segments of ~sqrt(N) iterations are
-    rematerialised in reverse mode, so memory holds ~2 sqrt(N) carries instead of N."""
-    if not checkpoint or length < 4:
+    """lax.scan of ``step``; with checkpoint, segments of ~sqrt(N) iterations (and each
+    iteration within them) are rematerialised in reverse mode, so memory holds about
+    2 sqrt(N) carries and one iteration's intermediates instead of N of each."""
+    if not checkpoint:
+        return jax.lax.scan(step, carry, None, length=length)
+    step = jax.checkpoint(step)
+    if length < 4:
         return jax.lax.scan(step, carry, None, length=length)
     seg = max(1, int(round(length ** 0.5)))
     outer, rest = divmod(length, seg)
@@ -356,7 +360,7 @@ def _scan(step, carry, length: int, checkpoint: bool):
     carry, hist = jax.lax.scan(segment, carry, None, length=outer)
     hist = jax.tree_util.tree_map(lambda h: h.reshape((outer * seg,) + h.shape[2:]), hist)
     if rest:
-        carry, tail = jax.lax.scan(jax.checkpoint(step), carry, None, length=rest)
+        carry, tail = jax.lax.scan(step, carry, None, length=rest)
         hist = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), hist, tail)
     return carry, hist
 

@@ -3,18 +3,21 @@
 The losses are functions of z = [p (8,), lam0 (22,)]. Central differences (float64,
 Richardson-extrapolated from steps h and h/2) are compared with reverse mode (``jax.grad``)
 and, along random unit directions, with forward mode (``jax.jvp``) too. Steps: 1e-6
-relative for p (speeds ~10 m/s, offsets ~1 m); 1e-4 for lam0, whose effect on the losses
-is ~1e-3 of p's, so smaller steps only measure rounding (plain central differences, lam0
-block error: 2.8e-6 at 1e-6, 1.5e-7 at 1e-5, 2.7e-8 at 1e-4).
+relative for p (speeds ~10 m/s, offsets ~1 m); 1e-3 for lam0, on which the losses depend
+~1e-4 as strongly as on p and almost linearly, so smaller steps mostly measure rounding
+(lam0 block error, reconstruction loss, 100 iterations, built-in scene
+two-lane-given-behaviour[1]: 1.4e-5 at 1e-5, 2.6e-6 at 1e-4, 1.6e-7 at 1e-3).
 
 The projection is piecewise smooth (max/clip at the ellipse, speed, acceleration and lane
-bounds). A check is only meaningful where the finite differences agree with themselves
-(spread |D(h) - D(h/2)| small): the fast tests assert that for their scenes; the long
-verification test counts and skips the cases where it fails (kinks crossed by the stencil,
-or an unrolled map too sensitive for any step).
+bounds), and over many unrolled iterations it can be so sensitive that no step resolves
+its derivative. A comparison only counts where the differences *resolve* one: steps h and
+h/2 agree (spread), and the estimates at eps and eps / 20 agree. The fast tests assert
+that for their scenes; the long verification test counts and skips the unresolved cases.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +30,8 @@ from diffproj.projection import ProjectionSolver
 from diffproj.scene import builtin_scenes, make_scene
 from diffproj.tolerances import tolerances_for
 from verify.gradcheck import (
+    DirectionalCheck,
+    GradCheckResult,
     check_gradient,
     compare_gradients,
     compiled_value_and_grad,
@@ -51,10 +56,11 @@ NUM_DIRECTIONS = 30
 # truncation (plain differences, two-lane-sparse, 100 iterations of the AM projection:
 # worst error 1.1e-5 at 1e-6, 4.4e-7 at 1e-5, for |grad . v| = 0.045 vs a median of 7)
 DIRECTION_EPS = 1e-5
-# finite differences whose steps h and h/2 disagree by more than this (relative to the
-# gradient) do not resolve a derivative: measured ~1e-4 where f is smooth but curved,
-# ~1 where a kink lies between stencil points
+# finite differences whose steps h and h/2, or eps and eps / RESOLUTION_FACTOR, disagree by
+# more than this (relative to the gradient) do not resolve a derivative; measured ~1e-4
+# where f is smooth but curved, 1e-2 to 1 where kinks or chaos lie within the stencil
 SPREAD_LIMIT = 1e-2
+RESOLUTION_FACTOR = 20.0
 SCENES = {
     # ego slightly drifting and accelerating; a slow car ahead, a faster one behind-left
     "two-lane": make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.3, 0.5, 0.1),
@@ -96,36 +102,50 @@ def _min_kink_margin(scene, solver, p=P, lam0=LAM0) -> dict[str, float]:
     return kink_margin(xis, scene, solver)
 
 
-def _check(loss_name, scene, solver, z, direction_key):
-    """(GradCheckResult, p error, lam0 error, DirectionalCheck) for one loss at z."""
+class Check(NamedTuple):
+    """One loss checked at one z: errors relative to the gradient (see verify.gradcheck)."""
+
+    result: GradCheckResult  # at steps EPS
+    p_error: float
+    lam_error: float
+    directional: DirectionalCheck
+    unresolved: float  # max of the spreads and of the disagreement between step scales
+
+    def errors(self) -> tuple[float, float, float]:
+        return self.p_error, self.lam_error, float(np.max(self.directional.rel_error))
+
+
+def _check(loss_name, scene, solver, z, direction_key) -> Check:
     f = LOSSES[loss_name]
     args = (scene, _expert(), solver)
     result = check_gradient(f, z, EPS, args=args, richardson=True)
+    finer = check_gradient(f, z, EPS / RESOLUTION_FACTOR, args=args, richardson=True)
     p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])[0]
     lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])[0]
     directional = directional_check(f, z, key=direction_key, num_directions=NUM_DIRECTIONS, eps=DIRECTION_EPS,
                                     args=args, richardson=True, details=True)
-    return result, p_err, lam_err, directional
+    scales = compare_gradients(finer.finite_difference, result.finite_difference)[0]
+    unresolved = max(result.relative_spread(), float(np.max(directional.spread)), scales)
+    return Check(result, p_err, lam_err, directional, unresolved)
 
 
 @pytest.mark.parametrize("loss_name", sorted(LOSSES))
 @pytest.mark.parametrize("scene_name", sorted(SCENES))
 def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
-    # Measured (10 iterations, float64, both scenes and losses): see the report numbers in
-    # the assertion messages; all errors are far below the 1e-5 tolerance.
+    # Measured (10 iterations, float64, both scenes, both losses): p errors <= MEASURED_P,
+    # lam0 errors <= MEASURED_LAM, directional errors <= MEASURED_DIR, unresolved <= MEASURED_UNRES.
     scene = SCENES[scene_name]
     solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
     tol = tolerances_for("float64").gradient
-    result, p_err, lam_err, directional = _check(loss_name, scene, solver, _z(), direction_key=7)
-    assert result.finite
-    # the finite differences resolve a derivative here (no kink between stencil points)
-    assert result.relative_spread() <= SPREAD_LIMIT, (result.relative_spread(), _min_kink_margin(scene, solver))
-    assert np.max(directional.spread) <= SPREAD_LIMIT, directional.spread
-    assert np.linalg.norm(result.autodiff[:NUM_P]) > 1e-3  # the check is not vacuous
-    assert np.linalg.norm(result.autodiff[NUM_P:]) > 1e-6
-    assert p_err <= tol, (p_err, result.autodiff[:NUM_P], result.finite_difference[:NUM_P])
-    assert lam_err <= tol, (lam_err, result.autodiff[NUM_P:], result.finite_difference[NUM_P:])
-    assert np.max(directional.rel_error) <= tol, directional.rel_error
+    check = _check(loss_name, scene, solver, _z(), direction_key=7)
+    grad = check.result.autodiff
+    assert check.result.finite
+    # precondition: the differences resolve a derivative (no kink between stencil points)
+    assert check.unresolved <= SPREAD_LIMIT, (check.unresolved, _min_kink_margin(scene, solver))
+    assert np.linalg.norm(grad[:NUM_P]) > 1e-3 and np.linalg.norm(grad[NUM_P:]) > 1e-6  # not vacuous
+    assert check.p_error <= tol, (check.p_error, grad[:NUM_P], check.result.finite_difference[:NUM_P])
+    assert check.lam_error <= tol, (check.lam_error, grad[NUM_P:], check.result.finite_difference[NUM_P:])
+    assert np.max(check.directional.rel_error) <= tol, check.directional.rel_error
 
 
 def _on_top_of_the_ego_scene(k: int = 40) -> tuple:
@@ -216,28 +236,25 @@ def _verification_cases():
 def test_gradient_matches_finite_differences_long(loss_name):
     """100 iterations (the config default), built-in scenes, 30 directions per case.
 
-    Cases whose finite differences do not resolve a derivative (spread above SPREAD_LIMIT)
-    are skipped and counted; so are cases whose gradient is exactly zero (no violation).
+    Cases whose differences do not resolve a derivative (``Check.unresolved`` above
+    SPREAD_LIMIT) are skipped and counted; so are cases with an exactly zero gradient.
     """
     solver = ProjectionSolver(ProjectionConfig())
     tol = tolerances_for("float64").gradient
-    checked, skipped, zero, worst = 0, {}, [], {}
+    checked, skipped, zero = {}, {}, []
     for name, scene, p in _verification_cases():
-        result, p_err, lam_err, directional = _check(loss_name, scene, solver, _z(p), direction_key=11)
-        assert result.finite, name
-        if not np.any(result.autodiff):
+        check = _check(loss_name, scene, solver, _z(p), direction_key=11)
+        assert check.result.finite, name
+        if not np.any(check.result.autodiff):
             zero.append(name)
-            continue
-        spread = max(result.relative_spread(), float(np.max(directional.spread)))
-        if spread > SPREAD_LIMIT:
-            skipped[name] = (spread, float(np.linalg.norm(result.autodiff)))
-            continue
-        worst[name] = (p_err, lam_err, float(np.max(directional.rel_error)))
-        checked += 1
+        elif check.unresolved > SPREAD_LIMIT:
+            skipped[name] = (check.unresolved, float(np.linalg.norm(check.result.autodiff)))
+        else:
+            checked[name] = check.errors()
     print(f"checked (p, lam0, directional errors): "
-          f"{ {k: tuple(f'{e:.1e}' for e in v) for k, v in worst.items()} }; "
-          f"skipped (spread, |grad|): { {k: tuple(f'{e:.1e}' for e in v) for k, v in skipped.items()} }; "
+          f"{ {k: tuple(f'{e:.1e}' for e in v) for k, v in checked.items()} }; "
+          f"skipped (unresolved, |grad|): { {k: tuple(f'{e:.1e}' for e in v) for k, v in skipped.items()} }; "
           f"zero gradient: {zero}")
-    assert checked >= 3, (worst, skipped, zero)
-    bad = {k: v for k, v in worst.items() if max(v) > tol}
+    assert len(checked) >= 3, (checked, skipped, zero)
+    bad = {k: v for k, v in checked.items() if max(v) > tol}
     assert not bad, (bad, skipped)
