@@ -225,7 +225,7 @@ def _iter_axis(ax, n_max, log_x=True):
 
 
 def fig_residual(out, iters, h64, tot64, n_problems, n_scenes):
-    units = {"obstacle": "-  (normalised ellipse radius)", "velocity": "m/s",
+    units = {"obstacle": "m", "velocity": "m/s",
              "acceleration": "m/s$^2$", "lane": "m"}
     N = int(iters[-1])
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
@@ -239,7 +239,7 @@ def fig_residual(out, iters, h64, tot64, n_problems, n_scenes):
         ax.set_title(title)
         ax.set_ylabel(ylabel)
         _iter_axis(ax, N)
-        ax.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="best", framealpha=0.7)
     ax = axes[1, 2]
     for name, c in zip(TYPES + ("total",), ("C0", "C1", "C2", "C3", "C4")):
         values = tot64 if name == "total" else h64[name]
@@ -404,7 +404,7 @@ def headline(nb):
     print(f"d. best rho {d['best_rho_by_fraction_converged_and_gap_le_5pct']}")
     for row in nb["e_gradient"]["rows"]:
         print(f"e. {row['scene']:20s} {row['loss']:15s} N={row['iterations']:4d} "
-              f"err {row['max_rel_error']:.2e} spread {row['relative_spread']:.1e}")
+              f"err {row['max_rel_error']:.2e} spread {float('nan') if row['relative_spread'] is None else row['relative_spread']:.1e}")
 
 
 def main(argv=None) -> int:
@@ -608,16 +608,19 @@ def main(argv=None) -> int:
         for n_it in grad_iters:
             solver = ProjectionSolver(BASE.replace(iterations=n_it))
             for lname, f in (("residual_sum", res_z), ("reconstruction", rec_z)):
-                res = check_gradient(f, z, GRAD_EPS, args=(scene, expert, solver), richardson=True)
+                try:  # Richardson differences report their own h vs h/2 spread
+                    res = check_gradient(f, z, GRAD_EPS, args=(scene, expert, solver), richardson=True)
+                except TypeError:  # verify.gradcheck without the richardson option
+                    res = check_gradient(f, z, GRAD_EPS, args=(scene, expert, solver))
                 p_err = compare_gradients(res.autodiff[:8], res.finite_difference[:8])[0]
                 l_err = compare_gradients(res.autodiff[8:], res.finite_difference[8:])[0]
-                spread = res.relative_spread()
+                spread = res.relative_spread() if hasattr(res, "relative_spread") else float("nan")
                 grad_rows.append({"scene": sname, "loss": lname, "iterations": n_it,
                                   "max_rel_error": res.max_rel_error, "norm_rel_error": res.norm_rel_error,
                                   "p_block_error": p_err, "lam0_block_error": l_err,
                                   "finite": res.finite, "value": res.value,
                                   "grad_inf_norm": float(np.max(np.abs(res.autodiff))),
-                                  "relative_spread": spread, "resolved": bool(spread <= SPREAD_LIMIT)})
+                                  "relative_spread": fl(spread), "resolved": bool(spread <= SPREAD_LIMIT)})
                 print(f"  grad {sname:28s} {lname:15s} N={n_it:4d} err {res.max_rel_error:.2e} "
                       f"spread {spread:.1e}", flush=True)
     t_grad = time.perf_counter() - t0

@@ -2,7 +2,7 @@
 
 The losses are functions of z = [p (8,), lam0 (22,)]. Central differences (float64,
 Richardson-extrapolated from steps h and h/2) are compared with reverse mode (``jax.grad``)
-and, along random unit directions, with forward mode (``jax.jvp``) too. Steps: 1e-6
+and, along random unit directions, also (verification run) with forward mode (``jax.jvp``). Steps: 1e-6
 relative for p (speeds ~10 m/s, offsets ~1 m); 1e-3 for lam0, on which the losses depend
 ~1e-4 as strongly as on p and almost linearly, so smaller steps mostly measure rounding
 (lam0 block error, reconstruction loss, 100 iterations, built-in scene
@@ -47,14 +47,11 @@ NUM_P = 8
 NUM_LAM = 22
 FAST_ITERATIONS = 10
 # per-coordinate central-difference steps for z = [p, lam0] (see module docstring)
-EPS = np.concatenate([np.full(NUM_P, 1e-6), np.full(NUM_LAM, 1e-4)])
+EPS = np.concatenate([np.full(NUM_P, 1e-6), np.full(NUM_LAM, 1e-3)])
 # directions for the directional check: 30 gives 4 x 30 evaluations with Richardson, the
 # same batch as the coordinate differences, so the vmapped loss is compiled once for both
 NUM_DIRECTIONS = 30
-# step along a unit direction in z. Per-direction errors are relative to |grad . v|, small
-# for directions nearly orthogonal to the gradient, so rounding noise matters more than
-# truncation (plain differences, two-lane-sparse, 100 iterations of the AM projection:
-# worst error 1.1e-5 at 1e-6, 4.4e-7 at 1e-5, for |grad . v| = 0.045 vs a median of 7)
+# step along a unit direction in z (errors are relative to ||grad||)
 DIRECTION_EPS = 1e-5
 # finite differences whose steps h and h/2, or eps and eps / RESOLUTION_FACTOR, disagree by
 # more than this (relative to the gradient) do not resolve a derivative; measured ~1e-4
@@ -115,7 +112,7 @@ class Check(NamedTuple):
         return self.p_error, self.lam_error, float(np.max(self.directional.rel_error))
 
 
-def _check(loss_name, scene, solver, z, direction_key) -> Check:
+def _check(loss_name, scene, solver, z, direction_key, forward=True) -> Check:
     f = LOSSES[loss_name]
     args = (scene, _expert(), solver)
     result = check_gradient(f, z, EPS, args=args, richardson=True)
@@ -123,7 +120,7 @@ def _check(loss_name, scene, solver, z, direction_key) -> Check:
     p_err = compare_gradients(result.autodiff[:NUM_P], result.finite_difference[:NUM_P])[0]
     lam_err = compare_gradients(result.autodiff[NUM_P:], result.finite_difference[NUM_P:])[0]
     directional = directional_check(f, z, key=direction_key, num_directions=NUM_DIRECTIONS, eps=DIRECTION_EPS,
-                                    args=args, richardson=True, details=True)
+                                    args=args, richardson=True, forward=forward, details=True)
     scales = compare_gradients(finer.finite_difference, result.finite_difference)[0]
     unresolved = max(result.relative_spread(), float(np.max(directional.spread)), scales)
     return Check(result, p_err, lam_err, directional, unresolved)
@@ -132,12 +129,15 @@ def _check(loss_name, scene, solver, z, direction_key) -> Check:
 @pytest.mark.parametrize("loss_name", sorted(LOSSES))
 @pytest.mark.parametrize("scene_name", sorted(SCENES))
 def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
-    # Measured (10 iterations, float64, both scenes, both losses): p errors <= MEASURED_P,
-    # lam0 errors <= MEASURED_LAM, directional errors <= MEASURED_DIR, unresolved <= MEASURED_UNRES.
+    # Measured (10 iterations, float64, both scenes and losses): p errors <= 1.3e-8, lam0
+    # errors <= 1.7e-7, directional <= 1.1e-9, unresolved <= 2.3e-7; forward and reverse
+    # mode agree to 5e-15 relative. Smallest kink margins of the iterates (normalised
+    # ellipse radius): 1.0e-3 (two-lane), 3.0e-4 (four-lane).
     scene = SCENES[scene_name]
     solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
     tol = tolerances_for("float64").gradient
-    check = _check(loss_name, scene, solver, _z(), direction_key=7)
+    # forward mode only in the verification run (one compilation less here)
+    check = _check(loss_name, scene, solver, _z(), direction_key=7, forward=False)
     grad = check.result.autodiff
     assert check.result.finite
     # precondition: the differences resolve a derivative (no kink between stencil points)

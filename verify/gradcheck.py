@@ -169,13 +169,15 @@ class DirectionalCheck(NamedTuple):
 
 def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: int = 8,
                       eps: float = 1e-6, *, args: tuple = (), atol: float = 1e-12,
-                      richardson: bool = False, batched: bool = True, details: bool = False):
+                      richardson: bool = False, forward: bool = True, batched: bool = True,
+                      details: bool = False):
     """Relative errors (num_directions,) of reverse- and forward-mode directional derivatives.
 
     Directions are random unit vectors from ``key`` (an int seed or a PRNG key;
     ``random_directions``). The error along v is max(|g.v - d_v|, |jvp_v - d_v|) /
     max(||g||_2, |d_v|, atol), d_v the central difference with step eps along v (Richardson-
-    extrapolated if asked). ``details=True`` returns a ``DirectionalCheck``.
+    extrapolated if asked). ``forward=False`` skips forward mode (one compilation less;
+    ``forward`` is then NaN). ``details=True`` returns a ``DirectionalCheck``.
     """
     args = tuple(args)
     x = np.asarray(x, dtype=np.float64)
@@ -184,13 +186,18 @@ def directional_check(f: Callable, x, key: int | jax.Array = 0, num_directions: 
     _, grad = _compiled(f, "value_and_grad", len(args))(xj, *args)
     grad = np.asarray(grad, dtype=np.float64)
     reverse = np.tensordot(dirs, grad, axes=grad.ndim)
-    forward = np.asarray(_compiled(f, "jvps", len(args))(jnp.asarray(dirs), xj, *args), dtype=np.float64)
+    if forward:
+        fwd = np.asarray(_compiled(f, "jvps", len(args))(jnp.asarray(dirs), xj, *args), dtype=np.float64)
+    else:
+        fwd = np.full(num_directions, np.nan)
     fd, spread = _central(f, x, eps * dirs, np.full(num_directions, float(eps)), args, batched, richardson)
     scale = np.maximum(np.maximum(np.linalg.norm(grad), np.abs(fd)), atol)
-    err = np.maximum(np.abs(reverse - fd), np.abs(forward - fd)) / scale
+    err = np.abs(reverse - fd) / scale
+    if forward:
+        err = np.maximum(err, np.abs(fwd - fd) / scale)
     err = np.where(np.isfinite(err), err, np.inf)
     if details:
-        return DirectionalCheck(rel_error=err, reverse=reverse, forward=forward, finite_difference=fd,
+        return DirectionalCheck(rel_error=err, reverse=reverse, forward=fwd, finite_difference=fd,
                                 spread=spread / scale)
     return err
 

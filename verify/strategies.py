@@ -345,7 +345,8 @@ def behaviours(scene: Scene | None = None, *, lanes: tuple[float, float] | None 
 
 def scene_specs(scene_strategy: st.SearchStrategy[Scene] | None = None, *, min_behaviours: int = 1,
                 max_behaviours: int = 1, **behaviour_kwargs: Any) -> st.SearchStrategy[GeneratedSpec]:
-    """Strategy of ``GeneratedSpec``: a scene with behavioural inputs (B, 2m) matched to its lanes.
+    """Strategy of ``GeneratedSpec``: a scene with behavioural inputs (B, 2m) matched to its lanes
+    (``behaviour`` is None when B = 0 is drawn).
 
     scene_strategy defaults to ``scenes()``; behaviour_kwargs go to ``behaviours``.
     """
@@ -355,6 +356,6 @@ def scene_specs(scene_strategy: st.SearchStrategy[Scene] | None = None, *, min_b
         rows = st.lists(behaviours(scene, **behaviour_kwargs), min_size=min_behaviours, max_size=max_behaviours)
         name = getattr(scene, "name", "hypothesis")
         plain = Scene(*(np.asarray(a, dtype=np.float64) for a in scene))
-        return rows.map(lambda r: GeneratedSpec(name=name, scene=plain, behaviour=np.stack(r)))
+        return rows.map(lambda r: GeneratedSpec(name=name, scene=plain, behaviour=np.stack(r) if r else None))
 
     return base.flatmap(with_inputs)
