@@ -1,5 +1,9 @@
 """diffproj: learned behavioural inputs through a batched, differentiable projection."""
 
+from ._xla import apply_cpu_flags as _apply_cpu_flags
+
+_apply_cpu_flags()
+
 from .behaviour import constant_behaviour, default_grid
 from .config import (BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig,
                      SelectionConfig, VehicleConfig)

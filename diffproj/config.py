@@ -131,6 +131,8 @@ class ProjectionConfig(_ConfigMixin):
     rho_lane: float = _f(100.0, "-", "penalty on the lane-bound residual")
     iterations: int = _f(100, "-", "fixed-point iterations (unrolled with lax.scan)")
     checkpoint: bool = _f(False, "-", "rematerialise each iteration in reverse mode (memory)")
+    chunk_size: int = _f(0, "-", "project_batch works through larger batches this many at a time "
+                                 "(0 = all at once)")
 
     def __post_init__(self) -> None:
         cls = type(self)
@@ -149,6 +151,9 @@ class ProjectionConfig(_ConfigMixin):
                  f"must be an integer >= 0, got {self.iterations!r}")
         _require(isinstance(self.checkpoint, bool), cls, "checkpoint",
                  f"must be a bool, got {self.checkpoint!r}")
+        _require(isinstance(self.chunk_size, int) and not isinstance(self.chunk_size, bool)
+                 and self.chunk_size >= 0, cls, "chunk_size",
+                 f"must be an integer >= 0, got {self.chunk_size!r}")
 
 
 @dataclass(frozen=True)

@@ -368,11 +368,15 @@ def _scan(step, carry, length: int, checkpoint: bool):
 def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi0=None,
                   iterations: int | None = None, dual0: Duals | None = None) -> ProjectionState:
     """Project a batch of anchors xi* (B, 2n) in one scene (lam0, xi0: (B, 2n); dual0
-    batched Duals; or None)."""
-    def one(x, l0, x0, d0):
+    batched Duals; or None). With ``config.chunk_size`` > 0, larger batches are processed
+    in chunks of that size (vmapped within a chunk, sequential across chunks), which bounds
+    memory; on the 2-core development machine it was not faster, so it is off by default."""
+    def one(args):
+        x, l0, x0, d0 = args
         return solver.run(x, scene, l0, x0, iterations, d0)
 
-    def axes(v):
-        return None if v is None else 0
-
-    return jax.vmap(one, in_axes=(0, axes(lam0), axes(xi0), axes(dual0)))(xi_star, lam0, xi0, dual0)
+    args = (xi_star, lam0, xi0, dual0)
+    chunk = solver.config.chunk_size
+    if chunk and xi_star.shape[0] > chunk:
+        return jax.lax.map(one, args, batch_size=chunk)
+    return jax.vmap(one)(args)

@@ -166,3 +166,14 @@ def test_equalities_hold_after_projection(x64, dense_scene, rng):
     np.testing.assert_allclose(xi[:, :11] @ basis.W[0], 0.0, atol=1e-8)
     np.testing.assert_allclose(xi[:, :11] @ basis.Wd[0], 10.0, atol=1e-8)
     np.testing.assert_allclose(xi[:, 11:] @ basis.Wd[-1], 0.0, atol=1e-8)
+
+
+def test_chunked_batch_equals_unchunked(x64, dense_scene, rng):
+    from .conftest import random_behaviours
+
+    p = random_behaviours(rng, 10, lanes=(-7, 7))
+    xs = BehaviouralQP().solve(jnp.asarray(p), jnp.asarray(dense_scene.ego))
+    whole = project_batch(ProjectionSolver(ProjectionConfig(iterations=15)), xs, dense_scene)
+    parts = project_batch(ProjectionSolver(ProjectionConfig(iterations=15, chunk_size=4)), xs, dense_scene)
+    np.testing.assert_allclose(parts.xi, whole.xi, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(parts.history.total, whole.history.total, rtol=1e-10, atol=1e-10)

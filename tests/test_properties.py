@@ -8,11 +8,12 @@ strategies' own promises). Verification run (``-m verification``): more examples
 QP's KKT conditions and of what the projection does on feasible problems.
 
 Measured facts behind the verification properties (100 iterations, float64):
-* A feasible anchor is left exactly where it is (residual 0 at every iterate).
+* A feasible anchor is left where it is (residual <= 1e-13 at every iterate, |xi - xi*|
+  <= 3e-13, in 600 cruise scenes; exactly 0 away from the v_max boundary).
 * Without obstacles (a convex problem) the residual at iteration 100 never exceeded the
-  one at iteration 0 by more than 2e-7 (thousands of targeted examples; the excess comes
-  from speeds in (0, 1e-6] m/s, which the velocity step treats as violations, see
-  VELOCITY_ARTIFACT).
+  one at iteration 0 by more than 2e-7 (about 5000 examples, a third of them targeted at
+  the ratio; the excess came from speeds in (0, 1e-6] m/s, which the velocity step counts
+  as violations, see VELOCITY_ARTIFACT).
 * With obstacles the residual is *not* monotone and can end higher than it started, even
   where a feasible trajectory exists: COUNTEREXAMPLE_WITH_OBSTACLES (replay it with
   ``scene_from_json``) went 3.05 -> 5.50 at iteration 100 and stays at 5.36 after 3000
@@ -65,8 +66,12 @@ NUM_P = 8
 # speeds in (0, VELOCITY_ARTIFACT] m/s have no direction for the velocity step, which then
 # projects onto (v_min, 0) = (0, 0): c_res counts them although |v| <= v_max holds
 VELOCITY_ARTIFACT = 1e-6
-# residual slack for that: at most 1e-6 m/s at each of the 100 samples
-ARTIFACT_SLACK = VELOCITY_ARTIFACT * np.sqrt(make_basis().num_samples) * 10
+# residual slack for that: at most 1e-6 m/s at each of the 100 samples is a norm of 1e-5;
+# ten times that, as the artefact can persist over a few iterates
+ARTIFACT_SLACK = 10 * VELOCITY_ARTIFACT * np.sqrt(make_basis().num_samples)
+# rounding: a cruise at exactly v_max evaluates to v_max + 1e-14 (measured c_res 8.8e-14,
+# |xi - xi*| 2.8e-13 after 100 iterations)
+ROUNDING = 1e-9
 
 COUNTEREXAMPLE_WITH_OBSTACLES = {
     "name": "hyp-two-lane-zero-speed-cruise", "lanes": {"lower": -3.0, "upper": 3.0},
@@ -221,8 +226,8 @@ def test_feasible_anchor_is_a_fixed_point(scene):
     state = _run_anchor(xi_star, scene)
     history = np.asarray(state.history.total)
     if not 0.0 < vx <= VELOCITY_ARTIFACT:
-        assert np.all(history == 0.0), history
-        np.testing.assert_allclose(np.asarray(state.xi), np.asarray(xi_star), rtol=0, atol=1e-9)
+        assert np.max(history) <= ROUNDING, history
+        np.testing.assert_allclose(np.asarray(state.xi), np.asarray(xi_star), rtol=0, atol=ROUNDING)
     else:  # the creeping-speed artefact: a tiny, bounded nudge
         assert np.max(history) <= ARTIFACT_SLACK
 
@@ -235,9 +240,9 @@ def test_feasible_qp_output_is_a_fixed_point(spec):
     state = _run_jit(jnp.asarray(spec.behaviour[0]), spec.scene)
     history = np.asarray(state.history.total)
     if history[0] == 0.0:
-        assert np.all(history == 0.0), history
+        assert np.max(history) <= ROUNDING, history
         xi_star = BehaviouralQP().solve(jnp.asarray(spec.behaviour[0]), jnp.asarray(spec.scene.ego))
-        np.testing.assert_allclose(np.asarray(state.xi), np.asarray(xi_star), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(state.xi), np.asarray(xi_star), rtol=0, atol=ROUNDING)
     assert np.all(np.isfinite(history))
 
 
