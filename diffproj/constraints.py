@@ -54,8 +54,12 @@ def velocity_residual(xd, yd, v_min, v_max):
     """Residual of the speed bound v_min <= ||(xd, yd)|| <= v_max, shapes (num,)."""
     ok, inv_s = _safe_inverse_norm(xd, yd)
     shrink = 1.0 - jnp.clip(1.0, v_min * inv_s, v_max * inv_s)  # 1 - clip(s, lo, hi) / s
-    rx = jnp.where(ok, xd * shrink, xd - v_min)
-    ry = jnp.where(ok, yd * shrink, yd)
+    if v_min > 0:  # no direction: project onto the lower bound along +x
+        rx = jnp.where(ok, xd * shrink, xd - v_min)
+        ry = jnp.where(ok, yd * shrink, yd)
+    else:  # a (near-)zero velocity satisfies 0 <= |v| <= v_max
+        rx = jnp.where(ok, xd * shrink, 0.0)
+        ry = jnp.where(ok, yd * shrink, 0.0)
     return rx, ry
 
 

@@ -27,7 +27,7 @@ import pytest
 from diffproj.basis import make_basis
 from diffproj.config import ProjectionConfig
 from diffproj.projection import ProjectionSolver
-from diffproj.scene import builtin_scenes, make_scene
+from diffproj.scene import Scene, builtin_scenes, make_scene
 from diffproj.tolerances import tolerances_for
 from verify.gradcheck import (
     DirectionalCheck,
@@ -148,7 +148,7 @@ def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
     assert np.max(check.directional.rel_error) <= tol, check.directional.rel_error
 
 
-def _on_top_of_the_ego_scene(k: int = 40) -> tuple:
+def _on_top_of_the_ego_scene(k: int = 40) -> Scene:
     """A parked car exactly where the QP trajectory for P is at sample k (t = k * 15/99 s)."""
     ego = (10.0, 0.0, 0.0, 0.0)
     basis = make_basis()
@@ -200,16 +200,17 @@ def test_on_top_scene_really_is_degenerate(x64):
     assert np.max(np.abs(pos - scene.obstacles[0, :2])) < 1e-12
 
 
-def test_checkpoint_gives_the_same_gradient(x64):
+@pytest.mark.parametrize("loss_name", sorted(LOSSES))
+def test_checkpoint_gives_the_same_gradient(x64, loss_name):
     scene = SCENES["two-lane"]
     z, expert = jnp.asarray(_z()), jnp.asarray(_expert())
     plain = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
     remat = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS, checkpoint=True))
-    vg = compiled_value_and_grad(rec_z, 3)
+    vg = compiled_value_and_grad(LOSSES[loss_name], 3)
     v0, g0 = vg(z, scene, expert, plain)
     v1, g1 = vg(z, scene, expert, remat)
-    # rematerialisation may fuse differently, so equal up to rounding (measured: 3e-14 abs
-    # on a gradient of norm ~40, 10 iterations)
+    # rematerialisation may fuse differently, so equal up to rounding (measured: 2.3e-13
+    # abs on gradients of norm ~30 to ~60, 10 iterations)
     assert float(v1) == pytest.approx(float(v0), rel=1e-13)
     g0, g1 = np.asarray(g0), np.asarray(g1)
     np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-11 * np.max(np.abs(g0)))
@@ -258,3 +259,22 @@ def test_gradient_matches_finite_differences_long(loss_name):
     assert len(checked) >= 3, (checked, skipped, zero)
     bad = {k: v for k, v in checked.items() if max(v) > tol}
     assert not bad, (bad, skipped)
+
+
+@pytest.mark.verification
+@pytest.mark.xfail(strict=True, reason="diffproj bug: float32 forward-mode (jvp) tangents overflow to NaN "
+                                       "through 100 ADMM iterations when an obstacle rides on the ego; "
+                                       "reverse mode and float64 stay finite")
+def test_forward_mode_finite_float32_obstacle_on_the_ego():
+    scene = make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.0, 0.0, 0.0), obstacles=[(0.0, 0.0, 10.0, 0.0)])
+    solver = ProjectionSolver(ProjectionConfig())
+    p = jnp.array([10.0, 10.0, 10.0, 10.0, 0.0, 0.0, 0.0, 0.0], jnp.float32)
+
+    def history(p):
+        return solver.run(solver.qp.solve(p, jnp.asarray(scene.ego, p.dtype)), scene).history.total
+
+    with jax.enable_x64(False):
+        grad = jax.jit(jax.grad(lambda q: jnp.sum(history(q))))(p)
+        _, tangent = jax.jit(lambda q: jax.jvp(history, (q,), (jnp.ones_like(q),)))(p)
+    assert np.all(np.isfinite(np.asarray(grad)))  # reverse mode: finite
+    assert np.all(np.isfinite(np.asarray(tangent))), np.asarray(tangent)  # forward mode: NaN (the bug)

@@ -177,3 +177,10 @@ def test_chunked_batch_equals_unchunked(x64, dense_scene, rng):
     parts = project_batch(ProjectionSolver(ProjectionConfig(iterations=15, chunk_size=4)), xs, dense_scene)
     np.testing.assert_allclose(parts.xi, whole.xi, rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(parts.history.total, whole.history.total, rtol=1e-10, atol=1e-10)
+
+
+def test_creeping_speed_is_not_a_violation():
+    rx, ry = velocity_residual(jnp.array([5e-7, 0.0]), jnp.array([0.0, 0.0]), 0.0, 30.0)
+    assert float(jnp.max(jnp.abs(rx))) == 0.0 and float(jnp.max(jnp.abs(ry))) == 0.0
+    rx, _ = velocity_residual(jnp.array([0.0]), jnp.array([0.0]), 0.5, 30.0)
+    assert float(rx[0]) == pytest.approx(-0.5)  # below v_min: pushed to v_min along +x

@@ -100,6 +100,7 @@ def _run(p, scene, solver=SOLVER):
 
 _run_jit = jax.jit(lambda p, scene: _run(p, scene))
 _run_anchor = jax.jit(lambda xi_star, scene: SOLVER.run(xi_star, scene))
+_residual_total = jax.jit(lambda xi, scene: SOLVER.residuals(xi, scene).total)
 
 
 def _cruise_coefficients(vx: float) -> np.ndarray:
@@ -178,7 +179,7 @@ def test_cruise_scenes_have_a_feasible_witness(scene):
         mats = qp_matrices()
         b = np.asarray(BehaviouralQP().rhs(jnp.asarray(scene.ego)))
         np.testing.assert_allclose(mats.A @ xi, b, atol=1e-9)
-        total = float(ProjectionSolver().residuals(jnp.asarray(xi), scene).total)
+        total = float(_residual_total(jnp.asarray(xi), scene))
     assert total <= ARTIFACT_SLACK, total
 
 

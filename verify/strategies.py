@@ -13,6 +13,11 @@ move in [-3, 3] m about the road centre, a four-lane one in [-7, 7] m (outermost
 centre +- 1 m); the ego sits anywhere in that band, so lanes = (-h - e, h - e) for a road
 offset e in [-h, h]. Neighbours sit on the road, -60..100 m ahead, at 0..30 m/s.
 
+Public strategies: ``scenes`` (any scene, corners included), ``feasible_scenes`` (the
+t = 0 state satisfies every constraint), ``cruise_scenes`` (the whole problem is feasible:
+driving straight on at the current speed collides with nothing), ``behaviours`` (inputs
+p) and ``scene_specs`` (a scene with inputs matched to its lanes).
+
 Adversarial corners (drawn about half of the time, via ``st.one_of``):
   zero-speed (ego at rest, zero acceleration), zero-acceleration, duplicate obstacles,
   oncoming (an obstacle ahead moving backwards at 15-40 m/s), and, only when infeasible
@@ -53,10 +58,18 @@ _OBSTACLE_CORNERS = {"duplicates": 2, "oncoming": 1, "obstacle-at-ego": 1, "over
 # printable wrappers
 
 
-def _spec_json(name: str, scene: Scene, behaviour=None) -> str:
+def _plain_spec(name: str, scene: Scene, behaviour=None) -> SceneSpec:
+    """SceneSpec of float64 NumPy arrays; behaviour p (2m,) or (B, 2m) becomes (B, 2m)."""
     plain = Scene(*(np.asarray(a, dtype=np.float64) for a in scene))
-    beh = None if behaviour is None else np.asarray(behaviour, dtype=np.float64).reshape(-1, np.shape(behaviour)[-1])
-    return json.dumps(scene_to_json(SceneSpec(name=name, scene=plain, behaviour=beh)))
+    beh = None
+    if behaviour is not None:
+        beh = np.asarray(behaviour, dtype=np.float64)
+        beh = beh.reshape(-1, beh.shape[-1])
+    return SceneSpec(name=name, scene=plain, behaviour=beh)
+
+
+def _spec_json(name: str, scene: Scene, behaviour=None) -> str:
+    return json.dumps(scene_to_json(_plain_spec(name, scene, behaviour)))
 
 
 class GeneratedScene(Scene):
@@ -72,9 +85,8 @@ class GeneratedScene(Scene):
         return scene_to_json(self.spec())
 
     def spec(self, behaviour=None) -> SceneSpec:
-        plain = Scene(*(np.asarray(a, dtype=np.float64) for a in self))
-        beh = None if behaviour is None else np.asarray(behaviour, dtype=np.float64).reshape(-1, np.shape(behaviour)[-1])
-        return SceneSpec(name=self.name, scene=plain, behaviour=beh)
+        """As a ``SceneSpec`` (float64), optionally with inputs p (2m,) or (B, 2m)."""
+        return _plain_spec(self.name, self, behaviour)
 
     def __repr__(self) -> str:
         return _spec_json(self.name, self)
