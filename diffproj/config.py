@@ -133,6 +133,8 @@ class ProjectionConfig(_ConfigMixin):
     checkpoint: bool = _f(False, "-", "rematerialise each iteration in reverse mode (memory)")
     chunk_size: int = _f(0, "-", "project_batch works through larger batches this many at a time "
                                  "(0 = all at once)")
+    rho_schedule: tuple = _f((), "-", "factors on all four penalties, applied in equal shares of the "
+                                      "iterations (continuation); () keeps rho fixed")
 
     def __post_init__(self) -> None:
         cls = type(self)
@@ -151,6 +153,14 @@ class ProjectionConfig(_ConfigMixin):
                  f"must be an integer >= 0, got {self.iterations!r}")
         _require(isinstance(self.checkpoint, bool), cls, "checkpoint",
                  f"must be a bool, got {self.checkpoint!r}")
+        if isinstance(self.rho_schedule, list):
+            object.__setattr__(self, "rho_schedule", tuple(self.rho_schedule))
+        _require(isinstance(self.rho_schedule, tuple) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            for v in self.rho_schedule), cls, "rho_schedule",
+            f"must be a tuple of positive numbers, got {self.rho_schedule!r}")
+        _require(len(self.rho_schedule) <= max(self.iterations, 1), cls, "rho_schedule",
+                 "cannot have more levels than iterations")
         _require(isinstance(self.chunk_size, int) and not isinstance(self.chunk_size, bool)
                  and self.chunk_size >= 0, cls, "chunk_size",
                  f"must be an integer >= 0, got {self.chunk_size!r}")

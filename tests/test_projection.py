@@ -184,3 +184,22 @@ def test_creeping_speed_is_not_a_violation():
     assert float(jnp.max(jnp.abs(rx))) == 0.0 and float(jnp.max(jnp.abs(ry))) == 0.0
     rx, _ = velocity_residual(jnp.array([0.0]), jnp.array([0.0]), 0.5, 30.0)
     assert float(rx[0]) == pytest.approx(-0.5)  # below v_min: pushed to v_min along +x
+
+
+def test_rho_schedule_runs_levels_in_sequence(x64, easy_scene):
+    """A schedule equals running each level by hand with rescaled duals."""
+    xs = BehaviouralQP().solve(jnp.asarray(CONVERGING[0]), jnp.asarray(easy_scene.ego))
+    sched = ProjectionSolver(ProjectionConfig(iterations=20, rho_schedule=(0.1, 1.0)))
+    st = sched.run(xs, easy_scene)
+    assert st.history.total.shape == (21,)
+    lo = ProjectionSolver(ProjectionConfig(iterations=10, rho_obstacle=10.0, rho_velocity=10.0,
+                                           rho_acceleration=10.0, rho_lane=10.0)).run(xs, easy_scene)
+    from diffproj.projection import Duals
+
+    hi = ProjectionSolver(ProjectionConfig(iterations=10)).run(
+        xs, easy_scene, xi0=lo.xi, dual0=Duals(*(d * 0.1 for d in lo.dual)))
+    np.testing.assert_allclose(st.xi, hi.xi, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(st.history.total[:11], lo.history.total, atol=1e-12)
+    with pytest.raises(ValueError, match="rho_schedule"):
+        ProjectionConfig(rho_schedule=(1.0, -2.0))
+    assert ProjectionConfig.from_dict({"rho_schedule": [0.1, 1.0]}).rho_schedule == (0.1, 1.0)
