@@ -355,7 +355,9 @@ class ProjectionSolver(eqx.Module):
         elif lam0 is not None:
             u0 = self._lift(jnp.asarray(lam0, dtype).reshape(2, n), prob, dtype)
         else:
-            u0 = jax.tree_util.tree_map(lambda a: a + 0.0 * c0[0, 0], self.zero_duals(dtype))
+            # derived from c0 (not fresh constants) so that the carry has the same type as
+            # the scan's output under shard_map, where the batch axis is "varying"
+            u0 = jax.tree_util.tree_map(lambda a: a + jnp.zeros_like(c0[0, 0]), self.zero_duals(dtype))
         step = functools.partial(self._step, prob)
         (c, u), hist = _scan(step, (c0, u0), num_iter, self.config.checkpoint)
         _, _, pos, vel, acc = self._blocks(c)

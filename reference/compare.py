@@ -194,24 +194,25 @@ def _print_summary(summary: dict[str, Any]) -> None:
         return (f"  {name:26s} median {stats['median']:10.3e}  p95 {stats['p95']:10.3e}  "
                 f"max {stats['max']:10.3e} {unit}")
 
+    def throughput(s, what):
+        if s["throughput_ratio"] is not None:
+            print(f"  JAX batched time per {what} {s['jax_time_s']:.3e} s -> throughput ratio "
+                  f"{s['throughput_ratio']:.0f}x")
+
     print(f"scenes: {summary['scenes']}, samples: {summary['samples']}")
     for key, title in (("qp_osqp", "QP: JAX vs OSQP"), ("qp_clarabel", "QP: JAX vs Clarabel")):
         s = summary[key]
         print(title)
         print(row("solution distance (rel)", s["distance"]))
         print(row("reference time per QP", s["time_s"], "s"))
-        if s["throughput_ratio"] is not None:
-            print(f"  JAX batched time per QP {s['jax_time_s']:.3e} s -> throughput ratio "
-                  f"{s['throughput_ratio']:.0f}x")
+        throughput(s, "QP")
     s = summary["socp"]
     print("Obstacle-free projection: JAX vs Clarabel SOCP (global optimum)")
-    print(row("solution distance (rel)", s["distance"]))
-    print(row("objective gap (rel)", s["objective_gap"]))
-    print(row("JAX constraint violation", s["jax_violation"]))
+    for label, key in (("solution distance (rel)", "distance"), ("objective gap (rel)", "objective_gap"),
+                       ("JAX constraint violation", "jax_violation")):
+        print(row(label, s[key]))
     print(row("reference time per problem", s["time_s"], "s"))
-    if s["throughput_ratio"] is not None:
-        print(f"  JAX batched time per projection {s['jax_time_s']:.3e} s -> throughput ratio "
-              f"{s['throughput_ratio']:.0f}x")
+    throughput(s, "projection")
     s = summary["ipopt"]
     print("Projection with obstacles: JAX vs Ipopt")
     print(f"  Ipopt cold start solved {s['cold_success']} of {summary['samples']}; "

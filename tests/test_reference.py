@@ -306,17 +306,20 @@ OBSTACLE_FREE_SCENES = [
 ]
 
 
+def _draw_and_project(scene, rng, speeds, offsets, iterations):
+    """Five anchors from behaviours drawn in the given ranges, and their JAX projections."""
+    P = np.stack([np.concatenate([rng.uniform(*speeds, 4), rng.uniform(*offsets, 4)]) for _ in range(5)])
+    xs = _anchors(scene, P)
+    return xs, np.asarray(_project(ProjectionSolver(CFG), jnp.asarray(xs), scene, iterations))
+
+
 @pytest.fixture(scope="module")
 def obstacle_free_cases(x64_module):
     """Per scene: anchors (high speeds and out-of-lane offsets), SOCP optima, JAX answers."""
     rng = np.random.default_rng(11)
-    solver = ProjectionSolver(CFG)
     cases = []
     for scene in OBSTACLE_FREE_SCENES:
-        P = np.stack([np.concatenate([rng.uniform(0.3, 40.3, 4), rng.uniform(-9.0, 9.0, 4)])
-                      for _ in range(5)])
-        xs = _anchors(scene, P)
-        xj = np.asarray(_project(solver, jnp.asarray(xs), scene, OBSTACLE_FREE_ITERATIONS))
+        xs, xj = _draw_and_project(scene, rng, (0.3, 40.3), (-9.0, 9.0), OBSTACLE_FREE_ITERATIONS)
         for x, j in zip(xs, xj):
             cases.append(dict(scene=scene, xi_star=x, jax=j, socp=solve_projection_socp(x, scene, CFG)))
     return cases
@@ -366,13 +369,9 @@ NONCONVEX_SCENES = [
 def nonconvex_cases(x64_module):
     """Per scene 5 anchors: JAX answer, Ipopt cold start (from xi*), Ipopt warm (from JAX)."""
     rng = np.random.default_rng(3)
-    solver = ProjectionSolver(CFG)
     cases = []
     for scene in NONCONVEX_SCENES:
-        P = np.stack([np.concatenate([rng.uniform(5.0, 25.0, 4), rng.uniform(-6.0, 6.0, 4)])
-                      for _ in range(5)])
-        xs = _anchors(scene, P)
-        xj = np.asarray(_project(solver, jnp.asarray(xs), scene, NONCONVEX_ITERATIONS))
+        xs, xj = _draw_and_project(scene, rng, (5.0, 25.0), (-6.0, 6.0), NONCONVEX_ITERATIONS)
         for x, j in zip(xs, xj):
             cases.append(dict(
                 scene=scene, xi_star=x, jax=j,
