@@ -1,7 +1,9 @@
-"""Command line: ``diffproj plan``.
+"""Command line: ``diffproj plan | bench | report | render``.
 
-Each subcommand reads scenes in the shared JSON format. Results can be written as JSON,
-incrementally (after every scene, atomically), so an interrupted run keeps what it had.
+``plan`` reads scenes in the shared JSON format; ``bench`` drives highway-env episodes and
+appends one record per episode; ``report`` plots a bench directory; ``render`` films one
+episode. Results are written incrementally and atomically, so an interrupted run keeps what
+it had.
 """
 
 from __future__ import annotations
@@ -101,6 +103,100 @@ def _plan_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _planner_names() -> tuple[str, ...]:
+    from .planners import PLANNER_NAMES
+
+    return PLANNER_NAMES
+
+
+def _settings(args: argparse.Namespace):
+    from .bench.runner import BenchSettings
+    from .sim.config import get_preset
+
+    return BenchSettings(preset=get_preset(args.preset), traffic=args.traffic, batch=args.batch,
+                         iterations=args.iterations, duration=args.duration, dtype=args.dtype)
+
+
+def _bench_command(args: argparse.Namespace) -> int:
+    _set_dtype(args.dtype)
+    from .bench.records import RecordFileError
+    from .bench.runner import jobs_for, run_bench
+    from .bench.summary import format_table, summarise
+
+    settings = _settings(args)
+    episodes = args.episodes or settings.preset.episodes
+    jobs = jobs_for(args.planner, args.lanes, args.density, episodes, args.seed)
+    try:
+        records = run_bench(jobs, settings, args.out, progress=not args.quiet)
+    except (ValueError, RecordFileError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(summarise(records)))
+    print(f"records: {args.out}/episodes.jsonl; summary: {args.out}/summary.json, summary.csv")
+    return 0
+
+
+def _report_command(args: argparse.Namespace) -> int:
+    from .bench.records import RecordFileError
+    from .bench.report import make_report
+
+    try:
+        paths = make_report(args.directory, out=args.out)
+    except (ValueError, FileNotFoundError, RecordFileError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
+
+
+def _render_command(args: argparse.Namespace) -> int:
+    _set_dtype(args.dtype)
+    from .bench.render import render_episode
+    from .bench.runner import build_planner
+
+    settings = _settings(args)
+    planner = build_planner(args.planner, settings, args.lanes, args.density)
+    try:
+        result = render_episode(planner, settings.sim(args.lanes, args.density), args.seed, args.out)
+    except (ValueError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{result['path']}: {result['frames']} frames, collided={result['collided']}, "
+          f"mean speed {result['mean_speed']:.2f} m/s")
+    return 0
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
+def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool) -> None:
+    nargs = "+" if multiple else None
+    p.add_argument("--planner", nargs=nargs, choices=_planner_names(), required=True,
+                   help="planner(s): " + ", ".join(_planner_names()))
+    p.add_argument("--lanes", nargs=nargs, type=int, choices=(2, 4), default=[4] if multiple else 4,
+                   help="road type(s): 2 or 4 lanes (default 4)")
+    p.add_argument("--density", nargs=nargs, type=_positive_float, default=[1.5] if multiple else 1.5,
+                   help="highway-env vehicles_density value(s), 1.0-3.0 (default 1.5)")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i (default 0)")
+    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu",
+                   help="cpu: short episodes sized for 2 cores; paper: the full protocol (default cpu)")
+    p.add_argument("--traffic", choices=("protocol", "upstream"), default="protocol",
+                   help="protocol: the paper's slow traffic; upstream: plain highway-v0 (default protocol)")
+    p.add_argument("--batch", type=_positive_int, default=None, help="samples per step (default: preset's)")
+    p.add_argument("--iterations", type=_positive_int, default=None,
+                   help="projection iterations (default: preset's)")
+    p.add_argument("--duration", type=_positive_float, default=None, help="episode length in s (default: preset's)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="diffproj", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -114,6 +210,24 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--json", help="write results here (one object per scene, keyed by name)")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.set_defaults(func=_plan_command)
+
+    bench = sub.add_parser("bench", help="drive highway-env episodes; resumable JSONL records and a summary")
+    _add_driving_options(bench, multiple=True)
+    bench.add_argument("--episodes", type=_positive_int, default=None,
+                       help="episodes per planner, road and density (default: preset's, cpu 10)")
+    bench.add_argument("--out", default="results/bench", help="output directory (default results/bench)")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.set_defaults(func=_bench_command)
+
+    report = sub.add_parser("report", help="plots (the paper's Fig. 5) from a bench directory")
+    report.add_argument("directory", help="a directory written by diffproj bench")
+    report.add_argument("--out", default=None, help="where to put the figures (default: the directory)")
+    report.set_defaults(func=_report_command)
+
+    render = sub.add_parser("render", help="film one episode with the planned trajectories drawn on it")
+    _add_driving_options(render, multiple=False)
+    render.add_argument("--out", default="episode.gif", help="output .gif or .mp4 (default episode.gif)")
+    render.set_defaults(func=_render_command)
     return parser
 
 

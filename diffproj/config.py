@@ -173,12 +173,14 @@ class SelectionConfig(_ConfigMixin):
     top_k: int = _f(10, "-", "keep this many lowest-residual samples")
     speed_weight: float = _f(0.001, "s/m", "weight of ||xd - v_des|| in the meta-cost")
     v_des: float = _f(20.0, "m/s", "default desired speed when a scene gives none")
+    feasible_residual: float = _f(0.01, "m", "samples with c_res at most this also compete on the "
+                                              "meta-cost (0 keeps only the top-k)")
 
     def __post_init__(self) -> None:
         cls = type(self)
         _require(isinstance(self.top_k, int) and self.top_k >= 1, cls, "top_k",
                  f"must be an integer >= 1, got {self.top_k!r}")
-        for name in ("speed_weight", "v_des"):
+        for name in ("speed_weight", "v_des", "feasible_residual"):
             _finite_number(cls, name, getattr(self, name))
             _require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
 

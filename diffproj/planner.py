@@ -67,7 +67,15 @@ class Planner(eqx.Module):
         behaviours = jnp.asarray(behaviours)
         scene = scene.astype(behaviours.dtype)
         xi_star = self.qp.solve(behaviours, scene.ego)
-        state = project_batch(self.solver, xi_star, scene, lam0, iterations=iterations)
+        return self.plan_anchors(scene, xi_star, lam0, iterations=iterations)
+
+    def plan_anchors(self, scene: Scene, xi_star, lam0=None, xi0=None,
+                     iterations: int | None = None) -> PlanResult:
+        """Project anchors xi* (B, 2n) that came from any source (the behavioural QP, a
+        goal QP, a shifted previous plan) and select one. Pure; dtype follows ``xi_star``."""
+        xi_star = jnp.asarray(xi_star)
+        scene = scene.astype(xi_star.dtype)
+        state = project_batch(self.solver, xi_star, scene, lam0, xi0, iterations=iterations)
         sel = select(state.xi, state.history.total[..., -1], scene.v_des, self.config.selection,
                      self.config.basis)
         return PlanResult(xi_star=xi_star, xi=state.xi, lam=state.lam, history=state.history,

@@ -1,7 +1,10 @@
 """Meta-cost and selection among projected samples (paper eq. 5).
 
 c_m(xi) = c_res(xi) + w ||Wd c_x - v_des||: among the ``top_k`` samples with the lowest
-constraint residual, pick the one with the lowest meta-cost.
+constraint residual, and every sample whose residual is at most ``feasible_residual``, pick
+the one with the lowest meta-cost. The second set matters when many samples are feasible:
+top-k alone would break the tie at residual 0 by sample index (for a grid, the slowest
+speeds), not by the meta-cost.
 """
 
 from __future__ import annotations
@@ -44,5 +47,6 @@ def select(xi, residual_total, v_des, config: SelectionConfig = SelectionConfig(
     _, top = jax.lax.top_k(-residual_total, k)
     cost_all = meta_cost(xi, residual_total, v_des, config, basis_config)
     in_top = jnp.zeros(xi.shape[0], bool).at[top].set(True)
+    in_top = in_top | (residual_total <= config.feasible_residual)
     cost = jnp.where(in_top, cost_all, jnp.inf)
     return Selection(index=jnp.argmin(cost), top=top, cost=cost)

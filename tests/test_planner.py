@@ -41,6 +41,23 @@ def test_selection_prefers_low_residual_then_speed():
     assert np.isinf(np.asarray(sel.cost)[1])
 
 
+def test_selection_breaks_ties_among_feasible_samples_by_meta_cost():
+    from diffproj.basis import make_basis
+
+    n = 11
+    ramp = np.arange(n) / (n - 1) * make_basis().horizon
+    speeds = [4.0, 6.0, 8.0, 10.0, 20.0, 30.0]
+    xi = np.zeros((len(speeds), 2 * n))
+    for i, v in enumerate(speeds):
+        xi[i, :n] = v * ramp
+    residual = np.full(len(speeds), 0.005)  # all feasible: top-2 alone keeps samples 0 and 1
+    sel = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(top_k=2))
+    assert int(sel.index) == 4
+    strict = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0),
+                    SelectionConfig(top_k=2, feasible_residual=0.0))
+    assert int(strict.index) == 1
+
+
 def test_controls_of_straight_and_turning_paths(x64):
     from diffproj.basis import make_basis
 
@@ -72,7 +89,8 @@ def test_plan_end_to_end(easy_scene):
     assert out.xi.shape == (B, 22) and out.xi.dtype == jnp.float32
     assert out.history.total.shape == (B, 21)
     idx = int(out.selection.index)
-    assert float(out.residual.total[idx]) <= float(np.sort(np.asarray(out.residual.total))[planner.config.selection.top_k - 1])
+    kth = float(np.sort(np.asarray(out.residual.total))[planner.config.selection.top_k - 1])
+    assert float(out.residual.total[idx]) <= max(kth, planner.config.selection.feasible_residual)
     assert np.all(np.isfinite(np.asarray(out.chosen)))
 
 

@@ -1,0 +1,1 @@
+"""Benchmark harness: episodes for planners x road types x densities, records, summaries."""

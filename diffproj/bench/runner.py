@@ -1,0 +1,155 @@
+"""``diffproj bench``: episodes for every planner x road x density x seed, resumable.
+
+Episode i of a run with ``--seed S`` resets highway-env with seed S + i, for every planner,
+so all planners meet the same traffic configurations. Records go to ``DIR/episodes.jsonl``
+as each episode ends (``records.append_record``); ``DIR/run.json`` holds the settings, and a
+re-run with the same settings skips the episodes already recorded. Summaries are rewritten
+atomically after every episode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, NamedTuple, Sequence
+
+from ..config import PlannerConfig
+from ..io import atomic_write_json
+from ..sim.config import Preset, SimConfig, get_preset, projection_for
+from .records import append_record, read_records
+from .summary import summarise, write_summary
+
+
+class Job(NamedTuple):
+    planner: str
+    lanes: int
+    density: float
+    seed: int
+
+    @property
+    def key(self) -> tuple:
+        return (self.planner, int(self.lanes), float(self.density), int(self.seed))
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """What defines a benchmark run's results (stored in ``run.json``)."""
+
+    preset: Preset
+    traffic: str = "protocol"
+    batch: int | None = None  # None: the preset's
+    iterations: int | None = None
+    duration: float | None = None  # s; None: the preset's
+    dtype: str = "float32"
+
+    def sim(self, lanes: int, density: float) -> SimConfig:
+        changes: dict[str, Any] = {"lanes": int(lanes), "vehicles_density": float(density), "traffic": self.traffic}
+        if self.duration is not None:
+            changes["duration"] = float(self.duration)
+        return self.preset.sim.replace(**changes)
+
+    @property
+    def planner_batch(self) -> int:
+        return self.batch or self.preset.batch
+
+    @property
+    def planner_iterations(self) -> int:
+        return self.iterations or self.preset.iterations
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"preset": self.preset.to_dict(), "traffic": self.traffic, "batch": self.planner_batch,
+                "iterations": self.planner_iterations, "duration": self.duration, "dtype": self.dtype}
+
+    def fingerprint(self) -> str:
+        text = json.dumps(self.to_dict(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def jobs_for(planners: Sequence[str], lanes: Sequence[int], densities: Sequence[float], episodes: int,
+             seed: int) -> list[Job]:
+    """Every (planner, lanes, density, seed) combination, seeds seed .. seed + episodes - 1."""
+    return [Job(p, int(l), float(d), int(seed) + i) for l in lanes for d in densities for p in planners
+            for i in range(episodes)]
+
+
+def planner_config(settings: BenchSettings, lanes: int, density: float) -> PlannerConfig:
+    sim = settings.sim(lanes, density)
+    return PlannerConfig(projection=projection_for(sim, iterations=settings.planner_iterations),
+                         selection=PlannerConfig().selection.replace(v_des=sim.v_des))
+
+
+def build_planner(name: str, settings: BenchSettings, lanes: int, density: float):
+    from ..planners import make_planner
+
+    planner = make_planner(name, planner_config(settings, lanes, density), settings.planner_batch,
+                           mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype)
+    planner.warm_up()  # compile now, so that planning times are not dominated by it
+    return planner
+
+
+def run_job(job: Job, settings: BenchSettings, planner=None) -> dict[str, Any]:
+    """One episode's record; pure in (job, settings) apart from its ``timing`` entry."""
+    from ..sim.episode import run_episode
+
+    planner = planner or build_planner(job.planner, settings, job.lanes, job.density)
+    record = run_episode(planner, settings.sim(job.lanes, job.density), job.seed)
+    return {"planner": job.planner, "lanes": job.lanes, "density": job.density, "preset": settings.preset.name,
+            "traffic": settings.traffic, "settings_id": settings.fingerprint(),
+            "planner_settings": planner.describe()} | record
+
+
+def check_run_file(out: Path, settings: BenchSettings) -> None:
+    """Write ``run.json``, or refuse when ``out`` holds results made with other settings."""
+    run_file = out / "run.json"
+    mine = settings.to_dict() | {"settings_id": settings.fingerprint()}
+    if run_file.exists():
+        theirs = json.loads(run_file.read_text())
+        if theirs.get("settings_id") != mine["settings_id"]:
+            raise ValueError(f"{out} holds results made with other settings (preset/batch/iterations/"
+                             f"traffic/duration/dtype): {json.dumps(theirs, sort_keys=True)}; "
+                             "use another --out directory")
+        return
+    atomic_write_json(run_file, mine)
+
+
+def run_bench(jobs: Iterable[Job], settings: BenchSettings, out: str | Path, *, progress: bool = True,
+              executor: Callable | None = None) -> list[dict[str, Any]]:
+    """Run the jobs not yet recorded in ``out``; returns all records for these jobs."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    check_run_file(out, settings)
+    path = out / "episodes.jsonl"
+    records = read_records(path, repair=True)
+    done = {Job(r["planner"], r["lanes"], r["density"], r["seed"]).key for r in records}
+    jobs = list(jobs)
+    todo = [j for j in jobs if j.key not in done]
+    if len(todo) < len(jobs):
+        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} episodes already in {path}", file=sys.stderr)
+    planners: dict[tuple, Any] = {}
+    bar = tqdm(total=len(todo), desc="bench", unit="episode", file=sys.stderr, disable=not progress)
+    collisions = 0
+    try:
+        for job in todo:
+            if executor is None:
+                cache_key = (job.planner, job.lanes, job.density)
+                if cache_key not in planners:
+                    planners[cache_key] = build_planner(job.planner, settings, job.lanes, job.density)
+                record = run_job(job, settings, planners[cache_key])
+            else:
+                record = executor(job, settings)
+            append_record(path, record)
+            records.append(record)
+            collisions += int(record["collided"])
+            write_summary(out, summarise(records))
+            bar.set_postfix_str(f"{job.planner} lanes={job.lanes} d={job.density} seed={job.seed} "
+                                f"collisions={collisions}")
+            bar.update(1)
+    finally:
+        bar.close()
+    wanted = {j.key for j in jobs}
+    return [r for r in records if Job(r["planner"], r["lanes"], r["density"], r["seed"]).key in wanted]

@@ -1,0 +1,127 @@
+"""The interface every driving planner implements, and the shared projection machinery.
+
+A planner turns a ``Scene`` (plus the step context) into one chosen trajectory. Planners that
+use the projection (Grid, Batch-MPC, the learned ones) derive from ``ProjectionPlanner`` and
+only say where their anchors come from; they all call the one ``Planner.plan_anchors``.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..config import PlannerConfig
+from ..planner import Planner
+from ..scene import Scene
+from .warm_start import shift_plan
+
+
+class StepContext(NamedTuple):
+    step: int  # planning step index in the episode
+    dt: float  # s until the next planning step
+    displacement: np.ndarray  # (2,) m the ego moved since the previous step (zeros at step 0)
+
+
+class PlanOutput(NamedTuple):
+    xi: np.ndarray  # (2n,) chosen trajectory coefficients, float64
+    candidates: np.ndarray | None  # (B, 2n) the batch it was chosen from (for pictures)
+    residual: float  # constraint residual c_res of the chosen trajectory
+    info: dict[str, Any]
+
+
+class MotionPlanner(abc.ABC):
+    """One driving planner. ``reset`` before each episode; ``plan`` once per policy step."""
+
+    name: ClassVar[str] = "planner"
+
+    def __init__(self, config: PlannerConfig, batch: int, *, dtype: str = "float32") -> None:
+        if batch < 1:
+            raise ValueError(f"{type(self).__name__}: batch must be >= 1, got {batch}")
+        self.config = config
+        self.batch = int(batch)
+        self.dtype = np.dtype(dtype)
+        self.seed = 0
+
+    def reset(self, seed: int) -> None:
+        """Forget the previous episode; ``seed`` fixes any sampling in this one."""
+        self.seed = int(seed)
+
+    @abc.abstractmethod
+    def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
+        """Choose a trajectory for ``scene`` (ego-centred, road frame)."""
+
+    def warm_up(self) -> None:
+        """Plan once on a simple scene (compiles the jitted parts), then forget it."""
+        from ..scene import make_scene
+
+        scene = make_scene(lanes=(-1.0, 13.0), ego=(10.0, 0.0, 0.0, 0.0), obstacles=[(30.0, 0.0, 10.0, 0.0)],
+                           max_obstacles=self.config.projection.max_obstacles)
+        self.plan(scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
+        self.reset(self.seed)
+
+    def describe(self) -> dict[str, Any]:
+        """Settings that define this planner's results (stored with every record)."""
+        return {"name": self.name, "batch": self.batch, "dtype": self.dtype.name,
+                "iterations": self.config.projection.iterations}
+
+
+@eqx.filter_jit
+def _plan_anchors_jit(planner: Planner, scene: Scene, xi_star, xi0):
+    return planner.plan_anchors(scene, xi_star, None, xi0)
+
+
+class ProjectionPlanner(MotionPlanner):
+    """Planners whose samples are anchors projected by the shared solver.
+
+    With ``warm_start`` the last sample of each batch is replaced by the previous step's
+    choice, shifted to the current step (``shift_plan``): the planner can keep a plan it
+    already found instead of rediscovering it from its samples.
+    """
+
+    warm_start: bool = False
+
+    def __init__(self, config: PlannerConfig, batch: int, *, dtype: str = "float32",
+                 warm_start: bool | None = None) -> None:
+        super().__init__(config, batch, dtype=dtype)
+        self.planner = Planner(config)
+        if warm_start is not None:
+            self.warm_start = bool(warm_start)
+        self._previous: np.ndarray | None = None
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self._previous = None
+
+    @abc.abstractmethod
+    def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
+        """(B, 2n) anchors xi* for this step, float64."""
+
+    def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
+        self.planner.validate_inputs(scene, np.zeros((1, self.config.behaviour.num_inputs)),
+                                     require_feasible=False)
+        xi_star = np.array(self.anchors(scene, context), dtype=np.float64)
+        if self.warm_start and self._previous is not None and xi_star.shape[0] > 1:
+            xi_star[-1] = shift_plan(self._previous, context.dt, context.displacement, scene.ego,
+                                     self.config.basis, self.config.behaviour)
+        if not np.all(np.isfinite(xi_star)):
+            raise FloatingPointError(f"{self.name}: non-finite anchors")
+        result = _plan_anchors_jit(self.planner, Scene(*(np.asarray(a, self.dtype) for a in scene)),
+                                   jnp.asarray(xi_star, self.dtype), None)
+        result = jax.device_get(result)
+        xi = np.asarray(result.xi, dtype=np.float64)
+        if not np.all(np.isfinite(xi)):
+            raise FloatingPointError(f"{self.name}: the projection produced non-finite values")
+        index = int(result.selection.index)
+        chosen = xi[index]
+        self._previous = chosen
+        total = np.asarray(result.history.total)[:, -1]
+        return PlanOutput(xi=chosen, candidates=xi, residual=float(total[index]),
+                          info={"index": index, "residual_median": float(np.median(total))})
+
+    def describe(self) -> dict[str, Any]:
+        return super().describe() | {"warm_start": self.warm_start}

@@ -1,0 +1,87 @@
+"""Batch-MPC (Adajania et al. 2022): sample goal states, reach them exactly, then project.
+
+Each sample is a goal (terminal speed v_f, terminal lateral position y_f) on a grid: speeds in
+v_des +- 12 m/s, positions across the lane bounds (25 x 40 = 1000 in the published code). Its
+anchor solves the behavioural tracking cost towards the goal with terminal equalities
+xd(T) = v_f, xdd(T) = 0, y(T) = y_f, yd(T) = 0, ydd(T) = 0 on top of the initial conditions.
+The projection keeps the initial conditions; by default the previous step's plan is carried
+over as one of the samples (its own initialisation, see ``ProjectionPlanner``).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import numpy as np
+
+from .._linalg import kkt_matrix, refined_solve
+from ..basis import make_basis
+from ..config import BasisConfig, BehaviourConfig, ProjectionConfig
+from ..qp import _axis_cost, segment_matrix
+from ..scene import Scene
+from .base import ProjectionPlanner, StepContext
+
+
+@functools.lru_cache(maxsize=8)
+def goal_qp_maps(basis_config: BasisConfig, behaviour_config: BehaviourConfig):
+    """Per axis (goal column (n,), map from the equality right-hand side (n, me))."""
+    basis = make_basis(basis_config)
+    n = basis.num_coefficients
+    S = segment_matrix(basis.num_samples, behaviour_config.num_segments)
+    maps = []
+    for axis in ("x", "y"):
+        Q, L = _axis_cost(basis, S, behaviour_config, axis)
+        if axis == "x":  # x(0), xd(0), xdd(0), xd(T), xdd(T)
+            A = np.stack([basis.W[0], basis.Wd[0], basis.Wdd[0], basis.Wd[-1], basis.Wdd[-1]])
+        else:  # y(0), yd(0), ydd(0), yd(T), y(T), ydd(T)
+            A = np.stack([basis.W[0], basis.Wd[0], basis.Wdd[0], basis.Wd[-1], basis.W[-1], basis.Wdd[-1]])
+        me = A.shape[0]
+        rhs = np.zeros((n + me, 1 + me))
+        rhs[:n, 0] = -L @ np.ones(S.shape[1])  # the same set point in every segment
+        rhs[n:, 1:] = np.eye(me)
+        X = refined_solve(kkt_matrix(Q, A), rhs)
+        maps.append((X[:n, 0], X[:n, 1:]))
+    return maps
+
+
+def goal_anchors(speeds, positions, ego, basis_config: BasisConfig = BasisConfig(),
+                 behaviour_config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:
+    """(B, 2n) anchors reaching terminal speed ``speeds`` (B,) and lateral ``positions`` (B,)."""
+    speeds = np.asarray(speeds, dtype=np.float64)
+    positions = np.asarray(positions, dtype=np.float64)
+    vx, vy, ax, ay = (float(v) for v in np.asarray(ego, dtype=np.float64))
+    (gx, Bx), (gy, By) = goal_qp_maps(basis_config, behaviour_config)
+    zeros = np.zeros_like(speeds)
+    bx = np.stack([zeros, zeros + vx, zeros + ax, speeds, zeros], axis=1)
+    by = np.stack([zeros, zeros + vy, zeros + ay, zeros, positions, zeros], axis=1)
+    cx = speeds[:, None] * gx[None, :] + bx @ Bx.T
+    cy = positions[:, None] * gy[None, :] + by @ By.T
+    return np.concatenate([cx, cy], axis=1)
+
+
+def goal_grid(v_des: float, lower: float, upper: float, batch: int, *, speed_span: float = 12.0,
+              projection: ProjectionConfig = ProjectionConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Terminal (speeds, positions), each (B,), B <= batch, keeping the published 25 : 40 split."""
+    n_speed = max(1, min(batch, int(round(math.sqrt(batch * 25.0 / 40.0)))))
+    n_pos = max(1, batch // n_speed)
+    speeds = np.clip(np.linspace(v_des - speed_span, v_des + speed_span, n_speed), 0.0, projection.v_max)
+    positions = np.linspace(lower, upper, n_pos) if n_pos > 1 else np.array([0.5 * (lower + upper)])
+    sv, pv = np.meshgrid(speeds, positions, indexing="ij")
+    return sv.ravel(), pv.ravel()
+
+
+class BatchMPCPlanner(ProjectionPlanner):
+    name = "batch"
+    warm_start = True
+    speed_span = 12.0  # m/s either side of v_des
+
+    def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
+        lower, upper = (float(v) for v in np.asarray(scene.lanes))
+        speeds, positions = goal_grid(float(np.asarray(scene.v_des)), lower, upper, self.batch,
+                                      speed_span=self.speed_span, projection=self.config.projection)
+        return goal_anchors(speeds, positions, scene.ego, self.config.basis, self.config.behaviour)
+
+    def describe(self) -> dict[str, Any]:
+        return super().describe() | {"speed_span_mps": self.speed_span}

@@ -1,0 +1,179 @@
+"""MPPI (Williams et al. 2017) with covariance adaptation (as in STORM, Bhardwaj et al. 2022).
+
+It samples trajectories directly, without behavioural inputs or the projection. A sample is
+xi = xi_0 + N z, where the columns of N span the null space of the initial-condition
+equalities A xi = b (so every sample starts from the ego's state exactly) and xi_0 is a
+cruise trajectory at the current speed. z ~ N(mu, Sigma) in those coordinates (m).
+
+Cost of a sample (all constraints are penalties, with the projection's residual definitions):
+    w_speed mean((xd - v_des)^2) + w_accel mean(xdd^2 + ydd^2) + w_constraint c_res(xi)
+Each iteration keeps the ``elites`` cheapest samples, weights them by exp(-(c - c_min) / eta)
+with eta = temperature x (mean elite cost - c_min), and moves mean and covariance towards the
+weighted elite statistics: new = (1 - smoothing) old + smoothing estimate, Sigma + floor I.
+The result is the cheaper of the final mean and the best sample seen. The next step starts
+from the shifted previous result with the initial covariance.
+
+Parameters (defaults tuned on the CPU preset's four-lane traffic, see docs/driving.md):
+samples = the preset batch, iterations = the preset's ``mppi_iterations``, elites 50,
+temperature 0.3, smoothing 0.6, covariance floor 0.01 m^2, initial std 6 m (x) and 2 m (y),
+w_speed 1, w_accel 0.1, w_constraint 1000.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+from ..basis import make_basis
+from ..config import PlannerConfig, _ConfigMixin, _f
+from ..projection import ProjectionSolver
+from ..qp import qp_matrices
+from ..scene import Scene
+from ..behaviour import constant_behaviour
+from .base import MotionPlanner, PlanOutput, StepContext
+from .warm_start import shift_plan
+
+
+@dataclass(frozen=True)
+class MPPIConfig(_ConfigMixin):
+    iterations: int = _f(10, "-", "distribution updates per planning step")
+    elites: int = _f(50, "-", "lowest-cost samples used in each update")
+    temperature: float = _f(0.3, "-", "eta as a fraction of the elites' cost spread")
+    smoothing: float = _f(0.6, "-", "weight of the new estimate in the mean/covariance update")
+    covariance_floor: float = _f(0.01, "m^2", "added to the covariance diagonal after each update")
+    init_std_x: float = _f(6.0, "m", "initial std of the longitudinal null-space coordinates")
+    init_std_y: float = _f(2.0, "m", "initial std of the lateral null-space coordinates")
+    w_speed: float = _f(1.0, "s^2/m^2", "weight of the mean squared speed error")
+    w_accel: float = _f(0.1, "s^4/m^2", "weight of the mean squared acceleration")
+    w_constraint: float = _f(1000.0, "-", "weight of the constraint residual c_res")
+
+
+@functools.lru_cache(maxsize=8)
+def _null_space(planner_config: PlannerConfig):
+    """(N (2n, d), per-column axis flag (d,): True for x) spanning {xi : A xi = 0}."""
+    mats = qp_matrices(planner_config.basis, planner_config.behaviour)
+    n = planner_config.basis.num_coefficients
+    nx = mats.num_eq_x
+    Nx = scipy.linalg.null_space(mats.A[:nx, :n])
+    Ny = scipy.linalg.null_space(mats.A[nx:, n:])
+    N = np.zeros((2 * n, Nx.shape[1] + Ny.shape[1]))
+    N[:n, : Nx.shape[1]] = Nx
+    N[n:, Nx.shape[1]:] = Ny
+    is_x = np.arange(N.shape[1]) < Nx.shape[1]
+    return N, is_x
+
+
+class _Core(eqx.Module):
+    """The jitted part: one planning step of MPPI for a fixed sample count."""
+
+    solver: ProjectionSolver
+    cfg: MPPIConfig = eqx.field(static=True)
+    samples: int = eqx.field(static=True)
+    N: jax.Array
+    Wd: jax.Array
+    Wdd: jax.Array
+    sigma0: jax.Array
+
+    def cost(self, xi, scene: Scene):
+        n = self.Wd.shape[1]
+        cx, cy = xi[..., :n], xi[..., n:]
+        xd = cx @ self.Wd.T
+        acc = (cx @ self.Wdd.T) ** 2 + (cy @ self.Wdd.T) ** 2
+        speed = jnp.mean((xd - scene.v_des) ** 2, axis=-1)
+        res = jax.vmap(lambda x: self.solver.residuals(x, scene).total)(xi)
+        return self.cfg.w_speed * speed + self.cfg.w_accel * jnp.mean(acc, axis=-1) + self.cfg.w_constraint * res, res
+
+    def __call__(self, key, base, mu0, scene: Scene):
+        cfg = self.cfg
+        d = self.N.shape[1]
+        k = min(cfg.elites, self.samples)
+        dtype = base.dtype
+
+        def body(carry, key_i):
+            mu, sigma, best_z, best_c = carry
+            chol = jnp.linalg.cholesky(sigma + 1e-9 * jnp.eye(d, dtype=dtype))
+            z = mu + jax.random.normal(key_i, (self.samples, d), dtype) @ chol.T
+            xi = base + z @ self.N.T
+            c, _ = self.cost(xi, scene)
+            i_best = jnp.argmin(c)
+            better = c[i_best] < best_c
+            best_z = jnp.where(better, z[i_best], best_z)
+            best_c = jnp.where(better, c[i_best], best_c)
+            neg, idx = jax.lax.top_k(-c, k)
+            ce, ze = -neg, z[idx]
+            eta = cfg.temperature * (jnp.mean(ce) - ce[0]) + 1e-9
+            w = jax.nn.softmax(-(ce - ce[0]) / eta)
+            mu_hat = w @ ze
+            dz = ze - mu_hat
+            sigma_hat = (w[:, None] * dz).T @ dz
+            mu = (1 - cfg.smoothing) * mu + cfg.smoothing * mu_hat
+            sigma = (1 - cfg.smoothing) * sigma + cfg.smoothing * sigma_hat + cfg.covariance_floor * jnp.eye(d, dtype=dtype)
+            return (mu, sigma, best_z, best_c), None
+
+        keys = jax.random.split(key, cfg.iterations)
+        init = (mu0, self.sigma0.astype(dtype), mu0, jnp.asarray(jnp.inf, dtype))
+        (mu, _, best_z, best_c), _ = jax.lax.scan(body, init, keys)
+        candidates = jnp.stack([mu, best_z])
+        xi = base + candidates @ self.N.T
+        c, res = self.cost(xi, scene)
+        i = jnp.argmin(c)
+        return xi[i], res[i], xi
+
+
+@eqx.filter_jit
+def _run(core: _Core, key, base, mu0, scene):
+    return core(key, base, mu0, scene)
+
+
+class MPPIPlanner(MotionPlanner):
+    name = "mppi"
+
+    def __init__(self, config: PlannerConfig, batch: int, *, dtype: str = "float32",
+                 mppi: MPPIConfig = MPPIConfig()) -> None:
+        super().__init__(config, batch, dtype=dtype)
+        self.mppi = mppi
+        N, is_x = _null_space(config)
+        std = np.where(is_x, mppi.init_std_x, mppi.init_std_y)
+        basis = make_basis(config.basis)
+        solver = ProjectionSolver(config.projection, config.basis, config.behaviour)
+        self._core = _Core(solver=solver, cfg=mppi, samples=self.batch, N=jnp.asarray(N, self.dtype),
+                           Wd=jnp.asarray(basis.Wd, self.dtype), Wdd=jnp.asarray(basis.Wdd, self.dtype),
+                           sigma0=jnp.asarray(np.diag(std**2), self.dtype))
+        self._N = N
+        self._previous: np.ndarray | None = None
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self._previous = None
+
+    def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
+        ego = np.asarray(scene.ego, dtype=np.float64)
+        speed = float(np.hypot(ego[0], ego[1]))
+        cruise = constant_behaviour([speed], [0.0], self.config.behaviour.num_segments)
+        qp = self._core.solver.qp
+        base = np.asarray(qp.solve(cruise, ego))[0]
+        if self._previous is not None:
+            warm = shift_plan(self._previous, context.dt, context.displacement, ego,
+                              self.config.basis, self.config.behaviour)
+            mu0 = self._N.T @ (warm - base)
+        else:
+            mu0 = np.zeros(self._N.shape[1])
+        key = jax.random.fold_in(jax.random.PRNGKey(self.seed), context.step)
+        xi, res, candidates = jax.device_get(_run(
+            self._core, key, jnp.asarray(base, self.dtype), jnp.asarray(mu0, self.dtype),
+            Scene(*(jnp.asarray(a, self.dtype) for a in scene))))
+        xi = np.asarray(xi, dtype=np.float64)
+        if not np.all(np.isfinite(xi)):
+            raise FloatingPointError("mppi: non-finite trajectory")
+        self._previous = xi
+        return PlanOutput(xi=xi, candidates=np.asarray(candidates, np.float64), residual=float(res), info={})
+
+    def describe(self) -> dict[str, Any]:
+        return super().describe() | {"mppi": self.mppi.to_dict(), "iterations": self.mppi.iterations}

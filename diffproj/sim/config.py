@@ -1,0 +1,127 @@
+"""Simulation settings (one flat, typed dataclass with units) and the named presets.
+
+``SimConfig`` describes the traffic and the clock; ``Preset`` adds the planner sizes that go
+with it. ``cpu`` is sized for a 2-core machine; ``paper`` is the paper's full protocol
+(50 s episodes, 100 Hz simulation, 25 Hz policy, 2 x 50 configurations, batch 1000).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from ..config import ProjectionConfig, _ConfigMixin, _f, _finite_number, _require
+
+TRAFFIC_KINDS = ("protocol", "upstream")
+
+
+@dataclass(frozen=True)
+class SimConfig(_ConfigMixin):
+    """highway-env traffic, clock and safety margins (straight multi-lane highway)."""
+
+    traffic: str = _f("protocol", "-", "'protocol': the paper's slow traffic (project env id); "
+                                       "'upstream': plain highway-v0 traffic")
+    lanes: int = _f(4, "-", "number of lanes (2 and 4 are the benchmarked ones)")
+    vehicles_count: int = _f(30, "-", "other vehicles spawned ahead of the ego")
+    vehicles_density: float = _f(1.0, "-", "highway-env spawn density (1.0-3.0: higher is closer)")
+    duration: float = _f(15.0, "s", "episode time limit")
+    simulation_frequency: int = _f(10, "Hz", "physics steps per second")
+    policy_frequency: int = _f(5, "Hz", "planning steps per second (each action is held 1/f s)")
+    speed_limit: float = _f(15.0, "m/s", "lane speed limit; others spawn at 0.7-0.8 of it "
+                                         "(protocol traffic only)")
+    ego_initial_speed: float = _f(8.0, "m/s", "ego speed at reset (protocol traffic only)")
+    ego_spacing: float = _f(2.0, "-", "highway-env spacing factor in front of the ego")
+    v_des: float = _f(20.0, "m/s", "desired speed given to every planner")
+    collision_margin: float = _f(0.3, "m", "added to each half-size of the two-vehicle box "
+                                            "before fitting the collision ellipse")
+    lane_margin: float = _f(0.0, "m", "extra distance kept from the road edges")
+    off_road_tolerance: float = _f(0.1, "m", "a centre this far beyond the lane bounds is off-road")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        _require(self.traffic in TRAFFIC_KINDS, cls, "traffic",
+                 f"must be one of {TRAFFIC_KINDS}, got {self.traffic!r}")
+        for name, lo in (("lanes", 1), ("vehicles_count", 0), ("simulation_frequency", 1),
+                         ("policy_frequency", 1)):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and not isinstance(value, bool) and value >= lo, cls, name,
+                     f"must be an integer >= {lo}, got {value!r}")
+        _require(self.simulation_frequency % self.policy_frequency == 0, cls, "simulation_frequency",
+                 f"must be a multiple of policy_frequency ({self.policy_frequency} Hz), "
+                 f"got {self.simulation_frequency} Hz")
+        for name in ("vehicles_density", "duration", "speed_limit", "ego_spacing"):
+            _finite_number(cls, name, getattr(self, name))
+            _require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
+        for name in ("ego_initial_speed", "v_des", "collision_margin", "lane_margin", "off_road_tolerance"):
+            _finite_number(cls, name, getattr(self, name))
+            _require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
+
+    @property
+    def steps(self) -> int:
+        """Planning steps in one episode."""
+        return int(round(self.duration * self.policy_frequency))
+
+    @property
+    def dt(self) -> float:
+        """Seconds between planning steps."""
+        return 1.0 / self.policy_frequency
+
+
+def collision_ellipse(length: float, width: float, margin: float) -> tuple[float, float]:
+    """Semi-axes (a, b) in m of the collision ellipse for two vehicles of ``length`` x ``width``.
+
+    Two such boxes touch when their centres' offset lies in a box of half-sizes
+    (length + margin, width + margin); the smallest-area axis-aligned ellipse containing
+    that box scales both half-sizes by sqrt(2). For highway-env's 5 m x 2 m vehicles and a
+    0.3 m margin this gives a = 7.50 m, b = 3.25 m: below the 4 m lane width, so a car in
+    the next lane does not block the ego's lane.
+    """
+    return math.sqrt(2.0) * (length + margin), math.sqrt(2.0) * (width + margin)
+
+
+def vehicle_dimensions() -> tuple[float, float]:
+    """(length, width) of highway-env's vehicles in m, read from the installed package."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    return float(Vehicle.LENGTH), float(Vehicle.WIDTH)
+
+
+def projection_for(sim: SimConfig, base: ProjectionConfig = ProjectionConfig(), **changes) -> ProjectionConfig:
+    """The projection config used when driving: ellipse from the simulator's vehicles."""
+    length, width = vehicle_dimensions()
+    a, b = collision_ellipse(length, width, sim.collision_margin)
+    return base.replace(ellipse_a=a, ellipse_b=b, **changes)
+
+
+@dataclass(frozen=True)
+class Preset(_ConfigMixin):
+    """A simulation config plus the sizes every planner uses with it."""
+
+    name: str = _f("cpu", "-", "preset name")
+    sim: SimConfig = field(default_factory=SimConfig)
+    batch: int = _f(250, "-", "samples per planning step, for every planner")
+    iterations: int = _f(50, "-", "projection iterations per planning step")
+    mppi_iterations: int = _f(10, "-", "MPPI distribution updates per planning step")
+    episodes: int = _f(10, "-", "default episodes per planner and density")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        for name in ("batch", "iterations", "mppi_iterations", "episodes"):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and not isinstance(value, bool) and value >= 1, cls, name,
+                     f"must be an integer >= 1, got {value!r}")
+
+
+PRESETS = {
+    "cpu": Preset(name="cpu", sim=SimConfig(duration=15.0, simulation_frequency=10, policy_frequency=5),
+                  batch=250, iterations=50, mppi_iterations=30, episodes=10),
+    "paper": Preset(name="paper", sim=SimConfig(duration=50.0, simulation_frequency=100, policy_frequency=25),
+                    batch=1000, iterations=100, mppi_iterations=30, episodes=50),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known presets are {sorted(PRESETS)}") from None
