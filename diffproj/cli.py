@@ -1,4 +1,4 @@
-"""Command line: ``diffproj plan | bench | report | render``.
+"""Command line: ``diffproj plan | bench | report | render | collect | train``.
 
 ``plan`` reads scenes in the shared JSON format; ``bench`` drives highway-env episodes and
 appends one record per episode; ``report`` plots a bench directory; ``render`` films one
@@ -127,8 +127,9 @@ def _bench_command(args: argparse.Namespace) -> int:
     episodes = args.episodes or settings.preset.episodes
     jobs = jobs_for(args.planner, args.lanes, args.density, episodes, args.seed)
     try:
-        records = run_bench(jobs, settings, args.out, progress=not args.quiet)
-    except (ValueError, RecordFileError) as exc:
+        records = run_bench(jobs, settings, args.out, progress=not args.quiet, ray_address=args.ray,
+                            max_retries=args.max_retries)
+    except (ValueError, RecordFileError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(format_table(summarise(records)))
@@ -156,14 +157,61 @@ def _render_command(args: argparse.Namespace) -> int:
     from .bench.runner import build_planner
 
     settings = _settings(args)
-    planner = build_planner(args.planner, settings, args.lanes, args.density)
     try:
+        planner = build_planner(args.planner, settings, args.lanes, args.density)
         result = render_episode(planner, settings.sim(args.lanes, args.density), args.seed, args.out)
     except (ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{result['path']}: {result['frames']} frames, collided={result['collided']}, "
           f"mean speed {result['mean_speed']:.2f} m/s")
+    return 0
+
+
+def _collect_command(args: argparse.Namespace) -> int:
+    _set_dtype(args.dtype)
+    from .learn.collect import collect
+    from .learn.data import DatasetError
+    from .planners.cem import CEMConfig
+
+    settings = _settings(args)
+    try:
+        entries = collect(args.out, settings, lanes=args.lanes, densities=args.density,
+                          episodes=args.episodes, seed=args.seed, cem=CEMConfig(rounds=args.rounds),
+                          progress=not args.quiet, ray_address=args.ray, max_retries=args.max_retries)
+    except (DatasetError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from .learn.data import read_manifest
+
+    shards = read_manifest(args.out)["shards"]
+    print(f"{args.out}: {len(shards)} shards, {sum(s['rows'] for s in shards)} rows "
+          f"({len(entries)} episodes collected now)")
+    return 0
+
+
+def _train_command(args: argparse.Namespace) -> int:
+    from .bench.runner import BenchSettings, planner_config
+    from .learn.data import DatasetError
+    from .learn.train import TRAIN_PRESETS, export_weights, train
+    from .sim.config import get_preset
+
+    cfg = TRAIN_PRESETS[args.preset].replace(kind=args.model, projection=not args.no_projection, seed=args.seed)
+    changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("batch_size", args.batch_size),
+                                 ("learning_rate", args.learning_rate)) if v is not None}
+    cfg = cfg.replace(**changes)
+    pconf = planner_config(BenchSettings(preset=get_preset("cpu")), 4, 1.5)
+    try:
+        result = train(args.data, args.out, cfg, pconf, progress=not args.quiet)
+    except (DatasetError, ValueError, FloatingPointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    name = f"{args.model}{'' if cfg.projection else '-noproj'}"
+    command = "diffproj train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "diffproj train"
+    path = export_weights(args.out, name, result, cfg, {"data": str(args.data), "command": command})
+    last = result["history"][-1]
+    print(f"{path}: {result['steps']} steps, final loss {last['loss']:.4g}"
+          + (f", validation loss {last['val_loss']:.4g}" if "val_loss" in last else ""))
     return 0
 
 
@@ -177,10 +225,11 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool) -> None:
+def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner: bool = True) -> None:
     nargs = "+" if multiple else None
-    p.add_argument("--planner", nargs=nargs, choices=_planner_names(), required=True,
-                   help="planner(s): " + ", ".join(_planner_names()))
+    if planner:
+        p.add_argument("--planner", nargs=nargs, choices=_planner_names(), required=True,
+                       help="planner(s): " + ", ".join(_planner_names()))
     p.add_argument("--lanes", nargs=nargs, type=int, choices=(2, 4), default=[4] if multiple else 4,
                    help="road type(s): 2 or 4 lanes (default 4)")
     p.add_argument("--density", nargs=nargs, type=_positive_float, default=[1.5] if multiple else 1.5,
@@ -195,6 +244,14 @@ def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool) -> None:
                    help="projection iterations (default: preset's)")
     p.add_argument("--duration", type=_positive_float, default=None, help="episode length in s (default: preset's)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+
+
+def _add_ray_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run one episode per Ray task: 'local' (start a local cluster), 'auto' (a running "
+                        "one) or a cluster address; needs pip install 'diffproj[ray]'")
+    p.add_argument("--max-retries", type=int, default=2,
+                   help="resubmissions of an episode whose Ray worker died (default 2)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -217,12 +274,37 @@ def build_parser() -> argparse.ArgumentParser:
                        help="episodes per planner, road and density (default: preset's, cpu 10)")
     bench.add_argument("--out", default="results/bench", help="output directory (default results/bench)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_ray_options(bench)
     bench.set_defaults(func=_bench_command)
 
     report = sub.add_parser("report", help="plots (the paper's Fig. 5) from a bench directory")
     report.add_argument("directory", help="a directory written by diffproj bench")
     report.add_argument("--out", default=None, help="where to put the figures (default: the directory)")
     report.set_defaults(func=_report_command)
+
+    coll = sub.add_parser("collect", help="expert demonstrations (CEM planner) as resumable shards")
+    _add_driving_options(coll, multiple=True, planner=False)
+    coll.add_argument("--episodes", type=_positive_int, default=4, help="episodes per road and density (default 4)")
+    coll.add_argument("--rounds", type=_positive_int, default=3, help="CEM rounds per step (default 3)")
+    coll.add_argument("--out", default="data/expert", help="dataset directory (default data/expert)")
+    coll.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_ray_options(coll)
+    coll.set_defaults(func=_collect_command)
+
+    tr = sub.add_parser("train", help="train the CVAE (supervised) or MLP (self-supervised) through the projection")
+    tr.add_argument("model", choices=("cvae", "mlp"))
+    tr.add_argument("--data", required=True, help="dataset directory written by diffproj collect")
+    tr.add_argument("--out", required=True, help="run directory: checkpoints, loss curve, final weights")
+    tr.add_argument("--preset", choices=("cpu", "gpu"), default="cpu",
+                    help="cpu: 3 x 256, batch 128; gpu: the paper's 4 x 2048, batch 8000")
+    tr.add_argument("--no-projection", action="store_true", help="the ablation: train on the QP output only")
+    tr.add_argument("--steps", type=_positive_int, default=None)
+    tr.add_argument("--unroll", type=_positive_int, default=None, help="projection iterations in the loss")
+    tr.add_argument("--batch-size", type=_positive_int, default=None)
+    tr.add_argument("--learning-rate", type=_positive_float, default=None)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_train_command)
 
     render = sub.add_parser("render", help="film one episode with the planned trajectories drawn on it")
     _add_driving_options(render, multiple=False)

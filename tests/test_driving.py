@@ -18,7 +18,6 @@ from diffproj.qp import BehaviouralQP
 from diffproj.sim.config import PRESETS, Preset, SimConfig, collision_ellipse, get_preset, projection_for
 from diffproj.sim.control import open_loop_commands, plan_state
 from diffproj.sim.env import PROTOCOL_ENV_ID, make_env
-from diffproj.sim.episode import run_episode
 from diffproj.sim.observe import observe
 
 # a tiny preset for tests: 3 planning steps, small batch, few projection iterations

@@ -12,13 +12,13 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
 from ..config import PlannerConfig
 from ..io import atomic_write_json
-from ..sim.config import Preset, SimConfig, get_preset, projection_for
+from ..sim.config import Preset, SimConfig, projection_for
 from .records import append_record, read_records
 from .summary import summarise, write_summary
 
@@ -115,9 +115,36 @@ def check_run_file(out: Path, settings: BenchSettings) -> None:
     atomic_write_json(run_file, mine)
 
 
+def _local_records(todo: list[Job], settings: BenchSettings, executor: Callable | None):
+    """Episodes one after another in this process, reusing one planner per (name, road, density)."""
+    planners: dict[tuple, Any] = {}
+    for job in todo:
+        if executor is not None:
+            yield job, executor(job, settings)
+            continue
+        cache_key = (job.planner, job.lanes, job.density)
+        if cache_key not in planners:
+            planners[cache_key] = build_planner(job.planner, settings, job.lanes, job.density)
+        yield job, run_job(job, settings, planners[cache_key])
+
+
+def _run_job_task(job: Job, settings: BenchSettings) -> dict[str, Any]:
+    """What a Ray worker runs: one episode, exactly as ``run_job`` runs it locally."""
+    import jax
+
+    jax.config.update("jax_enable_x64", settings.dtype == "float64")
+    return run_job(Job(*job), settings)
+
+
 def run_bench(jobs: Iterable[Job], settings: BenchSettings, out: str | Path, *, progress: bool = True,
-              executor: Callable | None = None) -> list[dict[str, Any]]:
-    """Run the jobs not yet recorded in ``out``; returns all records for these jobs."""
+              executor: Callable | None = None, ray_address: str | None = None,
+              max_retries: int = 2) -> list[dict[str, Any]]:
+    """Run the jobs not yet recorded in ``out``; returns all records for these jobs.
+
+    Locally the episodes run in order in this process (``executor(job, settings)`` replaces
+    ``run_job`` when given); with ``ray_address`` each episode is a Ray task and records are
+    appended in the order the tasks finish (``distributed.ray_imap``).
+    """
     from tqdm import tqdm
 
     out = Path(out)
@@ -130,18 +157,20 @@ def run_bench(jobs: Iterable[Job], settings: BenchSettings, out: str | Path, *, 
     todo = [j for j in jobs if j.key not in done]
     if len(todo) < len(jobs):
         print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} episodes already in {path}", file=sys.stderr)
-    planners: dict[tuple, Any] = {}
+    if ray_address is not None and todo:
+        from .distributed import ray_imap
+
+        retries: list = []
+        source = ((job if isinstance(job, Job) else Job(*job), rec) for (job, _), rec in
+                  ray_imap(_run_job_task, [(tuple(j), settings) for j in todo], ray_address,
+                           max_retries=max_retries, retries_out=retries))
+    else:
+        retries = []
+        source = _local_records(todo, settings, executor)
     bar = tqdm(total=len(todo), desc="bench", unit="episode", file=sys.stderr, disable=not progress)
     collisions = 0
     try:
-        for job in todo:
-            if executor is None:
-                cache_key = (job.planner, job.lanes, job.density)
-                if cache_key not in planners:
-                    planners[cache_key] = build_planner(job.planner, settings, job.lanes, job.density)
-                record = run_job(job, settings, planners[cache_key])
-            else:
-                record = executor(job, settings)
+        for job, record in source:
             append_record(path, record)
             records.append(record)
             collisions += int(record["collided"])
@@ -151,5 +180,8 @@ def run_bench(jobs: Iterable[Job], settings: BenchSettings, out: str | Path, *, 
             bar.update(1)
     finally:
         bar.close()
+    if retries:
+        print(f"{len(retries)} task(s) were retried after a lost worker: "
+              + ", ".join(f"{item[0]} (attempt {a}, {err})" for item, a, err in retries), file=sys.stderr)
     wanted = {j.key for j in jobs}
     return [r for r in records if Job(r["planner"], r["lanes"], r["density"], r["seed"]).key in wanted]

@@ -8,21 +8,31 @@ from .batch_mpc import BatchMPCPlanner
 from .grid import GridPlanner
 from .mppi import MPPIConfig, MPPIPlanner
 
-PLANNER_NAMES = ("grid", "batch", "mppi")
+LEARNED_NAMES = ("supervised", "self-supervised", "supervised-noproj", "self-supervised-noproj")
+PLANNER_NAMES = ("grid", "batch", "mppi") + LEARNED_NAMES + ("cem",)
 
 
 def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iterations: int = 10,
-                 dtype: str = "float32") -> MotionPlanner:
-    """The planner called ``name`` on the command line."""
+                 dtype: str = "float32", weights=None) -> MotionPlanner:
+    """The planner called ``name`` on the command line (learned ones load ``weights``, default
+    the shipped CPU-preset weights)."""
     if name == "grid":
         return GridPlanner(config, batch, dtype=dtype)
     if name == "batch":
         return BatchMPCPlanner(config, batch, dtype=dtype)
     if name == "mppi":
         return MPPIPlanner(config, batch, dtype=dtype, mppi=MPPIConfig(iterations=mppi_iterations))
-    raise ValueError(f"unknown planner {name!r}; known planners are {list(PLANNER_NAMES)} "
-                     "(the learned planners 'supervised' and 'self-supervised' are not available yet)")
+    if name in LEARNED_NAMES:
+        from .learned import SelfSupervisedPlanner, SupervisedPlanner
+
+        cls = SupervisedPlanner if name.startswith("supervised") else SelfSupervisedPlanner
+        return cls(config, batch, dtype=dtype, weights=weights, name=name)
+    if name == "cem":
+        from .cem import CEMPlanner
+
+        return CEMPlanner(config, batch, dtype=dtype)
+    raise ValueError(f"unknown planner {name!r}; known planners are {list(PLANNER_NAMES)}")
 
 
 __all__ = ["MotionPlanner", "PlanOutput", "ProjectionPlanner", "StepContext", "GridPlanner",
-           "BatchMPCPlanner", "MPPIPlanner", "MPPIConfig", "make_planner", "PLANNER_NAMES"]
+           "BatchMPCPlanner", "MPPIPlanner", "MPPIConfig", "make_planner", "PLANNER_NAMES", "LEARNED_NAMES"]

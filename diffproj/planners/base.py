@@ -71,8 +71,8 @@ class MotionPlanner(abc.ABC):
 
 
 @eqx.filter_jit
-def _plan_anchors_jit(planner: Planner, scene: Scene, xi_star, xi0):
-    return planner.plan_anchors(scene, xi_star, None, xi0)
+def _plan_anchors_jit(planner: Planner, scene: Scene, xi_star, lam0, xi0):
+    return planner.plan_anchors(scene, xi_star, lam0, xi0)
 
 
 class ProjectionPlanner(MotionPlanner):
@@ -98,20 +98,29 @@ class ProjectionPlanner(MotionPlanner):
         self._previous = None
 
     @abc.abstractmethod
-    def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
-        """(B, 2n) anchors xi* for this step, float64."""
+    def anchors(self, scene: Scene, context: StepContext):
+        """(B, 2n) anchors xi* for this step, or (anchors, multipliers (B, 2n)) when the
+        planner also proposes the projection's initial multipliers."""
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
         self.planner.validate_inputs(scene, np.zeros((1, self.config.behaviour.num_inputs)),
                                      require_feasible=False)
-        xi_star = np.array(self.anchors(scene, context), dtype=np.float64)
+        proposed = self.anchors(scene, context)
+        lam0 = None
+        if isinstance(proposed, tuple):
+            proposed, lam0 = proposed
+            lam0 = np.array(lam0, dtype=np.float64)
+        xi_star = np.array(proposed, dtype=np.float64)
         if self.warm_start and self._previous is not None and xi_star.shape[0] > 1:
             xi_star[-1] = shift_plan(self._previous, context.dt, context.displacement, scene.ego,
                                      self.config.basis, self.config.behaviour)
-        if not np.all(np.isfinite(xi_star)):
-            raise FloatingPointError(f"{self.name}: non-finite anchors")
+            if lam0 is not None:
+                lam0[-1] = 0.0
+        if not np.all(np.isfinite(xi_star)) or (lam0 is not None and not np.all(np.isfinite(lam0))):
+            raise FloatingPointError(f"{self.name}: non-finite anchors or multipliers")
         result = _plan_anchors_jit(self.planner, Scene(*(np.asarray(a, self.dtype) for a in scene)),
-                                   jnp.asarray(xi_star, self.dtype), None)
+                                   jnp.asarray(xi_star, self.dtype),
+                                   None if lam0 is None else jnp.asarray(lam0, self.dtype), None)
         result = jax.device_get(result)
         xi = np.asarray(result.xi, dtype=np.float64)
         if not np.all(np.isfinite(xi)):

@@ -5,8 +5,12 @@ xi = xi_0 + N z, where the columns of N span the null space of the initial-condi
 equalities A xi = b (so every sample starts from the ego's state exactly) and xi_0 is a
 cruise trajectory at the current speed. z ~ N(mu, Sigma) in those coordinates (m).
 
-Cost of a sample (all constraints are penalties, with the projection's residual definitions):
-    w_speed mean((xd - v_des)^2) + w_accel mean(xdd^2 + ydd^2) + w_constraint c_res(xi)
+Cost of a sample: every constraint is a penalty, evaluated at every time sample and weighted
+by exp(-t / discount_time) (normalised), so that a conflict in 2 s counts more than one in 14 s
+under the constant-velocity prediction:
+    w_speed (xd - v_des)^2 + w_accel |a|^2 + w_collision sum_o max(0, 1 - r_o)
+    + w_bounds (speed, acceleration and lane-bound excess)
+with r_o the obstacle's normalised ellipse distance (the projection's ellipse).
 Each iteration keeps the ``elites`` cheapest samples, weights them by exp(-(c - c_min) / eta)
 with eta = temperature x (mean elite cost - c_min), and moves mean and covariance towards the
 weighted elite statistics: new = (1 - smoothing) old + smoothing estimate, Sigma + floor I.
@@ -14,9 +18,8 @@ The result is the cheaper of the final mean and the best sample seen. The next s
 from the shifted previous result with the initial covariance.
 
 Parameters (defaults tuned on the CPU preset's four-lane traffic, see docs/driving.md):
-samples = the preset batch, iterations = the preset's ``mppi_iterations``, elites 50,
-temperature 0.3, smoothing 0.6, covariance floor 0.01 m^2, initial std 6 m (x) and 2 m (y),
-w_speed 1, w_accel 0.1, w_constraint 1000.
+samples = the preset batch, iterations = the preset's ``mppi_iterations``; the rest are the
+``MPPIConfig`` defaults below.
 """
 
 from __future__ import annotations
@@ -50,9 +53,11 @@ class MPPIConfig(_ConfigMixin):
     covariance_floor: float = _f(0.01, "m^2", "added to the covariance diagonal after each update")
     init_std_x: float = _f(6.0, "m", "initial std of the longitudinal null-space coordinates")
     init_std_y: float = _f(2.0, "m", "initial std of the lateral null-space coordinates")
-    w_speed: float = _f(1.0, "s^2/m^2", "weight of the mean squared speed error")
-    w_accel: float = _f(0.1, "s^4/m^2", "weight of the mean squared acceleration")
-    w_constraint: float = _f(1000.0, "-", "weight of the constraint residual c_res")
+    w_speed: float = _f(1.0, "s^2/m^2", "weight of the squared speed error")
+    w_accel: float = _f(0.1, "s^4/m^2", "weight of the squared acceleration")
+    w_collision: float = _f(100000.0, "-", "weight of the ellipse penetration depth (1 - r)")
+    w_bounds: float = _f(1000.0, "s/m", "weight of speed, acceleration and lane-bound violations")
+    discount_time: float = _f(3.0, "s", "time constant of the exponential weight on future samples")
 
 
 @functools.lru_cache(maxsize=8)
@@ -77,18 +82,38 @@ class _Core(eqx.Module):
     cfg: MPPIConfig = eqx.field(static=True)
     samples: int = eqx.field(static=True)
     N: jax.Array
+    W: jax.Array
     Wd: jax.Array
     Wdd: jax.Array
+    t: jax.Array
+    discount: jax.Array
     sigma0: jax.Array
 
     def cost(self, xi, scene: Scene):
-        n = self.Wd.shape[1]
+        """(cost (S,), discounted constraint penalty (S,)) of samples xi (S, 2n)."""
+        cfg, proj = self.cfg, self.solver.config
+        n = self.W.shape[1]
         cx, cy = xi[..., :n], xi[..., n:]
-        xd = cx @ self.Wd.T
-        acc = (cx @ self.Wdd.T) ** 2 + (cy @ self.Wdd.T) ** 2
-        speed = jnp.mean((xd - scene.v_des) ** 2, axis=-1)
-        res = jax.vmap(lambda x: self.solver.residuals(x, scene).total)(xi)
-        return self.cfg.w_speed * speed + self.cfg.w_accel * jnp.mean(acc, axis=-1) + self.cfg.w_constraint * res, res
+        x, y = cx @ self.W.T, cy @ self.W.T
+        xd, yd = cx @ self.Wd.T, cy @ self.Wd.T
+        xdd, ydd = cx @ self.Wdd.T, cy @ self.Wdd.T
+        t = self.t
+        w = self.discount / jnp.sum(self.discount)  # (num,) sums to 1
+        # obstacles: penetration depth 1 - r of the normalised ellipse distance, at every sample
+        ox = scene.obstacles[:, 0][:, None] + scene.obstacles[:, 2][:, None] * t[None, :]  # (K, num)
+        oy = scene.obstacles[:, 1][:, None] + scene.obstacles[:, 3][:, None] * t[None, :]
+        dx = (x[:, None, :] - ox[None]) / proj.ellipse_a
+        dy = (y[:, None, :] - oy[None]) / proj.ellipse_b
+        r = jnp.sqrt(dx * dx + dy * dy + 1e-12)
+        collision = jnp.sum(scene.mask[None, :, None] * jnp.maximum(1.0 - r, 0.0), axis=1)  # (S, num)
+        speed = jnp.sqrt(xd * xd + yd * yd + 1e-12)
+        accel = jnp.sqrt(xdd * xdd + ydd * ydd + 1e-12)
+        bounds = (jnp.maximum(speed - proj.v_max, 0.0) + jnp.maximum(proj.v_min - speed, 0.0)
+                  + jnp.maximum(accel - proj.a_max, 0.0)
+                  + jnp.maximum(y - scene.lanes[1], 0.0) + jnp.maximum(scene.lanes[0] - y, 0.0))
+        penalty = (cfg.w_collision * collision + cfg.w_bounds * bounds) @ w
+        tracking = cfg.w_speed * ((xd - scene.v_des) ** 2) @ w + cfg.w_accel * (xdd * xdd + ydd * ydd) @ w
+        return tracking + penalty, penalty
 
     def __call__(self, key, base, mu0, scene: Scene):
         cfg = self.cfg
@@ -122,9 +147,9 @@ class _Core(eqx.Module):
         (mu, _, best_z, best_c), _ = jax.lax.scan(body, init, keys)
         candidates = jnp.stack([mu, best_z])
         xi = base + candidates @ self.N.T
-        c, res = self.cost(xi, scene)
+        c, _ = self.cost(xi, scene)
         i = jnp.argmin(c)
-        return xi[i], res[i], xi
+        return xi[i], self.solver.residuals(xi[i], scene).total, xi
 
 
 @eqx.filter_jit
@@ -143,8 +168,10 @@ class MPPIPlanner(MotionPlanner):
         std = np.where(is_x, mppi.init_std_x, mppi.init_std_y)
         basis = make_basis(config.basis)
         solver = ProjectionSolver(config.projection, config.basis, config.behaviour)
-        self._core = _Core(solver=solver, cfg=mppi, samples=self.batch, N=jnp.asarray(N, self.dtype),
-                           Wd=jnp.asarray(basis.Wd, self.dtype), Wdd=jnp.asarray(basis.Wdd, self.dtype),
+        as_ = functools.partial(jnp.asarray, dtype=self.dtype)
+        self._core = _Core(solver=solver, cfg=mppi, samples=self.batch, N=as_(N), W=as_(basis.W),
+                           Wd=as_(basis.Wd), Wdd=as_(basis.Wdd), t=as_(basis.t),
+                           discount=as_(np.exp(-basis.t / mppi.discount_time)),
                            sigma0=jnp.asarray(np.diag(std**2), self.dtype))
         self._N = N
         self._previous: np.ndarray | None = None

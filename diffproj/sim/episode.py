@@ -14,6 +14,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..config import PlannerConfig
+from ..feasibility import infeasibility_reasons
 from ..planners.base import MotionPlanner, StepContext
 from .config import SimConfig
 from .control import Command, command_for_interval, road_acceleration
@@ -28,6 +29,19 @@ def _fallback_command(speed: float, a_max: float, steer_max: float, dt: float) -
     accel = -min(a_max, speed / dt)
     return Command(acceleration=accel, steering=0.0, clipped=False,
                    action=np.array([accel / a_max, 0.0]))
+
+
+def _collision_partner(env) -> dict[str, Any] | None:
+    """Where the nearest crashed vehicle was relative to the ego (m, road frame) and its speed:
+    tells a rear-end hit by traffic (dx < 0) from the ego running into something."""
+    ego = env.vehicle
+    crashed = [v for v in env.road.vehicles if v is not ego and v.crashed]
+    if not crashed:
+        return None
+    other = min(crashed, key=lambda v: float(np.hypot(*(np.asarray(v.position) - ego.position))))
+    dx, dy = (np.asarray(other.position) - np.asarray(ego.position)).tolist()
+    return {"dx": round(dx, 4), "dy": round(dy, 4), "speed": round(float(other.speed), 4),
+            "ego_speed": round(float(ego.speed), 4)}
 
 
 def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: StepCallback | None = None,
@@ -46,7 +60,7 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
         length = float(base.vehicle.LENGTH)
         speeds, lateral, residuals, plan_ms = [], [], [], []
         off_road_steps = infeasible_steps = clipped = failures = 0
-        collided, collision_step = False, None
+        collided, collision_step, collision_with = False, None, None
         accel_road = np.zeros(2)
         last_position = np.asarray(base.vehicle.position, dtype=np.float64).copy()
         start_y = float(last_position[1])
@@ -56,8 +70,6 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
                                ego_acceleration=accel_road)
             displacement = observed.ego_position - last_position
             last_position = observed.ego_position.copy()
-            from ..feasibility import infeasibility_reasons
-
             if infeasibility_reasons(observed.scene, config.projection):
                 infeasible_steps += 1
             speed = float(base.vehicle.speed)
@@ -91,9 +103,11 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
                 off_road_steps += 1
             if ego.crashed:
                 collided, collision_step = True, k
+                collision_with = _collision_partner(base)
                 break
             if terminated or truncated:
                 break
+        traffic_crashes = sum(1 for v in base.road.vehicles if v is not base.vehicle and v.crashed)
         return {
             "seed": int(seed),
             "steps": len(speeds),
@@ -101,6 +115,8 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
             "sim_time_s": len(speeds) * sim.dt,
             "collided": collided,
             "collision_step": collision_step,
+            "collision_with": collision_with,
+            "traffic_crashes": traffic_crashes,
             "off_road": off_road_steps > 0,
             "off_road_steps": off_road_steps,
             "infeasible_start_steps": infeasible_steps,

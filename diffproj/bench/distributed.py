@@ -1,0 +1,85 @@
+"""Fan episodes out to a Ray cluster: one episode per task, results streamed to the driver.
+
+``ray_imap(fn, items, address)`` runs ``fn(*item)`` as Ray tasks and yields ``(item, result)``
+as tasks finish; the driver does all the writing (the same atomic appends as a local run), so
+resume and interruption behave the same. A task whose worker dies (or whose node goes away)
+is resubmitted up to ``max_retries`` times, and each retry is reported on stderr; an exception
+raised by ``fn`` itself is not retried and stops the run, as it would locally. Ray is an
+optional dependency: ``pip install 'diffproj[ray]'``.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+RAY_MISSING = ("--ray needs the optional Ray dependency, which is not installed: "
+               "pip install 'diffproj[ray]' (or pip install 'ray[default]>=2.60,<2.61')")
+
+
+def require_ray():
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError(RAY_MISSING) from None
+    return ray
+
+
+def connect(address: str, *, num_cpus: int | None = None):
+    """Connect to ``address``: 'local' starts a private local cluster, 'auto' finds a running
+    one, anything else is a cluster address (ray://host:10001 or host:6379)."""
+    ray = require_ray()
+    if ray.is_initialized():
+        return ray
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                              "configure_logging": False}
+    if address == "local":
+        ray.init(num_cpus=num_cpus, **kwargs)
+    else:
+        ray.init(address=address, **kwargs)
+    return ray
+
+
+def _system_failure(ray, exc: BaseException) -> bool:
+    ex = ray.exceptions
+    kinds = tuple(k for k in (getattr(ex, "WorkerCrashedError", None), getattr(ex, "NodeDiedError", None),
+                              getattr(ex, "ObjectLostError", None), getattr(ex, "OwnerDiedError", None),
+                              getattr(ex, "LocalRayletDiedError", None)) if k is not None)
+    return isinstance(exc, kinds)
+
+
+def ray_imap(fn: Callable, items: Sequence[tuple], address: str, *, max_retries: int = 2,
+             num_cpus_per_task: float = 1.0, retries_out: list | None = None) -> Iterator[tuple[tuple, Any]]:
+    """Yield (item, fn(*item)) in completion order. ``retries_out`` collects (item, attempt, error)."""
+    ray = connect(address)
+    remote = ray.remote(num_cpus=num_cpus_per_task, max_retries=0)(fn)
+    pending: dict[Any, tuple[tuple, int]] = {}
+    for item in items:
+        pending[remote.remote(*item)] = (item, 0)
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            ref = done[0]
+            item, attempt = pending.pop(ref)
+            try:
+                result = ray.get(ref)
+            except Exception as exc:  # noqa: BLE001 - sorted into system failures and errors below
+                cause = getattr(exc, "cause", None) or exc
+                if _system_failure(ray, exc) and attempt < max_retries:
+                    print(f"warning: task {item} lost ({type(exc).__name__}); retry {attempt + 1} of "
+                          f"{max_retries}", file=sys.stderr)
+                    if retries_out is not None:
+                        retries_out.append((item, attempt + 1, type(exc).__name__))
+                    pending[remote.remote(*item)] = (item, attempt + 1)
+                    continue
+                if _system_failure(ray, exc):
+                    raise RuntimeError(f"task {item} failed {attempt + 1} times (worker lost); giving up") from exc
+                raise cause
+            yield item, result
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+
+
+def as_items(jobs: Iterable, *extra) -> list[tuple]:
+    return [(job, *extra) for job in jobs]

@@ -1,0 +1,1 @@
+"""Learning behavioural inputs through the projection: data (CEM experts), models, training."""

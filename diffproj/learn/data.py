@@ -1,0 +1,120 @@
+"""Expert data on disk: one compressed .npz shard per episode and a manifest.
+
+``manifest.json`` lists every shard with its row count, byte size and SHA-256, plus the
+recipe (preset, seeds, CEM settings) that produced it. A shard is written to a temporary
+file and renamed, then the manifest is rewritten atomically, so an interrupted collection
+keeps every finished episode and resumes after it. When loading, each shard is checked
+against the manifest; a truncated or altered shard is reported by name, never loaded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..io import atomic_write_bytes, atomic_write_json
+
+FIELDS = {  # name: (per-row shape, dtype)
+    "observation": ((55,), np.float32),
+    "mask": ((10,), np.float32),
+    "expert": ((200,), np.float32),  # 100 x then 100 y, m, relative to the ego
+    "behaviour": ((8,), np.float32),
+    "multipliers": ((22,), np.float32),
+    "ego": ((4,), np.float32),
+    "lanes": ((2,), np.float32),
+    "obstacles": ((10, 4), np.float32),
+    "v_des": ((), np.float32),
+    "residual": ((), np.float32),
+    "seed": ((), np.int64),
+    "step": ((), np.int64),
+}
+
+
+class DatasetError(ValueError):
+    """A dataset directory that cannot be used; the message names the file and the problem."""
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def manifest_path(directory: str | Path) -> Path:
+    return Path(directory) / "manifest.json"
+
+
+def read_manifest(directory: str | Path) -> dict[str, Any]:
+    path = manifest_path(directory)
+    if not path.exists():
+        return {"format": 1, "shards": [], "recipe": None}
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path} is not valid JSON: {exc}") from None
+    if manifest.get("format") != 1 or not isinstance(manifest.get("shards"), list):
+        raise DatasetError(f"{path} is not a diffproj dataset manifest")
+    return manifest
+
+
+def write_shard(directory: str | Path, name: str, rows: dict[str, np.ndarray], *, episode_seed: int,
+                recipe: dict[str, Any], extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write one shard and register it in the manifest; returns its manifest entry."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    manifest = read_manifest(directory)
+    if manifest["recipe"] is not None and manifest["recipe"] != recipe:
+        raise DatasetError(f"{directory} holds data collected with another recipe: {manifest['recipe']}")
+    n = None
+    arrays = {}
+    for key, (shape, dtype) in FIELDS.items():
+        if key not in rows:
+            raise DatasetError(f"shard {name}: missing field {key!r}")
+        arr = np.asarray(rows[key], dtype=dtype)
+        if arr.shape[1:] != shape or (n is not None and arr.shape[0] != n):
+            raise DatasetError(f"shard {name}: field {key!r} has shape {arr.shape}, expected (n,) + {shape}")
+        n = arr.shape[0]
+        arrays[key] = arr
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    data = buf.getvalue()
+    atomic_write_bytes(directory / name, data)
+    entry = {"file": name, "rows": int(n or 0), "bytes": len(data), "sha256": _sha256(data),
+             "episode_seed": int(episode_seed)} | (extra or {})
+    manifest["recipe"] = recipe
+    manifest["shards"] = [s for s in manifest["shards"] if s["file"] != name] + [entry]
+    atomic_write_json(manifest_path(directory), manifest)
+    return entry
+
+
+def load_dataset(directory: str | Path) -> dict[str, np.ndarray]:
+    """All rows of a dataset, concatenated; every shard verified against the manifest."""
+    directory = Path(directory)
+    manifest = read_manifest(directory)
+    if not manifest["shards"]:
+        raise DatasetError(f"{directory} has no shards (run `diffproj collect --out {directory}` first)")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in FIELDS}
+    for entry in manifest["shards"]:
+        path = directory / entry["file"]
+        if not path.exists():
+            raise DatasetError(f"shard {path} is listed in the manifest but missing")
+        data = path.read_bytes()
+        if len(data) != entry["bytes"] or _sha256(data) != entry["sha256"]:
+            raise DatasetError(f"shard {path} is truncated or corrupted ({len(data)} bytes, manifest says "
+                               f"{entry['bytes']}; checksum mismatch): delete it and its manifest entry, "
+                               "then re-run collect to regenerate it")
+        try:
+            with np.load(io.BytesIO(data)) as npz:
+                for key in FIELDS:
+                    parts[key].append(npz[key])
+        except (zipfile.BadZipFile, KeyError, ValueError) as exc:
+            raise DatasetError(f"shard {path} cannot be read: {exc}") from None
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def finished_shards(directory: str | Path) -> set[str]:
+    return {s["file"] for s in read_manifest(directory)["shards"]}

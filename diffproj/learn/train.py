@@ -1,0 +1,275 @@
+"""``diffproj train {cvae,mlp}``: training through the unrolled projection.
+
+CVAE (supervised), per sample with z = mean + std eps from the encoder:
+    ||W xi_K - tau_e||^2 / 200 + beta(t) KL(q || N(0, I)) + s sum_{k=1..K} c_res(xi_k)
+MLP (self-supervised): the meta-cost, with its residual part summed over the unrolled
+iterations and its speed part on the final iterate (the solver keeps residuals per iteration,
+not iterates):
+    sum_{k=1..K} c_res(xi_k) + w_speed ||xd_K - v_des|| / sqrt(100)
+xi_k is the k-th projection iterate, started from the network's multipliers; the projection
+uses the driving configuration (same ellipse and limits as inference). ``projection=False``
+is the ablation: K = 0, the losses see the QP output only.
+
+beta rises linearly from 0 to ``beta`` over the first ``beta_warmup`` of the steps. AdamW with
+a cosine learning-rate decay and gradient clipping. Every ``checkpoint_every`` steps the model,
+optimiser state, step and loss history are written atomically; a re-run resumes from there.
+Batches and noise are functions of (seed, step), so a resumed run equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..config import PlannerConfig, _ConfigMixin, _f, _require
+from ..io import atomic_write_bytes, atomic_write_json
+from ..planner import Planner, positions
+from ..scene import Scene
+from ..selection import speed_deviation
+from .data import load_dataset, read_manifest
+from .models import CVAE, BehaviourMLP, ModelConfig
+from .weights import model_bytes, save_weights
+
+
+@dataclass(frozen=True)
+class TrainConfig(_ConfigMixin):
+    kind: str = _f("cvae", "-", "'cvae' (supervised) or 'mlp' (self-supervised)")
+    projection: bool = _f(True, "-", "train through the projection (False: the ablation)")
+    hidden: int = _f(256, "-", "hidden layer width")
+    depth: int = _f(3, "-", "hidden layers")
+    latent: int = _f(2, "-", "CVAE latent dimension")
+    batch_size: int = _f(128, "-", "samples per step")
+    steps: int = _f(1500, "-", "optimiser steps")
+    learning_rate: float = _f(1e-3, "-", "peak AdamW learning rate")
+    weight_decay: float = _f(6e-5, "-", "AdamW weight decay")
+    clip_norm: float = _f(1.0, "-", "global gradient-norm clip")
+    unroll: int = _f(10, "-", "projection iterations unrolled in the loss (paper: 20 CVAE, 10 MLP)")
+    beta: float = _f(1.0, "-", "final KL weight")
+    beta_warmup: float = _f(0.3, "-", "fraction of the steps over which beta rises from 0")
+    residual_weight: float = _f(0.05, "1/m", "s: weight of the summed residuals (CVAE)")
+    speed_weight: float = _f(0.5, "s/m", "weight of the speed term (MLP)")
+    seed: int = _f(0, "-", "initialisation, batches and noise")
+    checkpoint_every: int = _f(100, "-", "steps between checkpoints")
+    validation_fraction: float = _f(0.1, "-", "rows held out (the last episodes)")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        _require(self.kind in ("cvae", "mlp"), cls, "kind", f"must be 'cvae' or 'mlp', got {self.kind!r}")
+        for name in ("hidden", "depth", "latent", "batch_size", "steps", "checkpoint_every"):
+            v = getattr(self, name)
+            _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
+                     f"must be an integer >= 1, got {v!r}")
+        _require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
+        _require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
+
+    def model_config(self, planner: PlannerConfig) -> ModelConfig:
+        return ModelConfig(hidden=self.hidden, depth=self.depth, latent=self.latent, v_max=planner.projection.v_max)
+
+
+TRAIN_PRESETS = {
+    "cpu": TrainConfig(),
+    # the paper's sizes (4 x 2048, batch 8000); meant for a GPU
+    "gpu": TrainConfig(hidden=2048, depth=4, batch_size=8000, steps=20000, learning_rate=2e-4, unroll=20),
+}
+
+
+def _scenes(rows) -> Scene:
+    return Scene(ego=rows["ego"], lanes=rows["lanes"], obstacles=rows["obstacles"], mask=rows["mask"],
+                 v_des=rows["v_des"])
+
+
+def _project(planner: Planner, p, lam, scenes: Scene, unroll: int):
+    """Project a batch where every sample has its own scene; returns the ProjectionState."""
+    xi_star = jax.vmap(planner.qp.solve)(p, scenes.ego)
+    return jax.vmap(lambda x, l, s: planner.solver.run(x, s, lam0=l, iterations=unroll))(xi_star, lam, scenes)
+
+
+def _residual_sum(history, unroll: int):
+    total = history.total  # (B, K + 1): entry 0 is the anchor's
+    return jnp.sum(total[:, 1:], axis=1) if unroll > 0 else total[:, 0]
+
+
+def loss_fn(model, rows, key, beta, planner: Planner, cfg: TrainConfig):
+    """(scalar loss, parts) for a batch of dataset rows (dict of arrays)."""
+    unroll = cfg.unroll if cfg.projection else 0
+    scenes = _scenes(rows)
+    obs = rows["observation"]
+    if cfg.kind == "cvae":
+        mean, std = jax.vmap(model.encode)(obs, rows["expert"])
+        z = mean + std * jax.random.normal(key, mean.shape, mean.dtype)
+        p, lam = jax.vmap(model.decode)(z, obs)
+        state = _project(planner, p, lam, scenes, unroll)
+        xy = positions(state.xi, planner.config.basis)
+        traj = jnp.concatenate([xy[..., 0], xy[..., 1]], axis=-1)
+        recon = jnp.mean((traj - rows["expert"]) ** 2, axis=-1)
+        kl = 0.5 * jnp.sum(mean**2 + std**2 - 1.0 - 2.0 * jnp.log(std), axis=-1)
+        res = _residual_sum(state.history, unroll)
+        loss = recon + beta * kl + cfg.residual_weight * res
+        parts = {"reconstruction": jnp.mean(recon), "kl": jnp.mean(kl), "residual_sum": jnp.mean(res)}
+    else:
+        p, lam = jax.vmap(model)(obs)
+        state = _project(planner, p, lam, scenes, unroll)
+        res = _residual_sum(state.history, unroll)
+        speed = jax.vmap(lambda x, v: speed_deviation(x, v, planner.config.basis))(state.xi, rows["v_des"]) / 10.0
+        loss = res + cfg.speed_weight * speed
+        parts = {"residual_sum": jnp.mean(res), "speed_deviation": jnp.mean(speed)}
+    return jnp.mean(loss), parts
+
+
+def make_optimizer(cfg: TrainConfig):
+    schedule = optax.cosine_decay_schedule(cfg.learning_rate, cfg.steps, alpha=0.05)
+    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
+                       optax.adamw(schedule, weight_decay=cfg.weight_decay))
+
+
+def init_model(cfg: TrainConfig, planner_config: PlannerConfig):
+    key = jax.random.PRNGKey(cfg.seed)
+    mc = cfg.model_config(planner_config)
+    return CVAE(mc, key=key) if cfg.kind == "cvae" else BehaviourMLP(mc, key=key)
+
+
+def _batch_indices(n: int, batch: int, step: int, seed: int) -> np.ndarray:
+    per_epoch = max(1, n // batch)
+    epoch, k = divmod(step, per_epoch)
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    idx = perm[k * batch:(k + 1) * batch]
+    return idx if idx.size == batch else perm[:batch]
+
+
+def split_rows(data: dict[str, np.ndarray], fraction: float):
+    """(train, validation): the last episodes (by seed order of the shards) are held out."""
+    n = data["observation"].shape[0]
+    n_val = int(round(n * fraction))
+    cut = n - n_val
+    return ({k: v[:cut] for k, v in data.items()}, {k: v[cut:] for k, v in data.items()})
+
+
+def _beta(cfg: TrainConfig, step: int) -> float:
+    warm = max(1, int(cfg.beta_warmup * cfg.steps))
+    return cfg.beta * min(1.0, step / warm)
+
+
+def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_config: PlannerConfig, *,
+          progress: bool = True, steps: int | None = None) -> dict[str, Any]:
+    """Train (or resume) into ``out``; ``steps`` stops early (for tests) without changing cfg."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_dataset(data_dir)
+    train_rows, val_rows = split_rows(data, cfg.validation_fraction)
+    n = train_rows["observation"].shape[0]
+    if n < cfg.batch_size:
+        raise ValueError(f"{data_dir} has {n} training rows, fewer than batch_size {cfg.batch_size}")
+    dataset_id = read_manifest(data_dir)["shards"]
+    dataset_id = [s["sha256"][:12] for s in dataset_id]
+    planner = Planner(planner_config)
+    model = init_model(cfg, planner_config)
+    opt = make_optimizer(cfg)
+    opt_state = opt.init(eqx.filter(model, eqx.is_array))
+    state_path, meta_path = out / "checkpoint.eqx", out / "checkpoint.json"
+    history: list[dict[str, float]] = []
+    start = 0
+    run_id = {"train": cfg.to_dict(), "planner": json.loads(json.dumps(planner_config.to_dict())),
+              "dataset": dataset_id}
+    if meta_path.exists() and state_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("run") != run_id:
+            raise ValueError(f"{out} holds a checkpoint of another run (different config or data); "
+                             "use another --out directory")
+        model, opt_state = eqx.tree_deserialise_leaves(io.BytesIO(state_path.read_bytes()), (model, opt_state))
+        start, history = int(meta["step"]), list(meta["history"])
+        print(f"resuming {out} at step {start}", file=sys.stderr)
+
+    @eqx.filter_jit
+    def train_step(model, opt_state, rows, key, beta):
+        (loss, parts), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, rows, key, beta, planner, cfg)
+        updates, opt_state = opt.update(grads, opt_state, eqx.filter(model, eqx.is_array))
+        model = eqx.apply_updates(model, updates)
+        gnorm = optax.tree.norm(grads)
+        return model, opt_state, loss, parts, gnorm
+
+    @eqx.filter_jit
+    def eval_loss(model, rows, key, beta):
+        return loss_fn(model, rows, key, beta, planner, cfg)
+
+    def as_jax(rows, idx=None):
+        return {k: jnp.asarray(v if idx is None else v[idx]) for k, v in rows.items()
+                if k not in ("seed", "step")}
+
+    val_n = val_rows["observation"].shape[0]
+    val_batch = as_jax(val_rows, np.arange(min(val_n, 512))) if val_n else None
+
+    def save_checkpoint(step):
+        atomic_write_bytes(state_path, model_bytes((model, opt_state)))
+        atomic_write_json(meta_path, {"run": run_id, "step": step, "history": history})
+        write_loss_curve(out / "loss_curve.png", history, cfg)
+
+    stop = cfg.steps if steps is None else min(cfg.steps, steps)
+    base_key = jax.random.PRNGKey(cfg.seed + 1)
+    bar = tqdm(range(start, stop), desc=f"train {cfg.kind}", unit="step", file=sys.stderr, disable=not progress)
+    for step in bar:
+        idx = _batch_indices(n, cfg.batch_size, step, cfg.seed)
+        key = jax.random.fold_in(base_key, step)
+        beta = _beta(cfg, step)
+        model, opt_state, loss, parts, gnorm = train_step(model, opt_state, as_jax(train_rows, idx), key,
+                                                          jnp.asarray(beta, jnp.float32))  # traced: no recompiles
+        loss = float(loss)
+        if not np.isfinite(loss):
+            raise FloatingPointError(f"training loss became {loss} at step {step}; last good checkpoint: "
+                                     f"{meta_path} (lower --learning-rate or --unroll)")
+        entry = {"step": step + 1, "loss": loss, "grad_norm": float(gnorm), "beta": beta} | {
+            k: float(v) for k, v in parts.items()}
+        last = (step + 1) % cfg.checkpoint_every == 0 or step + 1 == stop
+        if last and val_batch is not None:
+            vloss, vparts = eval_loss(model, val_batch, jax.random.PRNGKey(0), cfg.beta)
+            entry |= {"val_loss": float(vloss)} | {f"val_{k}": float(v) for k, v in vparts.items()}
+        history.append(entry)
+        bar.set_postfix_str(f"loss {loss:.4g}")
+        if last:
+            save_checkpoint(step + 1)
+    bar.close()
+    return {"model": model, "history": history, "steps": stop}
+
+
+def write_loss_curve(path: Path, history: list[dict[str, float]], cfg: TrainConfig) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not history:
+        return
+    steps = [h["step"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, [h["loss"] for h in history], lw=0.8, label="train loss")
+    val = [(h["step"], h["val_loss"]) for h in history if "val_loss" in h]
+    if val:
+        ax.plot(*zip(*val), "o-", ms=3, label="validation loss")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(f"{cfg.kind}{'' if cfg.projection else ' (no projection)'}: unroll {cfg.unroll}, batch {cfg.batch_size}")
+    ax.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def export_weights(out: str | Path, name: str, result: dict[str, Any], cfg: TrainConfig,
+                   metadata: dict[str, Any]) -> Path:
+    return save_weights(Path(out) / name, cfg.kind, result["model"],
+                        {"train": cfg.to_dict(), "steps": result["steps"],
+                         "final_loss": result["history"][-1]["loss"] if result["history"] else None} | metadata)

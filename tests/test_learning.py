@@ -1,0 +1,182 @@
+"""Learning stack: network shapes/dtypes, a training step lowers the loss, gradients reach the
+parameters through the projection, checkpoints round-trip and resume, shards are verified,
+weights load (shipped ones included) and drive."""
+
+from __future__ import annotations
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffproj.bench.runner import BenchSettings, Job, planner_config, run_job
+from diffproj.learn.collect import collect
+from diffproj.learn.data import DatasetError, load_dataset, read_manifest
+from diffproj.learn.models import CVAE, BehaviourMLP, ModelConfig
+from diffproj.learn.train import TrainConfig, init_model, loss_fn, make_optimizer, train
+from diffproj.learn.weights import WeightsError, load_weights, save_weights
+from diffproj.planner import Planner
+from diffproj.planners.cem import CEMConfig
+from diffproj.sim.config import Preset, SimConfig, get_preset
+
+TINY = Preset(name="test", sim=SimConfig(duration=0.6, simulation_frequency=10, policy_frequency=5),
+              batch=16, iterations=5, mppi_iterations=3, episodes=2)
+SMALL_MODEL = dict(hidden=16, depth=1, batch_size=4, unroll=3, checkpoint_every=2, validation_fraction=0.25)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("expert")
+    collect(out, BenchSettings(preset=TINY), lanes=[4], densities=[1.5], episodes=3, seed=0,
+            cem=CEMConfig(rounds=2, elites=4), progress=False)
+    return out
+
+
+def _pconf():
+    return planner_config(BenchSettings(preset=get_preset("cpu")), 4, 1.5)
+
+
+def test_collect_writes_verified_resumable_shards(dataset):
+    manifest = read_manifest(dataset)
+    assert len(manifest["shards"]) == 3 and manifest["recipe"]["planner"] == "cem"
+    data = load_dataset(dataset)
+    n = data["observation"].shape[0]
+    assert n == sum(s["rows"] for s in manifest["shards"]) and n >= 3
+    assert data["expert"].shape == (n, 200) and data["multipliers"].shape == (n, 22)
+    assert np.all(np.isfinite(data["expert"]))
+    np.testing.assert_allclose(data["expert"][:, 0], 0.0, atol=1e-4)  # trajectories start at the ego
+    entries = collect(dataset, BenchSettings(preset=TINY), lanes=[4], densities=[1.5], episodes=3, seed=0,
+                      cem=CEMConfig(rounds=2, elites=4), progress=False)
+    assert entries == []  # everything was there already
+
+
+def test_truncated_shard_is_detected(dataset, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset, copy)
+    shard = copy / read_manifest(copy)["shards"][1]["file"]
+    shard.write_bytes(shard.read_bytes()[:-20])
+    with pytest.raises(DatasetError, match="truncated or corrupted"):
+        load_dataset(copy)
+    with pytest.raises(DatasetError, match="no shards"):
+        load_dataset(tmp_path / "empty")
+
+
+@pytest.mark.parametrize("kind", ["cvae", "mlp"])
+def test_network_shapes_and_dtypes(kind):
+    cfg = ModelConfig(hidden=8, depth=2)
+    model = (CVAE if kind == "cvae" else BehaviourMLP)(cfg, key=jax.random.PRNGKey(0))
+    obs = jnp.zeros((5, 55), jnp.float32)
+    if kind == "cvae":
+        mean, std = jax.vmap(model.encode)(obs, jnp.zeros((5, 200)))
+        assert mean.shape == std.shape == (5, 2) and bool(jnp.all(std > 0))
+        p, lam = jax.vmap(model.decode)(mean, obs)
+    else:
+        p, lam = jax.vmap(model)(obs)
+    assert p.shape == (5, 8) and lam.shape == (5, 22)
+    assert p.dtype == lam.dtype == jnp.float32
+    assert bool(jnp.all((p[:, :4] >= 0) & (p[:, :4] <= cfg.v_max)))
+
+
+def _batch(dataset, n=4):
+    data = load_dataset(dataset)
+    return {k: jnp.asarray(v[:n]) for k, v in data.items() if k not in ("seed", "step")}
+
+
+@pytest.mark.parametrize("kind", ["cvae", "mlp"])
+@pytest.mark.parametrize("projection", [True, False])
+def test_one_step_lowers_the_loss_and_gradients_flow_through_the_projection(dataset, kind, projection):
+    cfg = TrainConfig(kind=kind, projection=projection, learning_rate=3e-3, **SMALL_MODEL)
+    planner = Planner(_pconf())
+    model = init_model(cfg, planner.config)
+    rows = _batch(dataset)
+    key = jax.random.PRNGKey(0)
+    (loss0, _), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, rows, key, 0.1, planner, cfg)
+    leaves = [g for g in jax.tree_util.tree_leaves(eqx.filter(grads, eqx.is_array))]
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
+    assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
+    opt = make_optimizer(cfg)
+    state = opt.init(eqx.filter(model, eqx.is_array))
+    updates, _ = opt.update(grads, state, eqx.filter(model, eqx.is_array))
+    model1 = eqx.apply_updates(model, updates)
+    loss1, _ = loss_fn(model1, rows, key, 0.1, planner, cfg)
+    assert float(loss1) < float(loss0)
+
+
+def test_projection_changes_the_gradient(dataset):
+    """With the projection in the loss, the multiplier head gets a gradient; without it, none."""
+    planner = Planner(_pconf())
+    rows = _batch(dataset)
+    grads = {}
+    for projection in (True, False):
+        cfg = TrainConfig(kind="mlp", projection=projection, **SMALL_MODEL)
+        model = init_model(cfg, planner.config)
+        g = eqx.filter_grad(lambda m: loss_fn(m, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)[0])(model)
+        grads[projection] = np.asarray(g.net.head.weight)[8:]  # rows of the 22 multiplier outputs
+    assert np.abs(grads[True]).sum() > 0 and np.abs(grads[False]).sum() == 0
+
+
+def test_training_resumes_to_the_same_result(dataset, tmp_path):
+    cfg = TrainConfig(kind="mlp", steps=4, **SMALL_MODEL)
+    whole = train(dataset, tmp_path / "whole", cfg, _pconf(), progress=False)
+    train(dataset, tmp_path / "split", cfg, _pconf(), progress=False, steps=2)  # "interrupted" at step 2
+    meta = json.loads((tmp_path / "split" / "checkpoint.json").read_text())
+    assert meta["step"] == 2
+    resumed = train(dataset, tmp_path / "split", cfg, _pconf(), progress=False)
+    a = jax.tree_util.tree_leaves(eqx.filter(whole["model"], eqx.is_array))
+    b = jax.tree_util.tree_leaves(eqx.filter(resumed["model"], eqx.is_array))
+    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
+    assert [h["loss"] for h in whole["history"]] == [h["loss"] for h in resumed["history"]]
+    assert (tmp_path / "whole" / "loss_curve.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="another run"):
+        train(dataset, tmp_path / "split", cfg.replace(seed=1), _pconf(), progress=False)
+
+
+def test_weights_round_trip_and_clear_errors(tmp_path):
+    model = BehaviourMLP(ModelConfig(hidden=8, depth=1), key=jax.random.PRNGKey(3))
+    path = save_weights(tmp_path / "m", "mlp", model, {"note": "test"})
+    loaded, meta = load_weights(path, "mlp")
+    assert meta["note"] == "test"
+    obs = jnp.ones(55)
+    np.testing.assert_array_equal(np.asarray(loaded(obs)[0]), np.asarray(model(obs)[0]))
+    with pytest.raises(WeightsError, match="expected 'cvae'"):
+        load_weights(path, "cvae")
+    path.write_bytes(path.read_bytes()[:-8])
+    with pytest.raises(WeightsError, match="corrupted or truncated"):
+        load_weights(path)
+    with pytest.raises(WeightsError, match="does not exist"):
+        load_weights(tmp_path / "missing.eqx")
+
+
+@pytest.mark.parametrize("name", ["supervised", "self-supervised"])
+def test_shipped_weights_load_and_plan_finite_on_builtin_scenes(name):
+    from diffproj.planners import make_planner
+    from diffproj.planners.base import StepContext
+    from diffproj.scene import builtin_scenes
+
+    planner = make_planner(name, _pconf().replace(projection=_pconf().projection.replace(iterations=10)), 32)
+    for spec in builtin_scenes():
+        planner.reset(0)
+        out = planner.plan(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
+        assert out.xi.shape == (22,) and np.all(np.isfinite(out.xi)) and np.isfinite(out.residual)
+
+
+def test_learned_planner_drives_a_short_episode():
+    record = run_job(Job("self-supervised", 4, 2.0, 1), BenchSettings(preset=TINY))
+    assert record["steps"] >= 1 and record["plan_failures"] == 0
+
+
+def test_missing_weights_for_a_learned_planner_is_a_clear_error(tmp_path):
+    from diffproj.planners import make_planner
+
+    with pytest.raises(WeightsError, match="does not exist"):
+        make_planner("supervised", _pconf(), 8, weights=tmp_path / "nothing.eqx")
+    bad = tmp_path / "bad.eqx"
+    bad.write_bytes(b"not weights")
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(WeightsError, match="not valid JSON"):
+        make_planner("self-supervised", _pconf(), 8, weights=bad)
