@@ -76,3 +76,21 @@ def test_retries_are_bounded(ray_local, tmp_path):
 
     with pytest.raises(RuntimeError, match="failed 2 times"):
         list(ray_imap(always_dies, [(1,)], "local", max_retries=1))
+
+
+def test_ray_local_collects_the_same_shards_as_a_local_run(ray_local, tmp_path):
+    import numpy as np
+
+    from diffproj.learn.collect import collect
+    from diffproj.learn.data import load_dataset, read_manifest
+    from diffproj.planners.cem import CEMConfig
+
+    settings = BenchSettings(preset=TINY)
+    kwargs = dict(lanes=[4], densities=[1.5], episodes=2, seed=3, cem=CEMConfig(rounds=2, elites=4), progress=False)
+    collect(tmp_path / "local", settings, **kwargs)
+    collect(tmp_path / "ray", settings, ray_address="local", **kwargs)
+    a, b = load_dataset(tmp_path / "local"), load_dataset(tmp_path / "ray")
+    order_a = {s["file"]: s["sha256"] for s in read_manifest(tmp_path / "local")["shards"]}
+    order_b = {s["file"]: s["sha256"] for s in read_manifest(tmp_path / "ray")["shards"]}
+    assert order_a == order_b  # byte-identical shards
+    assert all(np.array_equal(np.sort(a[k], axis=0), np.sort(b[k], axis=0)) for k in ("seed", "step"))

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from ..config import PlannerConfig
 from .base import MotionPlanner, PlanOutput, ProjectionPlanner, StepContext
-from .batch_mpc import BatchMPCPlanner
-from .grid import GridPlanner
+from .batch_mpc import BatchMPCConfig, BatchMPCPlanner
+from .grid import GridConfig, GridPlanner
 from .mppi import MPPIConfig, MPPIPlanner
 
 LEARNED_NAMES = ("supervised", "self-supervised", "supervised-noproj", "self-supervised-noproj")
@@ -34,5 +34,5 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
     raise ValueError(f"unknown planner {name!r}; known planners are {list(PLANNER_NAMES)}")
 
 
-__all__ = ["MotionPlanner", "PlanOutput", "ProjectionPlanner", "StepContext", "GridPlanner",
-           "BatchMPCPlanner", "MPPIPlanner", "MPPIConfig", "make_planner", "PLANNER_NAMES", "LEARNED_NAMES"]
+__all__ = ["MotionPlanner", "PlanOutput", "ProjectionPlanner", "StepContext", "GridPlanner", "GridConfig",
+           "BatchMPCPlanner", "BatchMPCConfig", "MPPIPlanner", "MPPIConfig", "make_planner", "PLANNER_NAMES", "LEARNED_NAMES"]

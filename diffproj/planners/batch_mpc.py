@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from .._linalg import kkt_matrix, refined_solve
 from ..basis import make_basis
-from ..config import BasisConfig, BehaviourConfig, ProjectionConfig
+from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, _ConfigMixin, _f
 from ..qp import _axis_cost, segment_matrix
 from ..scene import Scene
 from .base import ProjectionPlanner, StepContext
@@ -72,10 +73,20 @@ def goal_grid(v_des: float, lower: float, upper: float, batch: int, *, speed_spa
     return sv.ravel(), pv.ravel()
 
 
+@dataclass(frozen=True)
+class BatchMPCConfig(_ConfigMixin):
+    speed_span: float = _f(12.0, "m/s", "terminal speeds span v_des +- this")
+    warm_start: bool = _f(True, "-", "replace one sample by the shifted previous plan")
+
+
 class BatchMPCPlanner(ProjectionPlanner):
     name = "batch"
-    warm_start = True
-    speed_span = 12.0  # m/s either side of v_des
+
+    def __init__(self, config: PlannerConfig, batch: int, *, dtype: str = "float32",
+                 batch_mpc: BatchMPCConfig = BatchMPCConfig()) -> None:
+        super().__init__(config, batch, dtype=dtype, warm_start=batch_mpc.warm_start)
+        self.batch_mpc = batch_mpc
+        self.speed_span = batch_mpc.speed_span
 
     def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
         lower, upper = (float(v) for v in np.asarray(scene.lanes))

@@ -6,18 +6,31 @@ held constant over the four segments (batch 1000); other batch sizes keep that 2
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ..behaviour import default_grid
+from ..config import PlannerConfig, _ConfigMixin, _f
 from ..scene import Scene
 from .base import ProjectionPlanner, StepContext
 
 
+@dataclass(frozen=True)
+class GridConfig(_ConfigMixin):
+    speed_span: float = _f(16.0, "m/s", "grid speeds span v_des +- this")
+    warm_start: bool = _f(False, "-", "replace one sample by the shifted previous plan")
+
+
 class GridPlanner(ProjectionPlanner):
     name = "grid"
-    speed_span = 16.0  # m/s either side of v_des
+
+    def __init__(self, config: PlannerConfig, batch: int, *, dtype: str = "float32",
+                 grid: GridConfig = GridConfig()) -> None:
+        super().__init__(config, batch, dtype=dtype, warm_start=grid.warm_start)
+        self.grid = grid
+        self.speed_span = grid.speed_span
 
     def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
         p = default_grid(scene, self.batch, speed_span=self.speed_span, config=self.config.behaviour)
