@@ -11,7 +11,7 @@ optional dependency: ``pip install 'diffproj[ray]'``.
 from __future__ import annotations
 
 import sys
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 RAY_MISSING = ("--ray needs the optional Ray dependency, which is not installed: "
                "pip install 'diffproj[ray]' (or pip install 'ray[default]>=2.60,<2.61')")
@@ -81,5 +81,9 @@ def ray_imap(fn: Callable, items: Sequence[tuple], address: str, *, max_retries:
             ray.cancel(ref, force=True)
 
 
-def as_items(jobs: Iterable, *extra) -> list[tuple]:
-    return [(job, *extra) for job in jobs]
+def worker_dtype(dtype: str) -> None:
+    """In a Ray worker: enable float64 when the run asked for it (a fresh process starts
+    with JAX's float32 default, the driver's setting does not travel)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..io import atomic_write_bytes, atomic_write_json
 from .records import read_records
+from .summary import outcome_stats
 
 RECORDS_NAME = "episodes.jsonl"
 FIG5_LANES = (2, 4)  # the paper's two columns; other lane counts get extra columns
@@ -99,21 +100,18 @@ def _prepare(records: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[
 
 
 def _group_stats(series: str, lanes: int, density: float, rs: list[dict[str, Any]]) -> dict[str, Any]:
-    collided = [bool(r["collided"]) for r in rs]
-    safe = np.array([float(r["mean_speed"]) for r in rs if not r["collided"]])
+    stats = outcome_stats(rs)
     row: dict[str, Any] = {
-        "planner": series, "lanes": lanes, "density": density, "episodes": len(rs),
-        "collisions": int(sum(collided)),
-        "collision_rate_pct": 100.0 * sum(collided) / len(rs),
-        "off_road_episodes": int(sum(bool(r.get("off_road", False)) for r in rs)),
-        "collision_free_episodes": int(safe.size),
-        "mean_speed": float(safe.mean()) if safe.size else None,
-        "speed_std": float(safe.std()) if safe.size else None,
+        "planner": series, "lanes": lanes, "density": density, "episodes": stats["episodes"],
+        "collisions": stats["collisions"],
+        "collision_rate_pct": 100.0 * stats["collisions"] / stats["episodes"],
+        "off_road_episodes": stats["off_road_episodes"],
+        "collision_free_episodes": stats["speed_episodes"],
+        "mean_speed": stats["mean_speed"],
+        "speed_std": stats["speed_std"],
         "seeds": sorted(int(r["seed"]) for r in rs if isinstance(r.get("seed"), int)),
-        "note": None,
+        "note": None if stats["speed_episodes"] else "all episodes crashed: no speed plotted",
     }
-    if not safe.size:
-        row["note"] = "all episodes crashed: no speed plotted"
     return row
 
 

@@ -130,9 +130,9 @@ def _local_records(todo: list[Job], settings: BenchSettings, executor: Callable 
 
 def _run_job_task(job: Job, settings: BenchSettings) -> dict[str, Any]:
     """What a Ray worker runs: one episode, exactly as ``run_job`` runs it locally."""
-    import jax
+    from .distributed import worker_dtype
 
-    jax.config.update("jax_enable_x64", settings.dtype == "float64")
+    worker_dtype(settings.dtype)
     return run_job(Job(*job), settings)
 
 

@@ -22,23 +22,37 @@ COLUMNS = ("planner", "lanes", "density", "episodes", "collisions", "collision_r
            "clipped_commands", "seeds")
 
 
+def outcome_stats(rs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Collision / off-road counts and collision-free speed of one group of episode records
+    (the one definition used by the summary and by ``report``'s Fig. 5)."""
+    safe = [float(r["mean_speed"]) for r in rs if not r["collided"]]
+    return {
+        "episodes": len(rs),
+        "collisions": sum(bool(r["collided"]) for r in rs),
+        "off_road_episodes": sum(bool(r.get("off_road", False)) for r in rs),
+        "mean_speed": float(np.mean(safe)) if safe else None,
+        "speed_std": float(np.std(safe)) if safe else None,
+        "speed_episodes": len(safe),
+    }
+
+
 def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for r in records:
         groups.setdefault((r["planner"], int(r["lanes"]), float(r["density"])), []).append(r)
     rows = []
     for (planner, lanes, density), rs in sorted(groups.items()):
-        safe = [r["mean_speed"] for r in rs if not r["collided"]]
+        stats = outcome_stats(rs)
         times = np.concatenate([np.asarray(r["timing"]["plan_ms"], dtype=float) for r in rs]) if rs else np.zeros(0)
         seeds = sorted(int(r["seed"]) for r in rs)
         rows.append({
             "planner": planner, "lanes": lanes, "density": density, "episodes": len(rs),
-            "collisions": sum(bool(r["collided"]) for r in rs),
-            "collision_rate": sum(bool(r["collided"]) for r in rs) / len(rs),
-            "off_road_rate": sum(bool(r["off_road"]) for r in rs) / len(rs),
-            "mean_speed": float(np.mean(safe)) if safe else None,
-            "speed_std": float(np.std(safe)) if safe else None,
-            "speed_episodes": len(safe),
+            "collisions": stats["collisions"],
+            "collision_rate": stats["collisions"] / len(rs),
+            "off_road_rate": stats["off_road_episodes"] / len(rs),
+            "mean_speed": stats["mean_speed"],
+            "speed_std": stats["speed_std"],
+            "speed_episodes": stats["speed_episodes"],
             "plan_ms_median": float(np.median(times)) if times.size else None,
             "plan_ms_p95": float(np.percentile(times, 95)) if times.size else None,
             "plan_failures": sum(int(r.get("plan_failures", 0)) for r in rs),

@@ -59,9 +59,9 @@ def collect_episode(lanes: int, density: float, seed: int, settings: BenchSettin
 
 
 def _collect_task(lanes, density, seed, settings, cem):
-    import jax
+    from ..bench.distributed import worker_dtype
 
-    jax.config.update("jax_enable_x64", settings.dtype == "float64")
+    worker_dtype(settings.dtype)
     return collect_episode(lanes, density, seed, settings, cem)
 
 

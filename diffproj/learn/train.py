@@ -171,8 +171,7 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
     n = train_rows["observation"].shape[0]
     if n < cfg.batch_size:
         raise ValueError(f"{data_dir} has {n} training rows, fewer than batch_size {cfg.batch_size}")
-    dataset_id = read_manifest(data_dir)["shards"]
-    dataset_id = [s["sha256"][:12] for s in dataset_id]
+    dataset_id = [s["sha256"][:12] for s in read_manifest(data_dir)["shards"]]
     planner = Planner(planner_config)
     model = init_model(cfg, planner_config)
     opt = make_optimizer(cfg)

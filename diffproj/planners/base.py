@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import PlannerConfig
 from ..planner import Planner
-from ..scene import Scene
+from ..scene import Scene, validate_scene
 from .warm_start import shift_plan
 
 
@@ -103,8 +103,7 @@ class ProjectionPlanner(MotionPlanner):
         planner also proposes the projection's initial multipliers."""
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
-        self.planner.validate_inputs(scene, np.zeros((1, self.config.behaviour.num_inputs)),
-                                     require_feasible=False)
+        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
         proposed = self.anchors(scene, context)
         lam0 = None
         if isinstance(proposed, tuple):

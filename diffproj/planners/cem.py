@@ -20,7 +20,7 @@ import numpy as np
 from ..behaviour import default_grid
 from ..config import PlannerConfig, _ConfigMixin, _f
 from ..planner import Planner
-from ..scene import Scene
+from ..scene import Scene, validate_scene
 from ..selection import meta_cost
 from .base import MotionPlanner, PlanOutput, StepContext
 
@@ -51,7 +51,7 @@ class CEMPlanner(MotionPlanner):
         self.planner = Planner(config)
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
-        self.planner.validate_inputs(scene, np.zeros((1, self.config.behaviour.num_inputs)), require_feasible=False)
+        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
         m = self.config.behaviour.num_segments
         p = default_grid(scene, self.batch, config=self.config.behaviour)
         p[:, :m] = np.clip(p[:, :m], 0.0, self.config.projection.v_max)
