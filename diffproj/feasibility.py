@@ -1,5 +1,9 @@
 """Checks that a scene can be satisfied at all: the initial state is pinned by A xi = b, so
-constraints violated at t = 0 cannot be repaired by any trajectory."""
+constraints violated at t = 0 cannot be repaired by any trajectory.
+
+Such a scene is not bad input: ``diffproj plan`` still plans it (the projection then
+minimises the violation) and reports the status ``infeasible_start`` with the conflicts
+of ``start_conflicts``; ``reference.compare`` lists it apart from the comparisons."""
 
 from __future__ import annotations
 
@@ -36,6 +40,25 @@ def infeasibility_reasons(scene: Scene, config: ProjectionConfig = ProjectionCon
             reasons.append(f"obstacle {int(i)} at ({obs[i, 0]:.2f}, {obs[i, 1]:.2f}) m overlaps the ego's "
                            f"collision ellipse ({config.ellipse_a} x {config.ellipse_b} m) at t = 0")
     return reasons
+
+
+def start_conflicts(scene: Scene, config: ProjectionConfig = ProjectionConfig()) -> list[dict]:
+    """Structured form of ``infeasibility_reasons``: one dict per violated constraint at
+    t = 0 with ``kind`` ("lane" | "speed" | "acceleration" | "obstacle"), ``message`` and,
+    for obstacles, ``obstacle`` (the slot index in ``scene.obstacles``, which is the
+    index in the scene file's ``obstacles`` list)."""
+    out = []
+    for reason in infeasibility_reasons(scene, config):
+        if reason.startswith("obstacle "):
+            index = int(reason.split()[1])
+            out.append({"kind": "obstacle", "obstacle": index, "message": reason})
+        elif "lane" in reason:
+            out.append({"kind": "lane", "message": reason})
+        elif "speed" in reason:
+            out.append({"kind": "speed", "message": reason})
+        else:
+            out.append({"kind": "acceleration", "message": reason})
+    return out
 
 
 def check_feasible(scene: Scene, config: ProjectionConfig = ProjectionConfig(), *, name: str = "scene") -> None:

@@ -2,8 +2,9 @@
 
 ``Scene`` is a pytree of arrays (so it can be vmapped and jitted); ``SceneSpec`` adds the
 name and the optional behavioural inputs read from the JSON exchange format
-(``shared/notes/scene-format.md``). All readers validate and raise ``SceneError`` (a
-``ValueError``) naming the scene and the field.
+(``docs/scene-format.md``). All readers validate and raise ``SceneError`` (a
+``ValueError``) naming the file, the scene and the field; the file reader also enforces
+the physical ranges below, so that absurd numbers are refused before any solving.
 """
 
 from __future__ import annotations
@@ -19,6 +20,18 @@ import numpy as np
 OBS_ROWS = 11
 OBS_COLS = 5
 OBS_SIZE = OBS_ROWS * OBS_COLS  # 55
+
+#: where the format and the reader's rules are documented (named in error messages)
+FORMAT_DOC = "docs/scene-format.md"
+
+# Physical ranges the file reader enforces (docs/scene-format.md). Positions are relative
+# to the ego, speeds and accelerations in the road frame.
+POSITION_LIMIT = 1e4  # m: |lanes.lower|, |lanes.upper|, |obstacle x|, |obstacle y|, |offset|
+SPEED_LIMIT = 100.0  # m/s: 0 <= ego.vx, behaviour speeds, v_des <= this; |vy|, |obstacle v| <= this
+ACCELERATION_LIMIT = 50.0  # m/s^2: |ego.ax|, |ego.ay|
+MAX_BEHAVIOURS = 100_000  # behavioural inputs per scene
+MAX_NAME_LENGTH = 200  # characters
+MAX_FILE_BYTES = 256 * 1024 * 1024  # a scene file larger than this is refused
 
 
 class SceneError(ValueError):
@@ -183,12 +196,24 @@ _OBS_FIELDS = {"x", "y", "vx", "vy"}
 _BEH_FIELDS = {"speeds", "offsets"}
 
 
-def _number(value: Any, where: str) -> float:
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:20] + "..." + text[-8:] + f" ({len(text)} characters)"
+
+
+def _number(value: Any, where: str, lo: float | None = None, hi: float | None = None, unit: str = "") -> float:
+    """A finite JSON number, within [lo, hi] when given (the message names the range)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SceneError(f"{where} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise SceneError(f"{where} must be finite, got {value!r}")
-    return float(value)
+        raise SceneError(f"{where} must be a number, got {_short(value)}")
+    try:
+        out = float(value)
+    except OverflowError:  # an integer literal beyond float range (e.g. 400 digits)
+        raise SceneError(f"{where} must be a finite number, got an integer of {len(str(abs(value)))} digits") from None
+    if not math.isfinite(out):
+        raise SceneError(f"{where} must be finite, got {_short(value)}")
+    if (lo is not None and out < lo) or (hi is not None and out > hi):
+        raise SceneError(f"{where} must lie in [{lo:g}, {hi:g}]{' ' + unit if unit else ''}, got {out:g}")
+    return out
 
 
 def _check_keys(obj: Any, allowed: set[str], required: set[str], where: str) -> None:
@@ -209,17 +234,21 @@ def scene_from_json(obj: Mapping[str, Any], *, max_obstacles: int = 10, num_segm
     where = f"scene {label!r}"
     _check_keys(obj, _TOP_FIELDS, _REQUIRED, where)
     name = obj["name"]
-    if not isinstance(name, str) or not name:
-        raise SceneError(f"{where}: field 'name' must be a non-empty string")
+    if not isinstance(name, str) or not name or len(name) > MAX_NAME_LENGTH:
+        raise SceneError(f"{where}: field 'name' must be a non-empty string of at most {MAX_NAME_LENGTH} characters")
+    pos = (-POSITION_LIMIT, POSITION_LIMIT, "m")
     lanes = obj["lanes"]
     _check_keys(lanes, _LANE_FIELDS, _LANE_FIELDS, f"{where}: field 'lanes'")
-    lower = _number(lanes["lower"], f"{where}: field 'lanes.lower'")
-    upper = _number(lanes["upper"], f"{where}: field 'lanes.upper'")
+    lower = _number(lanes["lower"], f"{where}: field 'lanes.lower'", *pos)
+    upper = _number(lanes["upper"], f"{where}: field 'lanes.upper'", *pos)
     if not lower < upper:
         raise SceneError(f"{where}: field 'lanes' needs lower < upper, got lower={lower}, upper={upper}")
     ego = obj["ego"]
     _check_keys(ego, _EGO_FIELDS, {"vx", "vy"}, f"{where}: field 'ego'")
-    ego_vec = [_number(ego.get(k, 0.0), f"{where}: field 'ego.{k}'") for k in ("vx", "vy", "ax", "ay")]
+    ranges = {"vx": (0.0, SPEED_LIMIT, "m/s"), "vy": (-SPEED_LIMIT, SPEED_LIMIT, "m/s"),
+              "ax": (-ACCELERATION_LIMIT, ACCELERATION_LIMIT, "m/s^2"),
+              "ay": (-ACCELERATION_LIMIT, ACCELERATION_LIMIT, "m/s^2")}
+    ego_vec = [_number(ego.get(k, 0.0), f"{where}: field 'ego.{k}'", *ranges[k]) for k in ("vx", "vy", "ax", "ay")]
     obstacles = obj.get("obstacles", [])
     if not isinstance(obstacles, list):
         raise SceneError(f"{where}: field 'obstacles' must be a list")
@@ -229,9 +258,11 @@ def scene_from_json(obj: Mapping[str, Any], *, max_obstacles: int = 10, num_segm
     rows = []
     for i, o in enumerate(obstacles):
         _check_keys(o, _OBS_FIELDS, _OBS_FIELDS, f"{where}: field 'obstacles[{i}]'")
-        rows.append([_number(o[k], f"{where}: field 'obstacles[{i}].{k}'") for k in ("x", "y", "vx", "vy")])
+        orange = {"x": pos, "y": pos, "vx": (-SPEED_LIMIT, SPEED_LIMIT, "m/s"), "vy": (-SPEED_LIMIT, SPEED_LIMIT, "m/s")}
+        rows.append([_number(o[k], f"{where}: field 'obstacles[{i}].{k}'", *orange[k]) for k in ("x", "y", "vx", "vy")])
     v_des_given = "v_des" in obj
-    v_des = _number(obj["v_des"], f"{where}: field 'v_des'") if v_des_given else default_v_des
+    v_des = (_number(obj["v_des"], f"{where}: field 'v_des'", 0.0, SPEED_LIMIT, "m/s") if v_des_given
+             else default_v_des)
     if v_des < 0:
         raise SceneError(f"{where}: field 'v_des' must be >= 0, got {v_des}")
     behaviour = None
@@ -239,6 +270,8 @@ def scene_from_json(obj: Mapping[str, Any], *, max_obstacles: int = 10, num_segm
         items = obj["behaviour"]
         if not isinstance(items, list) or not items:
             raise SceneError(f"{where}: field 'behaviour' must be a non-empty list")
+        if len(items) > MAX_BEHAVIOURS:
+            raise SceneError(f"{where}: field 'behaviour' has {len(items)} entries, at most {MAX_BEHAVIOURS} allowed")
         beh = []
         for i, item in enumerate(items):
             loc = f"{where}: field 'behaviour[{i}]'"
@@ -246,8 +279,8 @@ def scene_from_json(obj: Mapping[str, Any], *, max_obstacles: int = 10, num_segm
             for key in ("speeds", "offsets"):
                 if not isinstance(item[key], list) or len(item[key]) != num_segments:
                     raise SceneError(f"{loc}.{key} must be a list of {num_segments} numbers")
-            speeds = [_number(v, f"{loc}.speeds") for v in item["speeds"]]
-            offsets = [_number(v, f"{loc}.offsets") for v in item["offsets"]]
+            speeds = [_number(v, f"{loc}.speeds[{k}]", 0.0, SPEED_LIMIT, "m/s") for k, v in enumerate(item["speeds"])]
+            offsets = [_number(v, f"{loc}.offsets[{k}]", *pos) for k, v in enumerate(item["offsets"])]
             beh.append(speeds + offsets)
         behaviour = np.asarray(beh, dtype=np.float64)
     scene = make_scene(lanes=(lower, upper), ego=ego_vec, obstacles=rows, v_des=v_des,
@@ -293,16 +326,49 @@ def parse_scene_document(doc: Any, *, strict: bool = True, **kwargs: Any) -> Sce
     return SceneFileResult(specs, errors)
 
 
-def load_scenes(path: str | Path, *, strict: bool = True, **kwargs: Any) -> SceneFileResult:
-    """Read a scene file; a file that is not JSON raises ``SceneError`` naming the file."""
+def read_scene_document(path: str | Path) -> Any:
+    """The parsed JSON of a scene file. Every way a file can be unreadable (missing, a
+    folder, unreadable, too large, binary, not UTF-8, not JSON, numbers beyond the JSON
+    parser's limits, nesting too deep) raises ``SceneError`` naming the file."""
     path = Path(path)
+    where = f"scene file {str(path)!r}"
     try:
-        doc = json.loads(path.read_text())
+        if path.is_dir():
+            raise SceneError(f"{where} is a directory, expected a JSON file")
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise SceneError(f"{where} has {size} bytes, more than the {MAX_FILE_BYTES} allowed")
+        data = path.read_bytes()
     except FileNotFoundError:
-        raise SceneError(f"scene file {str(path)!r} does not exist") from None
+        raise SceneError(f"{where} does not exist") from None
+    except OSError as exc:
+        raise SceneError(f"{where} cannot be read: {exc.strerror or exc}") from None
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")) or (len(data) > 1 and (data[0] == 0) != (data[1] == 0)):
+        raise SceneError(f"{where} looks like UTF-16 text; save it as UTF-8")
+    if b"\x00" in data:
+        raise SceneError(f"{where} is a binary file (it contains NUL bytes), expected UTF-8 JSON text")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"{where} is not UTF-8 text (byte {exc.start} is 0x{data[exc.start]:02x}); "
+                         "save it as UTF-8") from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise SceneError(f"scene file {str(path)!r} is not valid JSON: {exc}") from None
-    return parse_scene_document(doc, strict=strict, **kwargs)
+        raise SceneError(f"{where} is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise SceneError(f"{where} is nested too deeply to be a scene file") from None
+    except ValueError as exc:  # e.g. an integer literal beyond Python's digit limit
+        raise SceneError(f"{where} is not usable JSON: {exc}") from None
+
+
+def load_scenes(path: str | Path, *, strict: bool = True, **kwargs: Any) -> SceneFileResult:
+    """Read a scene file (see ``read_scene_document``); errors raise ``SceneError``."""
+    doc = read_scene_document(path)
+    try:
+        return parse_scene_document(doc, strict=strict, **kwargs)
+    except RecursionError:  # deep nesting inside a field: repr/validation of a huge tree
+        raise SceneError(f"scene file {str(path)!r} is nested too deeply to be a scene file") from None
 
 
 def scene_to_json(spec: SceneSpec) -> dict[str, Any]:

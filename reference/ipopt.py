@@ -33,12 +33,14 @@ from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, BehaviourConfig, ProjectionConfig
 from diffproj.qp import qp_matrices
 
+from verify import tolerances_reference as _tol
+
 from .common import equality_rhs_np, obstacle_trajectories
 
-DEFAULT_MAX_WALL_TIME_S = 10.0
+DEFAULT_MAX_WALL_TIME_S = _tol.IPOPT_MAX_WALL_TIME_S
 # Ipopt termination: its defaults (tol 1e-8 on the scaled KKT error) except a larger
 # iteration cap; the wall-time cap is what bounds a solve.
-IPOPT_OPTIONS = {"tol": 1e-8, "constr_viol_tol": 1e-8, "max_iter": 3000}
+IPOPT_OPTIONS = {"tol": 1e-8, "constr_viol_tol": 1e-8, "max_iter": _tol.IPOPT_MAX_ITER}
 
 
 class IpoptResult(NamedTuple):
@@ -144,6 +146,21 @@ def _violation(g: np.ndarray, layout: dict) -> float:
     return max(v_eq, v_in)
 
 
+#: Ipopt return statuses -> the verdicts reference.compare counts apart
+_VERDICTS = {"Maximum_WallTime_Exceeded": "time_limit", "Maximum_CpuTime_Exceeded": "time_limit",
+             "Maximum_Iterations_Exceeded": "iteration_limit", "Infeasible_Problem_Detected": "infeasible"}
+VERDICTS = ("solved", "time_limit", "iteration_limit", "infeasible", "error")
+
+
+def ipopt_verdict(result: "IpoptResult") -> str:
+    """One of VERDICTS: "solved" (Ipopt reported success), "time_limit" (wall clock),
+    "iteration_limit" (max_iter), "infeasible" (Ipopt's local infeasibility verdict) or
+    "error" (anything else: restoration failure, evaluation errors, ...)."""
+    if result.success:
+        return "solved"
+    return _VERDICTS.get(result.status, "error")
+
+
 def solve_projection_ipopt(xi_star, scene, config: ProjectionConfig = ProjectionConfig(), *,
                            xi0=None, lam_g0=None,
                            max_wall_time_s: float = DEFAULT_MAX_WALL_TIME_S,
@@ -158,6 +175,8 @@ def solve_projection_ipopt(xi_star, scene, config: ProjectionConfig = Projection
     warm_start_init_point, with a small initial barrier). ``options``: extra Ipopt
     options (a new combination builds a new NLP). Never raises on solver failure.
     """
+    if not float(max_wall_time_s) > 0 or not np.isfinite(max_wall_time_s):
+        raise ValueError(f"max_wall_time_s must be a finite number > 0, got {max_wall_time_s}")
     basis = make_basis(basis_config)
     ox, oy = obstacle_trajectories(scene, basis.t)
     k = ox.shape[0]

@@ -27,10 +27,25 @@ IPOPT_KKT_STATIONARITY = 1e-6
 IPOPT_KKT_COMPLEMENTARITY = 1e-5
 IPOPT_VIOLATION = 1e-7
 
-# Non-convex scenes: an Ipopt solve warm-started at the JAX answer may move it by at most
-# this relative max-norm distance (JAX answer should already be a local optimum).
+# Ipopt warm-started at a *converged* JAX answer may move it by at most this relative
+# max-norm distance (the JAX answer should already be a local optimum) ...
 IPOPT_WARM_START_MOVE = 1e-2
-# JAX objective <= IPOPT_OBJECTIVE_RATIO * Ipopt cold-start objective (local optima may
-# differ, so only a fraction of samples has to pass) on at least IPOPT_PASS_FRACTION.
+# ... on at least this fraction of the converged answers Ipopt's warm start solved.
+IPOPT_WARM_START_FRACTION = 0.95
+# Headline criterion of reference.compare, over the obstacle samples where Ipopt solved
+# (cold at xi*, or warm at the JAX answer): JAX converged (c_res <= the dtype's
+# projection_residual), and JAX objective <= IPOPT_OBJECTIVE_RATIO x the multi-start
+# reference objective (the lower of the successful cold and warm solves). Local optima
+# differ, so only a fraction has to pass: IPOPT_PASS_FRACTION.
 IPOPT_OBJECTIVE_RATIO = 1.05
 IPOPT_PASS_FRACTION = 0.9
+
+# Ipopt limits per solve: an iteration cap (machine-independent) and a wall clock (a
+# guard against a hung solve). Both are reported; hitting either is a failed solve.
+IPOPT_MAX_ITER = 3000
+IPOPT_MAX_WALL_TIME_S = 10.0
+
+# Independent behavioural QP (reference.qp_independent) against the JAX QP: relative
+# max-norm distance of xi, float64 (the QP is well conditioned once built in float64;
+# the float32 bound is diffproj.tolerances' qp_solution).
+QP_INDEPENDENT_AGREEMENT = 1e-7
