@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import types
 from typing import Any, Sequence
 
 
@@ -20,87 +21,197 @@ def _set_dtype(name: str) -> None:
     jax.config.update("jax_enable_x64", name == "float64")
 
 
+#: refuse a plan whose projection state would need more than this (bytes, estimated)
+PLAN_MEMORY_CAP_BYTES = 4 * 1024**3
+#: estimated live floats per behavioural input during the projection, independent of the
+#: iteration count: the ADMM duals and their temporaries over the obstacle slots and the
+#: velocity / acceleration / lane rows (about 8 arrays of (2 K + 6) x samples floats)
+_FLOATS_PER_SAMPLE_FACTOR = 8
+SCENE_DOC = "docs/scene-format.md"
+
+
+def plan_memory_bytes(batch: int, dtype: str, max_obstacles: int = 10, num_samples: int = 100) -> int:
+    """Estimated peak bytes of the projection state for ``batch`` inputs (see the cap)."""
+    import numpy as np
+
+    per_sample = _FLOATS_PER_SAMPLE_FACTOR * (2 * max_obstacles + 6) * num_samples
+    return int(batch) * per_sample * np.dtype(dtype).itemsize
+
+
+class _PlanInputError(Exception):
+    """Bad input to ``plan``: one line on stderr, exit 2."""
+
+
 def _plan_command(args: argparse.Namespace) -> int:
+    """Exit 0: every scene planned with finite results (infeasible-start scenes included
+    unless --strict); 1: a non-finite result, or --strict and an infeasible start; 2: bad
+    input (one line each) or nothing to plan; 3: a bug (traceback)."""
+    try:
+        return _plan(args)
+    except _PlanInputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        raise
+    except Exception:
+        import traceback
+
+        traceback.print_exc()
+        print("internal error (exit 3): please report it with the traceback above", file=sys.stderr)
+        return 3
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from .config import PlannerConfig, ProjectionConfig
+    from .io import JsonlWriter, OutputPathError
+    from .scene import SceneError, builtin_scenes, load_scenes
+
+    proj = ProjectionConfig(iterations=args.iterations) if args.iterations is not None else ProjectionConfig()
+    cfg = PlannerConfig(projection=proj)
+    kwargs = dict(max_obstacles=proj.max_obstacles, num_segments=cfg.behaviour.num_segments,
+                  default_v_des=cfg.selection.v_des)
+    source = args.scenes or "built-in scenes"
+    skipped: list[tuple[str, str]] = []
+    try:
+        if args.scenes:
+            loaded = load_scenes(args.scenes, strict=False, **kwargs)
+            specs, skipped = loaded.specs, list(loaded.errors)
+        else:
+            specs = builtin_scenes(**kwargs)
+    except SceneError as exc:
+        raise _PlanInputError(f"{exc} (format: {SCENE_DOC})") from None
+    for label, msg in skipped:
+        print(f"error: {source}: skipped scene {label}: {msg} (format: {SCENE_DOC})", file=sys.stderr)
+    if not specs:
+        raise _PlanInputError(f"{source}: nothing to plan ({len(skipped)} scene(s) skipped, none usable)")
+    num_samples = cfg.basis.num_samples
+    for spec in specs:
+        batch = spec.behaviour.shape[0] if spec.behaviour is not None else args.batch
+        need = plan_memory_bytes(batch, args.dtype, proj.max_obstacles, num_samples)
+        if need > PLAN_MEMORY_CAP_BYTES:
+            what = (f"scene {spec.name!r}: field 'behaviour' has {batch} entries" if spec.behaviour is not None
+                    else f"--batch {batch}")
+            limit = PLAN_MEMORY_CAP_BYTES // plan_memory_bytes(1, args.dtype, proj.max_obstacles, num_samples)
+            raise _PlanInputError(f"{source}: {what}: the projection would need about {need / 1024**3:.1f} GiB, "
+                                  f"more than the {PLAN_MEMORY_CAP_BYTES / 1024**3:.0f} GiB cap "
+                                  f"(at most {limit} inputs per scene in {args.dtype})")
+    writer = None
+    if args.json:
+        try:
+            writer = JsonlWriter(args.json)
+        except OutputPathError as exc:
+            raise _PlanInputError(str(exc)) from None
+    try:
+        return _plan_scenes(args, cfg, specs, skipped, source, writer)
+    finally:
+        if writer:
+            writer.close()
+
+
+def _plan_scenes(args, cfg, specs, skipped, source, writer) -> int:
     _set_dtype(args.dtype)
     import jax
     import numpy as np
     from tqdm import tqdm
 
     from .behaviour import default_grid
-    from .config import PlannerConfig, ProjectionConfig
-    from .io import atomic_write_json
+    from .feasibility import start_conflicts
     from .planner import Planner, positions
-    from .scene import SceneError, builtin_scenes, load_scenes
+    from .scene import SceneError
 
-    proj = ProjectionConfig(iterations=args.iterations) if args.iterations is not None else ProjectionConfig()
-    planner = Planner(PlannerConfig(projection=proj))
-    kwargs = dict(max_obstacles=proj.max_obstacles, num_segments=planner.config.behaviour.num_segments,
-                  default_v_des=planner.config.selection.v_des)
-    failures: list[tuple[str, str]] = []
-    try:
-        if args.scenes:
-            loaded = load_scenes(args.scenes, strict=False, **kwargs)
-            specs, failures = loaded.specs, list(loaded.errors)
-        else:
-            specs = builtin_scenes(**kwargs)
-    except SceneError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    for label, msg in failures:
-        print(f"skipped {label}: {msg}", file=sys.stderr)
-
-    results: dict[str, Any] = {}
+    planner = Planner(cfg)
     dtype = np.dtype(args.dtype)
+    counts = {"ok": 0, "infeasible_start": 0, "non_finite": 0}
+    names: dict[str, list[str]] = {k: [] for k in counts}
+    if writer:
+        for label, msg in skipped:
+            writer.append({"scene": label, "status": "skipped", "error": msg})
     header = (f"{'scene':28s} {'B':>5s} {'pick':>5s} {'obstacle':>9s} {'velocity':>9s} {'accel':>9s} "
-              f"{'lane':>9s} {'c_res med':>9s} {'c_res p90':>9s} {'solve ms':>9s}")
+              f"{'lane':>9s} {'c_res med':>9s} {'c_res p90':>9s} {'solve ms':>9s}  status")
     print(header)
     for spec in tqdm(specs, desc="plan", unit="scene", file=sys.stderr, disable=args.quiet):
         behaviours = spec.behaviour if spec.behaviour is not None else default_grid(spec.scene, args.batch)
         behaviours = np.asarray(behaviours, dtype=dtype)
+        conflicts = start_conflicts(spec.scene, cfg.projection)
         try:
             t0 = time.perf_counter()
-            out = planner.plan(spec.scene, behaviours, name=spec.name)
+            out = planner.plan(spec.scene, behaviours, name=spec.name, require_feasible=False)
             jax.block_until_ready(out)
             first = time.perf_counter() - t0
             t0 = time.perf_counter()
-            out = planner.plan(spec.scene, behaviours, name=spec.name)
+            out = planner.plan(spec.scene, behaviours, name=spec.name, require_feasible=False)
             jax.block_until_ready(out)
             solve = time.perf_counter() - t0
-        except (ValueError, FloatingPointError) as exc:
-            failures.append((spec.name, str(exc)))
-            print(f"error {spec.name}: {exc}", file=sys.stderr)
+            finite_xi = True
+        except SceneError as exc:  # validation only; anything else is a bug (exit 3)
+            skipped.append((spec.name, str(exc)))
+            print(f"error: {source}: skipped scene {spec.name!r}: {exc}", file=sys.stderr)
+            if writer:
+                writer.append({"scene": spec.name, "status": "skipped", "error": str(exc)})
             continue
-        idx = int(out.selection.index)
-        res = out.residual
-        chosen = {k: float(np.asarray(v)[idx]) for k, v in res._asdict().items()}
-        total = np.asarray(res.total)
-        xy = np.asarray(positions(out.chosen, planner.config.basis))
-        record = {
-            "batch": int(behaviours.shape[0]),
-            "iterations": planner.config.projection.iterations if args.iterations is None else args.iterations,
-            "dtype": args.dtype,
-            "chosen_index": idx,
-            "chosen_behaviour": [float(v) for v in behaviours[idx]],
-            "chosen_residual": chosen | {"total": float(total[idx])},
-            "residual_batch": {"median": float(np.median(total)), "p90": float(np.percentile(total, 90)),
-                               "min": float(total.min()), "max": float(total.max())},
-            "solve_time_s": solve,
-            "compile_time_s": max(first - solve, 0.0),
-            "trajectory": {"t": [float(v) for v in np.asarray(planner.solver.matrices.t)],
-                           "x": [float(v) for v in xy[:, 0]], "y": [float(v) for v in xy[:, 1]]},
-        }
-        results[spec.name] = record
-        print(f"{spec.name:28s} {record['batch']:5d} {idx:5d} {chosen['obstacle']:9.2e} {chosen['velocity']:9.2e} "
-              f"{chosen['acceleration']:9.2e} {chosen['lane']:9.2e} {record['residual_batch']['median']:9.2e} "
-              f"{record['residual_batch']['p90']:9.2e} {1000 * solve:9.1f}")
-        if args.json:
-            atomic_write_json(args.json, results)
-    if args.json:
-        atomic_write_json(args.json, results)
-    if failures:
-        print(f"{len(failures)} scene(s) failed: " + ", ".join(name for name, _ in failures), file=sys.stderr)
-        return 1
-    return 0
+        except FloatingPointError:  # the planner's guard: non-finite xi
+            finite_xi, out, first, solve = False, None, 0.0, 0.0
+        record: dict[str, Any] = {"scene": spec.name, "batch": int(behaviours.shape[0]),
+                                  "iterations": cfg.projection.iterations, "dtype": args.dtype}
+        if out is not None:
+            idx = int(out.selection.index)
+            res = out.residual
+            chosen = {k: float(np.asarray(v)[idx]) for k, v in res._asdict().items()}
+            total = np.asarray(res.total)
+            finite = finite_xi and bool(np.all(np.isfinite(total))) and all(
+                bool(np.all(np.isfinite(np.asarray(v)))) for v in res)
+        else:
+            finite = False
+        if not finite:
+            status = "non_finite"
+        elif conflicts:
+            status = "infeasible_start"
+        else:
+            status = "ok"
+        counts[status] += 1
+        names[status].append(spec.name)
+        record["status"] = status
+        record["infeasible_start"] = conflicts or None
+        if out is not None:
+            xy = np.asarray(positions(out.chosen, cfg.basis))
+            record.update({
+                "chosen_index": idx,
+                "chosen_behaviour": [float(v) for v in behaviours[idx]],
+                "chosen_residual": chosen | {"total": float(total[idx])},
+                "residual_batch": {"median": float(np.median(total)), "p90": float(np.percentile(total, 90)),
+                                   "min": float(np.min(total)), "max": float(np.max(total))},
+                "solve_time_s": solve,
+                "compile_time_s": max(first - solve, 0.0),
+                "trajectory": {"t": [float(v) for v in np.asarray(planner.solver.matrices.t)],
+                               "x": [float(v) for v in xy[:, 0]], "y": [float(v) for v in xy[:, 1]]},
+            })
+            print(f"{spec.name:28s} {record['batch']:5d} {idx:5d} {chosen['obstacle']:9.2e} "
+                  f"{chosen['velocity']:9.2e} {chosen['acceleration']:9.2e} {chosen['lane']:9.2e} "
+                  f"{record['residual_batch']['median']:9.2e} {record['residual_batch']['p90']:9.2e} "
+                  f"{1000 * solve:9.1f}  {status}")
+        else:
+            print(f"{spec.name:28s} {record['batch']:5d} {'-':>5s} {'':57s}  {status}")
+        if status == "infeasible_start":
+            print(f"  {spec.name}: infeasible at t = 0 (least-violating plan returned): "
+                  + "; ".join(c["message"] for c in conflicts))
+        if writer:
+            writer.append(record)
+    failed = counts["non_finite"] + (counts["infeasible_start"] if args.strict else 0)
+    rc = 1 if failed else (2 if skipped else 0)
+    summary = {"scenes": len(specs), "planned": counts["ok"] + counts["infeasible_start"], "counts": counts,
+               "names": names, "skipped": [{"scene": n, "error": m} for n, m in skipped],
+               "strict": bool(args.strict), "exit_status": rc}
+    if writer:
+        writer.finish(summary)
+    parts = [f"{counts['ok']} ok", f"{counts['infeasible_start']} infeasible at t = 0",
+             f"{counts['non_finite']} non-finite", f"{len(skipped)} skipped"]
+    print("plan: " + ", ".join(parts) + (f" ({', '.join(n for n, _ in skipped)})" if skipped else ""),
+          file=sys.stderr)
+    if counts["non_finite"]:
+        print("FAILED: non-finite results in " + ", ".join(names["non_finite"]), file=sys.stderr)
+    if args.strict and counts["infeasible_start"]:
+        print("FAILED (--strict): infeasible at t = 0: " + ", ".join(names["infeasible_start"]), file=sys.stderr)
+    return rc
 
 
 def _planner_names() -> tuple[str, ...]:
@@ -257,14 +368,20 @@ def _add_ray_options(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="diffproj", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    plan = sub.add_parser("plan", help="plan on scenes (built-in set if --scenes is not given)")
-    plan.add_argument("--scenes", help="scene file in the shared JSON format")
+    plan = sub.add_parser("plan", help="plan on scenes (built-in set if --scenes is not given)",
+                          description="Exit status: 0 all planned, 1 a non-finite result (or --strict and a scene "
+                                      "infeasible at t = 0), 2 bad input or nothing to plan, 3 internal error.")
+    plan.error = types.MethodType(_one_line_error, plan)  # type: ignore[method-assign]
+    plan.add_argument("--scenes", help="scene file (format: docs/scene-format.md)")
     plan.add_argument("--iterations", type=_positive_int, default=None,
                       help="projection iterations (default: the config's, 100)")
     plan.add_argument("--batch", type=_positive_int, default=1000,
-                      help="behavioural inputs per scene when the scene gives none (default 1000)")
+                      help="behavioural inputs per scene when the scene gives none, >= 1 and within the "
+                           "memory cap (default 1000)")
     plan.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    plan.add_argument("--json", help="write results here (one object per scene, keyed by name)")
+    plan.add_argument("--json", help="append one JSON Lines record per scene here; summary in FILE.summary.json")
+    plan.add_argument("--strict", action="store_true",
+                      help="exit 1 when a scene is infeasible at t = 0 (default: plan it, report it, exit 0)")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.set_defaults(func=_plan_command)
 
@@ -311,6 +428,11 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--out", default="episode.gif", help="output .gif or .mp4 (default episode.gif)")
     render.set_defaults(func=_render_command)
     return parser
+
+
+def _one_line_error(self: argparse.ArgumentParser, message: str):
+    """argparse error as one line on stderr, exit status 2."""
+    self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def _positive_int(text: str) -> int:
