@@ -1,10 +1,22 @@
-"""Strict test set-up: warnings are errors (pyproject), float64 on request via fixture."""
+"""Strict test set-up: warnings are errors (pyproject), float64 on request via fixture,
+Hypothesis profiles selected by HYPOTHESIS_PROFILE:
+
+ci            (the default) derandomized: the same examples on every run and machine
+dev           random examples, Hypothesis' database on, for exploring locally
+verification  at least 2000 examples per property (with ``-m verification`` or ``-m slow``)
+"""
 
 from __future__ import annotations
 
+import os
 
+from hypothesis import HealthCheck, settings
 
-
+_COMMON = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True, **_COMMON)
+settings.register_profile("dev", derandomize=False, **_COMMON)
+settings.register_profile("verification", derandomize=False, max_examples=2000, **_COMMON)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 import jax
 import numpy as np

@@ -238,7 +238,8 @@ def test_gradient_matches_finite_differences_long(loss_name):
     """100 iterations (the config default), built-in scenes, 30 directions per case.
 
     Cases whose differences do not resolve a derivative (``Check.unresolved`` above
-    SPREAD_LIMIT) are skipped and counted; so are cases with an exactly zero gradient.
+    SPREAD_LIMIT) are skipped and counted. An exactly zero gradient is not skipped: the
+    finite differences must then vanish too (|d| <= tol * max(1, |f|) per coordinate).
     """
     solver = ProjectionSolver(ProjectionConfig())
     tol = tolerances_for("float64").gradient
@@ -248,6 +249,8 @@ def test_gradient_matches_finite_differences_long(loss_name):
         assert check.result.finite, name
         if not np.any(check.result.autodiff):
             zero.append(name)
+            fd = np.max(np.abs(check.result.finite_difference)) / max(1.0, abs(check.result.value))
+            checked[name] = (float(fd),) * 3
         elif check.unresolved > SPREAD_LIMIT:
             skipped[name] = (check.unresolved, float(np.linalg.norm(check.result.autodiff)))
         else:

@@ -11,9 +11,10 @@ Measured facts behind the verification properties (100 iterations, float64):
 * A feasible anchor is left where it is (residual <= 1e-13 at every iterate, |xi - xi*|
   <= 3e-13, in 600 cruise scenes; exactly 0 away from the v_max boundary).
 * Without obstacles (a convex problem) the residual at iteration 100 never exceeded the
-  one at iteration 0 by more than 2e-7 (about 5000 examples, a third of them targeted at
-  the ratio; the excess came from speeds in (0, 1e-6] m/s, which the velocity step counts
-  as violations, see VELOCITY_ARTIFACT).
+  one at iteration 0 by more than 2e-7 (about 5000 examples) while the velocity step still
+  counted speeds in (0, 1e-6] m/s as violations; that artefact is fixed (a cruise at
+  1e-12..1e-6 m/s now has c_res = 0 at every iterate and moves by <= 1e-21), so only
+  ROUNDING is allowed.
 * With obstacles the residual is *not* monotone and can end higher than it started, even
   where a feasible trajectory exists: COUNTEREXAMPLE_WITH_OBSTACLES (replay it with
   ``scene_from_json``) went 3.05 -> 5.50 at iteration 100 and stays at 5.36 after 3000
@@ -45,6 +46,8 @@ from verify.strategies import (
     cruise_conflicts,
     cruise_scenes,
     feasible_scenes,
+    V_MIN_CHOICES,
+    examples,
     note_scene,
     scene_specs,
     scenes,
@@ -56,19 +59,18 @@ try:  # the other helper's checker, when present, is the one the project uses
 except ImportError:  # pragma: no cover - fallback with the same definition
     qp_kkt_residual = None
 
-FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-CHEAP = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-THOROUGH = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomization and the example counts of the verification profile: tests/conftest.py
+FAST = settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+CHEAP = settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+THOROUGH = settings(max_examples=examples(200), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+#: the long no-NaN property (verification and slow): at least this many scenes
+LONG = settings(max_examples=max(10_000, examples(10_000)), deadline=None,
+                suppress_health_check=[HealthCheck.too_slow])
 
 # the solver at its documented (default) iteration count
 SOLVER = ProjectionSolver(ProjectionConfig())
 NUM_P = 8
-# speeds in (0, VELOCITY_ARTIFACT] m/s have no direction for the velocity step, which then
-# projects onto (v_min, 0) = (0, 0): c_res counts them although |v| <= v_max holds
-VELOCITY_ARTIFACT = 1e-6
-# residual slack for that: at most 1e-6 m/s at each of the 100 samples is a norm of 1e-5;
-# ten times that, as the artefact can persist over a few iterates
-ARTIFACT_SLACK = 10 * VELOCITY_ARTIFACT * np.sqrt(make_basis().num_samples)
+SOLVER_VMIN = ProjectionSolver(ProjectionConfig(v_min=V_MIN_CHOICES[-1]))
 # rounding: a cruise at exactly v_max evaluates to v_max + 1e-14 (measured c_res 8.8e-14,
 # |xi - xi*| 2.8e-13 after 100 iterations)
 ROUNDING = 1e-9
@@ -115,23 +117,50 @@ def _cruise_coefficients(vx: float) -> np.ndarray:
 # default run
 
 
-@FAST
-@given(spec=scene_specs(scenes(), offset_margin=2.0), lam_scale=st.floats(-10.0, 10.0),
-       dtype=st.sampled_from(["float32", "float64"]))
-def test_projection_values_and_gradients_are_finite(spec, lam_scale, dtype):
-    """Any scene, feasible or not (corners included), any input: no NaN/inf anywhere."""
-    note(f"dtype={dtype}, lam0 = {lam_scale} * cos(0..21)")
+def _values_and_gradients_are_finite(spec, lam_scale, dtype, solver=SOLVER):
+    note(f"dtype={dtype}, lam0 = {lam_scale} * cos(0..21), v_min={solver.config.v_min}")
     t = make_basis().t
     with jax.enable_x64(dtype == "float64"):
         z = np.concatenate([spec.behaviour[0], lam_scale * np.cos(np.arange(22.0))]).astype(dtype)
         expert = np.concatenate([float(spec.scene.v_des) * t, np.zeros_like(t)]).astype(dtype)
         value, grad = compiled_value_and_grad(_combined_loss, 3)(jnp.asarray(z), spec.scene, jnp.asarray(expert),
-                                                                 SOLVER)
+                                                                 solver)
         assert grad.dtype == jnp.dtype(dtype)
         # the value sums every residual of the history and every sampled position of xi,
         # so it is finite only if all of them are
         assert np.isfinite(float(value)), float(value)
         assert np.all(np.isfinite(np.asarray(grad))), np.asarray(grad)
+
+
+@FAST
+@given(spec=scene_specs(scenes(), offset_margin=2.0), lam_scale=st.floats(-10.0, 10.0),
+       dtype=st.sampled_from(["float32", "float64"]), solver=st.sampled_from([SOLVER, SOLVER_VMIN]))
+def test_projection_values_and_gradients_are_finite(spec, lam_scale, dtype, solver):
+    """Any scene, feasible or not (corners, junk in masked slots, v_min > 0): no NaN/inf."""
+    _values_and_gradients_are_finite(spec, lam_scale, dtype, solver)
+
+
+@pytest.mark.slow
+@pytest.mark.verification
+@LONG
+@given(spec=scene_specs(scenes(), offset_margin=2.0), lam_scale=st.floats(-10.0, 10.0),
+       dtype=st.sampled_from(["float32", "float64"]), solver=st.sampled_from([SOLVER, SOLVER_VMIN]))
+def test_projection_values_and_gradients_are_finite_long(spec, lam_scale, dtype, solver):
+    """The same property on >= 10,000 scenes (``-m verification`` or ``-m slow``)."""
+    _values_and_gradients_are_finite(spec, lam_scale, dtype, solver)
+
+
+@pytest.mark.slow
+@pytest.mark.verification
+@LONG
+@given(spec=scene_specs(scenes(), min_behaviours=1, max_behaviours=4, offset_margin=2.0))
+def test_plan_is_finite_long(spec):
+    """diffproj plan's planning step on >= 10,000 scenes: finite plans and residuals."""
+    from diffproj.planner import Planner
+
+    result = Planner().plan(spec.scene, spec.behaviour.astype(np.float32), require_feasible=False)
+    assert np.all(np.isfinite(np.asarray(result.xi)))
+    assert all(np.all(np.isfinite(np.asarray(h))) for h in result.history)
 
 
 @CHEAP
@@ -141,7 +170,12 @@ def test_scene_json_round_trip(spec):
     text = json.dumps(scene_to_json(spec))
     back = scene_from_json(json.loads(text))
     assert back.name == spec.name
-    for field in spec.scene._fields:
+    # the format lists real neighbours only: compare the canonical (prefix-mask) scene
+    real = np.asarray(spec.scene.mask) > 0
+    k = int(real.sum())
+    np.testing.assert_array_equal(np.asarray(back.scene.obstacles)[:k], np.asarray(spec.scene.obstacles)[real])
+    np.testing.assert_array_equal(np.asarray(back.scene.mask), np.sort(np.asarray(spec.scene.mask))[::-1])
+    for field in ("ego", "lanes", "v_des"):
         np.testing.assert_array_equal(np.asarray(getattr(back.scene, field)), np.asarray(getattr(spec.scene, field)),
                                       err_msg=field)
     if spec.behaviour is None:
@@ -180,7 +214,7 @@ def test_cruise_scenes_have_a_feasible_witness(scene):
         b = np.asarray(BehaviouralQP().rhs(jnp.asarray(scene.ego)))
         np.testing.assert_allclose(mats.A @ xi, b, atol=1e-9)
         total = float(_residual_total(jnp.asarray(xi), scene))
-    assert total <= ARTIFACT_SLACK, total
+    assert total <= ROUNDING, total
 
 
 # ------------------------------------------------------------------------------------------
@@ -226,25 +260,34 @@ def test_feasible_anchor_is_a_fixed_point(scene):
     xi_star = jnp.asarray(_cruise_coefficients(vx))
     state = _run_anchor(xi_star, scene)
     history = np.asarray(state.history.total)
-    if not 0.0 < vx <= VELOCITY_ARTIFACT:
-        assert np.max(history) <= ROUNDING, history
-        np.testing.assert_allclose(np.asarray(state.xi), np.asarray(xi_star), rtol=0, atol=ROUNDING)
-    else:  # the creeping-speed artefact: a tiny, bounded nudge
-        assert np.max(history) <= ARTIFACT_SLACK
+    assert np.max(history) <= ROUNDING, history
+    np.testing.assert_allclose(np.asarray(state.xi), np.asarray(xi_star), rtol=0, atol=ROUNDING)
+
+
+def _feasible_anchor(xi_qp: np.ndarray, scene) -> np.ndarray:
+    """A feasible anchor between the cruise witness xi_c and the QP output:
+    xi_c + t (xi_qp - xi_c) with the largest t in {1, 1/2, ..., 2^-12, 0} whose c_res is 0
+    (both satisfy A xi = b, so every such point does)."""
+    xi_c = _cruise_coefficients(float(scene.ego[0]))
+    for t in [2.0 ** -k for k in range(13)]:
+        xi = xi_c + t * (xi_qp - xi_c)
+        if float(_residual_total(jnp.asarray(xi), scene)) == 0.0:
+            return xi
+    return xi_c
 
 
 @pytest.mark.verification
 @THOROUGH
-@given(spec=scene_specs(feasible_scenes()))
-def test_feasible_qp_output_is_a_fixed_point(spec):
-    """Where the QP output happens to be feasible (c_res = 0) it is returned unchanged."""
-    state = _run_jit(jnp.asarray(spec.behaviour[0]), spec.scene)
+@given(spec=scene_specs(cruise_scenes()))
+def test_feasible_anchor_between_qp_output_and_witness_is_a_fixed_point(spec):
+    """A feasible anchor (constructed, so the property always asserts) is returned unchanged."""
+    xi_qp = np.asarray(BehaviouralQP().solve(jnp.asarray(spec.behaviour[0]), jnp.asarray(spec.scene.ego)))
+    xi_star = _feasible_anchor(xi_qp, spec.scene)
+    note(f"anchor residual {float(_residual_total(jnp.asarray(xi_star), spec.scene))}")
+    state = _run_anchor(jnp.asarray(xi_star), spec.scene)
     history = np.asarray(state.history.total)
-    if history[0] == 0.0:
-        assert np.max(history) <= ROUNDING, history
-        xi_star = BehaviouralQP().solve(jnp.asarray(spec.behaviour[0]), jnp.asarray(spec.scene.ego))
-        np.testing.assert_allclose(np.asarray(state.xi), np.asarray(xi_star), rtol=0, atol=ROUNDING)
-    assert np.all(np.isfinite(history))
+    assert np.max(history) <= ROUNDING, history
+    np.testing.assert_allclose(np.asarray(state.xi), xi_star, rtol=0, atol=ROUNDING)
 
 
 @pytest.mark.verification
@@ -254,4 +297,4 @@ def test_residual_does_not_grow_without_obstacles(spec):
     """Convex case (lanes, speed, acceleration only; a feasible trajectory exists): the
     residual at the documented iteration count is at most the QP output's."""
     history = np.asarray(_run_jit(jnp.asarray(spec.behaviour[0]), spec.scene).history.total)
-    assert history[-1] <= history[0] + ARTIFACT_SLACK, (history[0], history[-1])
+    assert history[-1] <= history[0] + ROUNDING, (history[0], history[-1])

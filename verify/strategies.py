@@ -4,7 +4,7 @@ Every scene is built with ``diffproj.scene.make_scene`` from a handful of bounde
 draws (metres, m/s, m/s^2; never NaN or inf), so Hypothesis shrinks failures to small,
 readable numbers. Generated scenes are ``GeneratedScene`` objects: ordinary ``Scene``
 NamedTuples (they work with jit, vmap and the solver) whose ``repr`` is the scene in the
-project's JSON exchange format (``shared/notes/scene-format.md``). A falsifying example
+project's JSON exchange format (``docs/scene-format.md``). A falsifying example
 therefore prints as a scene object that can be pasted into a scene file and replayed with
 any tool; ``note_scene`` does the same for scenes built inside a test.
 
@@ -18,9 +18,14 @@ t = 0 state satisfies every constraint), ``cruise_scenes`` (the whole problem is
 driving straight on at the current speed collides with nothing), ``behaviours`` (inputs
 p) and ``scene_specs`` (a scene with inputs matched to its lanes).
 
+Every scene, half of the time, has its neighbours in random slots (a non-prefix mask)
+with finite junk in the masked slots (``_scrambled``); ``projection_configs`` draws the
+solver configs, v_min > 0 included.
+
 Adversarial corners (drawn about half of the time, via ``st.one_of``):
   zero-speed (ego at rest, zero acceleration), zero-acceleration, duplicate obstacles,
-  oncoming (an obstacle ahead moving backwards at 15-40 m/s), and, only when infeasible
+  oncoming (an obstacle ahead moving backwards at 15-40 m/s), degenerate-lanes (upper =
+  lower + 1e-9..1e-3 m, the ego between them), and, only when infeasible
   scenes are allowed: obstacle-at-ego (an obstacle centred exactly on the ego at t = 0),
   overlap (an obstacle whose ellipse contains the ego at t = 0), over-speed (|v| > v_max),
   over-acceleration (|a| > a_max) and outside-lanes (0 not inside the lane bounds).
@@ -49,7 +54,11 @@ OBSTACLE_SPEED_RANGE = (0.0, 30.0)
 #: feasible scenes keep every neighbour at normalised ellipse radius >= 1 + this at t = 0
 FEASIBILITY_MARGIN = 0.02
 
-FEASIBLE_CORNERS = ("zero-speed", "zero-acceleration", "duplicates", "oncoming")
+FEASIBLE_CORNERS = ("zero-speed", "zero-acceleration", "duplicates", "oncoming", "degenerate-lanes")
+#: degenerate lanes: upper - lower drawn in this range (m), the ego inside
+DEGENERATE_LANE_WIDTH = (1e-9, 1e-3)
+#: masked (empty) slots are filled with finite junk up to this magnitude
+GARBAGE_RANGE = 1e3
 INFEASIBLE_CORNERS = ("obstacle-at-ego", "overlap", "over-speed", "over-acceleration", "outside-lanes")
 _OBSTACLE_CORNERS = {"duplicates": 2, "oncoming": 1, "obstacle-at-ego": 1, "overlap": 1}
 
@@ -237,6 +246,12 @@ def _scene(draw, corner: str, kinds: Sequence[str], min_obstacles: int, max_obst
         a, b = config.ellipse_a, config.ellipse_b
         special = [(draw(_floats(-0.7 * a, 0.7 * a)), draw(_floats(-0.7 * b, 0.7 * b)),
                     draw(_floats(*OBSTACLE_SPEED_RANGE)), draw(_floats(-1.0, 1.0)))]
+    elif corner == "degenerate-lanes":
+        width = draw(_floats(*DEGENERATE_LANE_WIDTH))
+        share = draw(_floats(0.0, 1.0))
+        lower, upper = -share * width, (1.0 - share) * width
+        if upper <= lower:
+            upper = lower + DEGENERATE_LANE_WIDTH[0]
     elif corner == "over-speed":
         ego[0] = draw(_floats(config.v_max * 1.001, config.v_max + 5.0))
     elif corner == "over-acceleration":
@@ -256,9 +271,24 @@ def _scene(draw, corner: str, kinds: Sequence[str], min_obstacles: int, max_obst
     name = f"hyp-{kind}-lane-{corner}"
     scene = make_scene(lanes=(lower, upper), ego=tuple(ego), obstacles=obstacles, v_des=v_des,
                        max_obstacles=config.max_obstacles, name=name)
-    out = GeneratedScene(*scene)
+    out = GeneratedScene(*draw(_scrambled(scene)))
     out.name = name
     return out
+
+
+@st.composite
+def _scrambled(draw, scene: Scene) -> Scene:
+    """Half of the time: the real neighbours moved to random slots (a non-prefix mask) and
+    the empty slots filled with finite junk, which every consumer must ignore."""
+    if not draw(st.booleans()):
+        return scene
+    k = np.asarray(scene.mask).shape[0]
+    order = np.asarray(draw(st.permutations(list(range(k)))))
+    obs = np.asarray(scene.obstacles, dtype=np.float64)[order]
+    mask = np.asarray(scene.mask, dtype=np.float64)[order]
+    junk = draw(st.lists(_floats(-GARBAGE_RANGE, GARBAGE_RANGE), min_size=4 * k, max_size=4 * k))
+    obs = np.where(mask[:, None] > 0, obs, np.asarray(junk).reshape(k, 4))
+    return scene._replace(obstacles=obs, mask=mask)
 
 
 # ------------------------------------------------------------------------------------------
@@ -330,8 +360,16 @@ def cruise_scenes(min_obstacles: int = 0, max_obstacles: int = 10, lanes: Sequen
     projection exists). Scenes left with fewer than min_obstacles neighbours are rejected.
     """
     base = feasible_scenes(0, max_obstacles, lanes, adversarial=adversarial, config=config)
+
+    def rescramble(s: GeneratedScene) -> st.SearchStrategy[GeneratedScene]:
+        def wrap(scene: Scene) -> GeneratedScene:
+            out = GeneratedScene(*scene)
+            out.name = s.name
+            return out
+        return _scrambled(s).map(wrap)
+
     return base.map(lambda s: _to_cruise(s, config, basis_config)).filter(
-        lambda s: int(np.sum(s.mask)) >= min_obstacles)
+        lambda s: int(np.sum(s.mask)) >= min_obstacles).flatmap(rescramble)
 
 
 def behaviours(scene: Scene | None = None, *, lanes: tuple[float, float] | None = None,
@@ -371,3 +409,20 @@ def scene_specs(scene_strategy: st.SearchStrategy[Scene] | None = None, *, min_b
         return rows.map(lambda r: GeneratedSpec(name=name, scene=plain, behaviour=np.stack(r) if r else None))
 
     return base.flatmap(with_inputs)
+
+
+#: v_min values the projection-config strategy draws (m/s); each one compiles a solver
+V_MIN_CHOICES = (0.0, 1.0)
+
+
+def projection_configs(base: ProjectionConfig = ProjectionConfig()) -> st.SearchStrategy[ProjectionConfig]:
+    """Projection configs with v_min drawn from V_MIN_CHOICES (v_min > 0 exercises the
+    lower speed bound; a standing start is then infeasible at t = 0)."""
+    return st.sampled_from(V_MIN_CHOICES).map(lambda v: base.replace(v_min=v))
+
+
+def examples(n: int) -> int:
+    """``n`` examples, or at least 2000 under HYPOTHESIS_PROFILE=verification."""
+    import os
+
+    return max(n, 2000) if os.environ.get("HYPOTHESIS_PROFILE") == "verification" else n
