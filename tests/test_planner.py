@@ -129,15 +129,18 @@ def test_cli_plan_json(tmp_path, capsys):
     path.write_text(json.dumps(scenes))
     out = tmp_path / "out.json"
     code = main(["plan", "--scenes", str(path), "--iterations", "5", "--batch", "40", "--json", str(out), "--quiet"])
-    assert code == 1  # two scenes failed, but the good one was planned and written
-    result = json.loads(out.read_text())
-    assert list(result) == ["ok"]
+    # the broken scene is skipped (bad input: exit 2); the infeasible-start one is planned
+    assert code == 2
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    result = {r["scene"]: r for r in records}
+    assert [r["status"] for r in records] == ["skipped", "ok", "infeasible_start"]
+    assert result["crash"]["infeasible_start"][0]["obstacle"] == 0
     rec = result["ok"]
     assert rec["batch"] == 40 and len(rec["trajectory"]["x"]) == 100
     assert set(rec["chosen_residual"]) == {"obstacle", "velocity", "acceleration", "lane", "total"}
     assert rec["residual_batch"]["median"] <= rec["residual_batch"]["p90"]
     err = capsys.readouterr().err
-    assert "crash" in err and "broken" in err
+    assert "broken" in err and "lanes" in err
 
 
 def test_cli_builtin_scenes_float64(tmp_path):
@@ -146,5 +149,5 @@ def test_cli_builtin_scenes_float64(tmp_path):
         assert main(["plan", "--iterations", "3", "--batch", "20", "--dtype", "float64", "--json", str(out), "--quiet"]) == 0
     finally:
         jax.config.update("jax_enable_x64", False)
-    result = json.loads(out.read_text())
-    assert len(result) >= 5 and all(r["dtype"] == "float64" for r in result.values())
+    result = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(result) >= 5 and all(r["dtype"] == "float64" and r["status"] == "ok" for r in result)
