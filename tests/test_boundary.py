@@ -272,7 +272,7 @@ def test_compare_ipopt_solving_nothing_fails(tmp_path, capsys):
     summary = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON {c}"))
     assert summary["ipopt"]["cold_verdicts"] == {"time_limit": 1}
     rec = json.loads(out_path.read_text().splitlines()[0], parse_constant=lambda c: pytest.fail(c))
-    assert rec["samples"][0]["ipopt_cold"]["objective"] is not None or True
+    assert rec["samples"][0]["ipopt_cold"]["verdict"] == "time_limit"
 
 
 def test_compare_infeasible_start_is_listed_not_passed(tmp_path, capsys):
