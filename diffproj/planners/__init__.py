@@ -9,7 +9,7 @@ from .grid import GridConfig, GridPlanner
 from .mppi import MPPIConfig, MPPIPlanner
 
 LEARNED_NAMES = ("supervised", "self-supervised", "supervised-noproj", "self-supervised-noproj")
-PLANNER_NAMES = ("grid", "batch", "mppi") + LEARNED_NAMES + ("cem",)
+PLANNER_NAMES = ("grid", "batch", "mppi") + LEARNED_NAMES + ("cem", "idm")
 
 
 def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iterations: int = 10,
@@ -31,6 +31,10 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
         from .cem import CEMPlanner
 
         return CEMPlanner(config, batch, dtype=dtype)
+    if name == "idm":
+        from .idm import IDMPlanner
+
+        return IDMPlanner(config, batch, dtype=dtype)
     raise ValueError(f"unknown planner {name!r}; known planners are {list(PLANNER_NAMES)}")
 
 

@@ -31,6 +31,12 @@ class SimConfig(_ConfigMixin):
                                          "(protocol traffic only)")
     ego_initial_speed: float = _f(8.0, "m/s", "ego speed at reset (protocol traffic only)")
     ego_spacing: float = _f(2.0, "-", "highway-env spacing factor in front of the ego")
+    min_spawn_gap: float = _f(5.0, "m", "after reset, vehicles (the ego included) are moved forward until "
+                                        "every same-lane bumper-to-bumper gap is at least this; 0 keeps "
+                                        "highway-env's spawn, which overlaps cars at density 3 (protocol "
+                                        "traffic only)")
+    brake_when_safer: bool = _f(True, "-", "at a step whose start violates a constraint, brake straight "
+                                           "instead of the plan when braking has the lower meta-cost")
     v_des: float = _f(20.0, "m/s", "desired speed given to every planner")
     collision_margin: float = _f(0.3, "m", "added to each half-size of the two-vehicle box "
                                             "before fitting the collision ellipse")
@@ -52,7 +58,10 @@ class SimConfig(_ConfigMixin):
         for name in ("vehicles_density", "duration", "speed_limit", "ego_spacing"):
             _finite_number(cls, name, getattr(self, name))
             _require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
-        for name in ("ego_initial_speed", "v_des", "collision_margin", "lane_margin", "off_road_tolerance"):
+        _require(isinstance(self.brake_when_safer, bool), cls, "brake_when_safer",
+                 f"must be true or false, got {self.brake_when_safer!r}")
+        for name in ("ego_initial_speed", "v_des", "collision_margin", "lane_margin", "off_road_tolerance",
+                     "min_spawn_gap"):
             _finite_number(cls, name, getattr(self, name))
             _require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
 

@@ -16,9 +16,11 @@ import numpy as np
 from ..config import PlannerConfig
 from ..feasibility import infeasibility_reasons
 from ..planners.base import MotionPlanner, StepContext
+from .collisions import ego_collision, traffic_crash_counts
 from .config import SimConfig
 from .control import Command, command_for_interval, road_acceleration
 from .env import make_env
+from .fallback import score_brake, score_plan
 from .observe import Observed, motion_direction, observe
 
 StepCallback = Callable[[Any, Observed, Any, Command], None]
@@ -31,36 +33,43 @@ def _fallback_command(speed: float, a_max: float, steer_max: float, dt: float) -
                    action=np.array([accel / a_max, 0.0]))
 
 
-def _collision_partner(env) -> dict[str, Any] | None:
-    """Where the nearest crashed vehicle was relative to the ego (m, road frame) and its speed:
-    tells a rear-end hit by traffic (dx < 0) from the ego running into something."""
-    ego = env.vehicle
-    crashed = [v for v in env.road.vehicles if v is not ego and v.crashed]
-    if not crashed:
-        return None
-    other = min(crashed, key=lambda v: float(np.hypot(*(np.asarray(v.position) - ego.position))))
-    dx, dy = (np.asarray(other.position) - np.asarray(ego.position)).tolist()
-    return {"dx": round(dx, 4), "dy": round(dy, 4), "speed": round(float(other.speed), 4),
-            "ego_speed": round(float(ego.speed), 4)}
+FOLLOW_WINDOW_S = 1.0  # s: a collision this soon after an infeasible start (or a brake) "follows" it
+
+
+def _overlaps_at_start(scene, proj) -> bool:
+    """A neighbour's centre is inside the ego's collision ellipse at t = 0."""
+    obs = np.asarray(scene.obstacles, dtype=np.float64)
+    inside = (obs[:, 0] / proj.ellipse_a) ** 2 + (obs[:, 1] / proj.ellipse_b) ** 2 < 1.0
+    return bool(np.any(inside & (np.asarray(scene.mask) > 0)))
 
 
 def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: StepCallback | None = None,
                 render: bool = False) -> dict[str, Any]:
     """Drive one episode; returns its record (plain JSON types).
 
-    ``on_step(env, observed, plan, command)`` is called after each plan (for rendering).
+    ``on_step(env, observed, plan, command)`` is called after each plan (for rendering; plan
+    is None when the ego brakes instead, command is None for a planner that drives itself).
+
+    At a step whose start is infeasible (``infeasibility_reasons``), the plan is compared
+    with braking straight (``fallback``) by meta-cost, and with ``sim.brake_when_safer`` the
+    cheaper one is driven; each such step is listed in ``infeasible_steps``.
     """
     config: PlannerConfig = planner.config
     a_max, steer_max = config.projection.a_max, config.vehicle.steer_max
+    self_driven = bool(getattr(planner, "drives_itself", False))
     env = make_env(sim, a_max=a_max, steer_max=steer_max, render=render)
     try:
         env.reset(seed=int(seed))
         planner.reset(int(seed))
         base = env.unwrapped
+        if self_driven:
+            planner.take_over(base)
         length = float(base.vehicle.LENGTH)
-        speeds, lateral, residuals, plan_ms = [], [], [], []
-        off_road_steps = infeasible_steps = clipped = failures = 0
-        collided, collision_step, collision_with = False, None, None
+        speeds, lateral, residuals, plan_ms, choices = [], [], [], [], []
+        infeasible_log: list[dict[str, Any]] = []
+        infeasible_at: list[int] = []
+        off_road_steps = infeasible_steps = overlap_steps = brake_steps = clipped = failures = 0
+        collided, collision_step = False, None
         accel_road = np.zeros(2)
         last_position = np.asarray(base.vehicle.position, dtype=np.float64).copy()
         start_y = float(last_position[1])
@@ -70,30 +79,58 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
                                ego_acceleration=accel_road)
             displacement = observed.ego_position - last_position
             last_position = observed.ego_position.copy()
-            if infeasibility_reasons(observed.scene, config.projection):
-                infeasible_steps += 1
+            infeasible = bool(infeasibility_reasons(observed.scene, config.projection))
+            overlap = _overlaps_at_start(observed.scene, config.projection)
+            infeasible_steps += int(infeasible)
+            if infeasible:
+                infeasible_at.append(k)
+            overlap_steps += int(overlap)
             speed = float(base.vehicle.speed)
             t0 = time.perf_counter()
-            try:
-                plan = planner.plan(observed.scene, StepContext(step=k, dt=sim.dt, displacement=displacement))
-                command = command_for_interval(plan.xi, 0.0, sim.dt, speed=speed, heading=float(base.vehicle.heading),
-                                               length=length, a_max=a_max, steer_max=steer_max,
-                                               basis_config=config.basis)
-                residuals.append(plan.residual)
-            except FloatingPointError:
-                plan = None
-                failures += 1
-                command = _fallback_command(speed, a_max, steer_max, sim.dt)
+            plan = command = None
+            if self_driven:
+                choice = "self"
                 residuals.append(None)
+            else:
+                try:
+                    plan = planner.plan(observed.scene, StepContext(step=k, dt=sim.dt, displacement=displacement))
+                    residuals.append(plan.residual)
+                    choice = "plan"
+                except FloatingPointError:
+                    failures += 1
+                    residuals.append(None)
+                    choice = "failure"
+                if infeasible:
+                    entry: dict[str, Any] = {"step": k, "overlap": overlap,
+                                             "brake_cost": round(score_brake(observed.scene, config).meta_cost, 6)}
+                    if plan is not None:
+                        entry["plan_cost"] = round(score_plan(plan.xi, observed.scene, config).meta_cost, 6)
+                        if sim.brake_when_safer and entry["brake_cost"] < entry["plan_cost"]:
+                            plan, choice = None, "brake"
+                    entry["choice"] = choice
+                    infeasible_log.append(entry)
+                if plan is not None:
+                    command = command_for_interval(plan.xi, 0.0, sim.dt, speed=speed,
+                                                   heading=float(base.vehicle.heading), length=length,
+                                                   a_max=a_max, steer_max=steer_max, basis_config=config.basis)
+                else:
+                    command = _fallback_command(speed, a_max, steer_max, sim.dt)
+                brake_steps += int(choice == "brake")
+            choices.append(choice)
             plan_ms.append(1000.0 * (time.perf_counter() - t0))
-            clipped += int(command.clipped)
             if on_step is not None:
                 on_step(env, observed, plan, command)
-            accel_road = road_acceleration(command, speed, motion_direction(base.vehicle), length)
-            accel_norm = float(np.hypot(*accel_road))
-            if accel_norm > 0.95 * a_max:  # keep the next start state feasible
-                accel_road *= 0.95 * a_max / accel_norm
-            _, _, terminated, truncated, _ = env.step(command.action.astype(np.float32))
+            if command is not None:
+                clipped += int(command.clipped)
+                accel_road = road_acceleration(command, speed, motion_direction(base.vehicle), length)
+                accel_norm = float(np.hypot(*accel_road))
+                if accel_norm > 0.95 * a_max:  # keep the next start state feasible
+                    accel_road *= 0.95 * a_max / accel_norm
+                action = command.action.astype(np.float32)
+            else:  # highway-env drives the ego: report what its controller does
+                accel_road = np.asarray(_self_driven_acceleration(base.vehicle), dtype=np.float64)
+                action = np.zeros(2, dtype=np.float32)
+            _, _, terminated, truncated, _ = env.step(action)
             ego = base.vehicle
             speeds.append(float(ego.speed))
             y = float(ego.position[1])
@@ -103,11 +140,20 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
                 off_road_steps += 1
             if ego.crashed:
                 collided, collision_step = True, k
-                collision_with = _collision_partner(base)
                 break
             if terminated or truncated:
                 break
-        traffic_crashes = sum(1 for v in base.road.vehicles if v is not base.vehicle and v.crashed)
+        window = int(round(FOLLOW_WINDOW_S / sim.dt))
+
+        def followed(kind: str) -> bool:
+            if not collided:
+                return False
+            recent = range(max(0, collision_step - window), collision_step + 1)
+            if kind == "infeasible":
+                return any(i in recent for i in infeasible_at)
+            return any(choices[i] == "brake" for i in recent)
+
+        collision = ego_collision(base.road) if collided else None
         return {
             "seed": int(seed),
             "steps": len(speeds),
@@ -115,11 +161,19 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
             "sim_time_s": len(speeds) * sim.dt,
             "collided": collided,
             "collision_step": collision_step,
-            "collision_with": collision_with,
-            "traffic_crashes": traffic_crashes,
+            "collision_cause": None if collision is None else collision["cause"],
+            "collision": collision,
+            **traffic_crash_counts(base.road),
+            "respaced_vehicles": int(getattr(base, "respaced_vehicles", 0)),
             "off_road": off_road_steps > 0,
             "off_road_steps": off_road_steps,
             "infeasible_start_steps": infeasible_steps,
+            "overlap_start_steps": overlap_steps,
+            "brake_fallback_steps": brake_steps,
+            "collision_after_infeasible_start": followed("infeasible"),
+            "collision_after_brake": followed("brake"),
+            "infeasible_steps": infeasible_log,
+            "choice": choices,
             "plan_failures": failures,
             "clipped_commands": clipped,
             "mean_speed": float(np.mean(speeds)) if speeds else 0.0,
@@ -130,3 +184,11 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
         }
     finally:
         env.close()
+
+
+def _self_driven_acceleration(vehicle) -> tuple[float, float]:
+    """Road-frame acceleration (m/s^2) of a vehicle highway-env drives, from its last action."""
+    action = getattr(vehicle, "action", None) or {}
+    along = float(action.get("acceleration", 0.0))
+    direction = motion_direction(vehicle)
+    return along * float(np.cos(direction)), along * float(np.sin(direction))
