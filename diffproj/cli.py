@@ -139,10 +139,14 @@ def _bench_command(args: argparse.Namespace) -> int:
 
 def _report_command(args: argparse.Namespace) -> int:
     from .bench.records import RecordFileError
-    from .bench.report import make_report
+    from .bench.report import compare_runs, make_report
 
     try:
-        paths = make_report(args.directory, out=args.out)
+        if args.other is not None:
+            paths, text = compare_runs(args.directory, args.other, out=args.out)
+            print(text)
+        else:
+            paths = make_report(args.directory, out=args.out)
     except (ValueError, FileNotFoundError, RecordFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -277,9 +281,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ray_options(bench)
     bench.set_defaults(func=_bench_command)
 
-    report = sub.add_parser("report", help="plots (the paper's Fig. 5) from a bench directory")
+    report = sub.add_parser("report", help="plots (the paper's Fig. 5) from a bench directory, or a paired "
+                                           "comparison of two (report A B)")
     report.add_argument("directory", help="a directory written by diffproj bench")
-    report.add_argument("--out", default=None, help="where to put the figures (default: the directory)")
+    report.add_argument("other", nargs="?", default=None,
+                        help="a second bench directory: compare the two runs episode by episode on the same "
+                             "seeds (compare.json, compare.txt)")
+    report.add_argument("--out", default=None, help="where to put the output (default: the (first) directory)")
     report.set_defaults(func=_report_command)
 
     coll = sub.add_parser("collect", help="expert demonstrations (CEM planner) as resumable shards")

@@ -2,10 +2,16 @@
 
 Fig. 5 is a 2 x 2 grid: rows are the collision rate (%) and the mean speed (m/s); columns
 are the two-lane and the four-lane road; the x axis is the traffic density and each planner
-is one bar series. The speed of a group is the mean over its collision-free episodes of each
-episode's mean speed, with the standard deviation over those episodes as the error bar
-(the same definitions as ``summary.py``): crashed episodes are left out, never counted as
-0 m/s, and a group whose episodes all crashed gets no speed bar but an "all crashed" note.
+is one bar series. Collision bars carry their Wilson 95 % interval and their count. The
+speed of a group is the mean over its collision-free episodes of each episode's mean speed,
+with its 95 % t-interval as the error bar (the same definitions as ``summary.py``): crashed
+episodes are left out, never counted as 0 m/s, and a group whose episodes all crashed gets
+no speed bar but an "all crashed" note.
+
+``compare_runs(A, B)`` (``diffproj report A B``) pairs two runs episode by episode on the same
+(lanes, density, seed): per cell, how many episodes only A / only B collided, with the exact
+McNemar p-value (two-sided binomial test of the discordant pairs at 1/2), and the paired
+difference of mean speed over episodes both finished without collision.
 
 Written next to the records (or to ``out``): ``fig5.png``, ``fig5.json`` (every plotted
 number) and ``speed_traces.png`` (speed over time of every episode).
@@ -105,10 +111,14 @@ def _group_stats(series: str, lanes: int, density: float, rs: list[dict[str, Any
         "planner": series, "lanes": lanes, "density": density, "episodes": stats["episodes"],
         "collisions": stats["collisions"],
         "collision_rate_pct": 100.0 * stats["collisions"] / stats["episodes"],
+        "collision_ci_pct": [100.0 * v for v in stats["collision_ci"]],
         "off_road_episodes": stats["off_road_episodes"],
+        "off_road_ci_pct": [100.0 * v for v in stats["off_road_ci"]],
         "collision_free_episodes": stats["speed_episodes"],
         "mean_speed": stats["mean_speed"],
         "speed_std": stats["speed_std"],
+        "speed_ci": list(stats["speed_ci"]),
+        "causes": stats["causes"],
         "seeds": sorted(int(r["seed"]) for r in rs if isinstance(r.get("seed"), int)),
         "note": None if stats["speed_episodes"] else "all episodes crashed: no speed plotted",
     }
@@ -142,7 +152,7 @@ def _draw_fig5(rows, columns, planners, title: str):
     axes = fig.subplots(2, ncol, squeeze=False)
     colours = {p: f"C{i % 10}" for i, p in enumerate(planners)}
     width = 0.8 / max(1, len(planners))
-    top = max((r["collision_rate_pct"] for r in rows), default=0.0)
+    top = max((r["collision_ci_pct"][1] for r in rows), default=0.0)
     rate_limit = min(112.0, max(10.0, 1.15 * top + 5.0))  # one scale for all columns; room for the labels
     handles = {}
     for c, col in enumerate(columns):
@@ -169,16 +179,22 @@ def _draw_fig5(rows, columns, planners, title: str):
                 if row is None:
                     continue
                 xk = x[k] + offset
-                bar = ax_col.bar(xk, row["collision_rate_pct"], width * 0.9, color=colours[planner])
+                rate, (low, high) = row["collision_rate_pct"], row["collision_ci_pct"]
+                bar = ax_col.bar(xk, rate, width * 0.9, color=colours[planner],
+                                 yerr=[[rate - low], [high - rate]], capsize=3, error_kw={"elinewidth": 1})
                 handles.setdefault(planner, bar)
-                ax_col.text(xk, row["collision_rate_pct"], f"{row['collisions']}/{row['episodes']}",
+                ax_col.text(xk, high, f"{row['collisions']}/{row['episodes']}",
                             ha="center", va="bottom", fontsize=7)
                 if row["mean_speed"] is None:
                     ax_spd.text(xk, 0.0, "all\ncrashed", ha="center", va="bottom", fontsize=7,
                                 color=colours[planner], rotation=90)
                 else:
-                    ax_spd.bar(xk, row["mean_speed"], width * 0.9, color=colours[planner],
-                               yerr=row["speed_std"], capsize=3, error_kw={"elinewidth": 1})
+                    mean, (low, high) = row["mean_speed"], row["speed_ci"]
+                    err = [[0.0], [0.0]] if low is None else [[mean - low], [high - mean]]
+                    ax_spd.bar(xk, mean, width * 0.9, color=colours[planner],
+                               yerr=err, capsize=3, error_kw={"elinewidth": 1})
+                    ax_spd.text(xk, mean if high is None else high, f"n={row['collision_free_episodes']}",
+                                ha="center", va="bottom", fontsize=6)
         ax_col.set_ylim(0.0, rate_limit)
         for ax in (ax_col, ax_spd):
             ax.set_xticks(x, [f"{d:g}" for d in densities])
@@ -263,9 +279,11 @@ def make_report(directory: str | Path, out: str | Path | None = None) -> list[Pa
         "repeated_records_dropped": dropped,
         "presets": presets,
         "planners": planners,
-        "collision_rate": "collided episodes / episodes, in %",
-        "speed": "mean over collision-free episodes of each episode's mean speed (m/s); "
-                 "error bar = standard deviation over those episodes (ddof=0); crashed episodes excluded",
+        "collision_rate": "collided episodes / episodes, in %; error bar = Wilson 95 % interval "
+                          "(collision_ci_pct); bar label = collisions/episodes",
+        "speed": "mean over collision-free episodes of each episode's mean speed (m/s); error bar = "
+                 "95 % Student-t interval of that mean (speed_ci); speed_std = standard deviation (ddof=0); "
+                 "crashed episodes excluded; label n = collision-free episodes",
         "columns": columns,
         "groups": rows,
         "notes": notes,
@@ -275,3 +293,93 @@ def make_report(directory: str | Path, out: str | Path | None = None) -> list[Pa
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
     return [fig5_png, fig5_json, traces_png]
+
+
+def _pairing(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """Which planner of run A is compared with which of run B: the same names where they share
+    any, else the single planner of each."""
+    pa, pb = sorted({r["planner"] for r in a}), sorted({r["planner"] for r in b})
+    shared = [p for p in pa if p in pb]
+    if shared:
+        return [(p, p) for p in shared]
+    if len(pa) == 1 and len(pb) == 1:
+        return [(pa[0], pb[0])]
+    raise ValueError(f"cannot pair the runs: A has planners {pa}, B has {pb} (no shared name, not one each)")
+
+
+def paired_rows(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (planner pair, lanes, density): paired collision counts, exact McNemar p, speed difference."""
+    from scipy.stats import binomtest
+
+    from .summary import mean_interval
+
+    rows = []
+    for name_a, name_b in _pairing(a, b):
+        index_a = {(int(r["lanes"]), float(r["density"]), r["seed"]): r for r in a if r["planner"] == name_a}
+        index_b = {(int(r["lanes"]), float(r["density"]), r["seed"]): r for r in b if r["planner"] == name_b}
+        cells = sorted({k[:2] for k in index_a} | {k[:2] for k in index_b})
+        for lanes, density in cells:
+            keys = sorted((k for k in index_a if k[:2] == (lanes, density) and k in index_b), key=lambda k: k[2])
+            only_a = sum(index_a[k]["collided"] and not index_b[k]["collided"] for k in keys)
+            only_b = sum(index_b[k]["collided"] and not index_a[k]["collided"] for k in keys)
+            both = sum(index_a[k]["collided"] and index_b[k]["collided"] for k in keys)
+            discordant = only_a + only_b
+            p = float(binomtest(only_a, discordant, 0.5).pvalue) if discordant else 1.0
+            diffs = [float(index_a[k]["mean_speed"]) - float(index_b[k]["mean_speed"]) for k in keys
+                     if not index_a[k]["collided"] and not index_b[k]["collided"]]
+            mean, low, high = mean_interval(diffs)
+            rows.append({
+                "a": name_a, "b": name_b, "lanes": lanes, "density": density, "paired_episodes": len(keys),
+                "unpaired_a": sum(1 for k in index_a if k[:2] == (lanes, density)) - len(keys),
+                "unpaired_b": sum(1 for k in index_b if k[:2] == (lanes, density)) - len(keys),
+                "collided_a": only_a + both, "collided_b": only_b + both, "only_a": only_a, "only_b": only_b,
+                "both": both, "mcnemar_exact_p": p,
+                "speed_diff_mean": mean, "speed_diff_ci": [low, high], "speed_pairs": len(diffs),
+            })
+    return rows
+
+
+def format_paired(rows: list[dict[str, Any]]) -> str:
+    head = (f"{'A':14s} {'B':14s} {'lanes':>5s} {'density':>7s} {'pairs':>5s} {'A coll':>6s} {'B coll':>6s} "
+            f"{'only A':>6s} {'only B':>6s} {'McNemar p':>9s}  speed A - B m/s [95% CI] (n)")
+    lines = [head]
+    for r in rows:
+        if r["speed_diff_mean"] is None:
+            speed = "- (0)"
+        elif r["speed_diff_ci"][0] is None:
+            speed = f"{r['speed_diff_mean']:+.2f} ({r['speed_pairs']})"
+        else:
+            speed = (f"{r['speed_diff_mean']:+.2f} [{r['speed_diff_ci'][0]:+.2f}, {r['speed_diff_ci'][1]:+.2f}] "
+                     f"({r['speed_pairs']})")
+        lines.append(f"{r['a']:14s} {r['b']:14s} {r['lanes']:5d} {r['density']:7.2f} {r['paired_episodes']:5d} "
+                     f"{r['collided_a']:6d} {r['collided_b']:6d} {r['only_a']:6d} {r['only_b']:6d} "
+                     f"{r['mcnemar_exact_p']:9.3g}  {speed}")
+    return "\n".join(lines)
+
+
+def compare_runs(a: str | Path, b: str | Path, out: str | Path | None = None) -> tuple[list[Path], str]:
+    """Paired comparison of two bench runs on the same seeds: ``compare.json`` and
+    ``compare.txt`` in ``out`` (default: run A's directory); returns (paths, table text)."""
+    src_a, src_b = _records_path(a), _records_path(b)
+    ra, _, _ = _prepare(load_records(src_a))
+    rb, _, _ = _prepare(load_records(src_b))
+    if not ra or not rb:
+        raise ValueError(f"{src_a if not ra else src_b} holds no episode records")
+    rows = paired_rows(ra, rb)
+    if not any(r["paired_episodes"] for r in rows):
+        raise ValueError("the two runs share no (lanes, density, seed): nothing to pair")
+    out = Path(out) if out is not None else src_a.parent
+    out.mkdir(parents=True, exist_ok=True)
+    text = format_paired(rows)
+    paths = [out / "compare.json", out / "compare.txt"]
+    atomic_write_json(paths[0], {
+        "a": str(src_a), "b": str(src_b),
+        "pairs": "episodes with the same lanes, density and seed in both runs",
+        "mcnemar_exact_p": "two-sided binomial test of only_a successes in only_a + only_b trials at 1/2",
+        "speed_diff": "A - B per episode where both were collision-free; mean with 95 % t-interval",
+        "rows": rows,
+    })
+    from ..io import atomic_write_text
+
+    atomic_write_text(paths[1], f"A = {src_a}\nB = {src_b}\n" + text + "\n")
+    return paths, text

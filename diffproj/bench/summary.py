@@ -1,9 +1,13 @@
-"""Per (planner, lanes, density) metrics from episode records.
+"""Per (planner, lanes, density) metrics from episode records, with 95 % intervals.
 
-collision rate = collided episodes / episodes; off-road rate likewise. Mean speed is the mean
-over collision-free episodes of each episode's mean speed (crashed episodes are left out,
-not counted as 0), with its standard deviation. Planning time is over all planning steps
-(the first step of an episode includes compilation only for the first episode of a planner).
+collision rate = collided episodes / episodes; off-road rate likewise; each rate comes with
+its count and a Wilson 95 % interval (``scipy.stats.binomtest(k, n).proportion_ci(method=
+'wilson')``). Mean speed is the mean over collision-free episodes of each episode's mean speed
+(crashed episodes are left out, not counted as 0), with its standard deviation and a 95 %
+Student-t interval (mean +- t_0.975(m - 1) sd / sqrt(m), sd with ddof = 1; none for m < 2).
+Collisions are also counted by cause (``sim.collisions.CAUSES``). Planning time is over all
+planning steps (the first step of an episode includes compilation only for the first
+episode of a planner).
 """
 
 from __future__ import annotations
@@ -16,23 +20,78 @@ from typing import Any, Iterable
 import numpy as np
 
 from ..io import atomic_write_json, atomic_write_text
+from ..sim.collisions import CAUSES
 
-COLUMNS = ("planner", "lanes", "density", "episodes", "collisions", "collision_rate", "off_road_rate",
-           "mean_speed", "speed_std", "speed_episodes", "plan_ms_median", "plan_ms_p95", "plan_failures",
-           "clipped_commands", "seeds")
+CONFIDENCE = 0.95
+COLUMNS = ("planner", "lanes", "density", "episodes", "collisions", "collision_rate", "collision_ci_low",
+           "collision_ci_high", "off_road_episodes", "off_road_rate", "off_road_ci_low", "off_road_ci_high",
+           "mean_speed", "speed_std", "speed_ci_low", "speed_ci_high", "speed_episodes",
+           *(f"cause_{c}" for c in CAUSES), "cause_unknown",
+           "traffic_crashes_without_ego_mean", "infeasible_start_steps_mean", "overlap_start_steps_mean",
+           "brake_fallback_steps_mean", "collisions_after_infeasible_start", "collisions_after_brake",
+           "plan_ms_median", "plan_ms_p95", "plan_failures", "clipped_commands", "seeds")
+
+
+def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float] | tuple[None, None]:
+    """Wilson score interval (low, high) for k successes in n trials; (None, None) for n = 0."""
+    if n <= 0:
+        return None, None
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def mean_interval(values, confidence: float = CONFIDENCE) -> tuple[float | None, float | None, float | None]:
+    """(mean, low, high): Student-t interval of the mean (None bounds for fewer than 2 values)."""
+    v = np.asarray(list(values), dtype=float)
+    if v.size == 0:
+        return None, None, None
+    mean = float(v.mean())
+    if v.size < 2:
+        return mean, None, None
+    from scipy.stats import t
+
+    half = float(t.ppf(0.5 + 0.5 * confidence, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
+    return mean, mean - half, mean + half
+
+
+def _mean(rs, key) -> float | None:
+    values = [float(r[key]) for r in rs if isinstance(r.get(key), (int, float))]
+    return float(np.mean(values)) if values else None
 
 
 def outcome_stats(rs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Collision / off-road counts and collision-free speed of one group of episode records
-    (the one definition used by the summary and by ``report``'s Fig. 5)."""
+    """Collision / off-road counts with Wilson intervals, collision causes, and collision-free
+    speed with its t-interval, of one group of episode records (the one definition used by the
+    summary and by ``report``'s Fig. 5)."""
+    n = len(rs)
     safe = [float(r["mean_speed"]) for r in rs if not r["collided"]]
+    collisions = sum(bool(r["collided"]) for r in rs)
+    off_road = sum(bool(r.get("off_road", False)) for r in rs)
+    mean, low, high = mean_interval(safe)
+    causes = {c: 0 for c in CAUSES} | {"unknown": 0}
+    for r in rs:
+        if r["collided"]:
+            cause = r.get("collision_cause")
+            causes[cause if cause in causes else "unknown"] += 1
     return {
-        "episodes": len(rs),
-        "collisions": sum(bool(r["collided"]) for r in rs),
-        "off_road_episodes": sum(bool(r.get("off_road", False)) for r in rs),
-        "mean_speed": float(np.mean(safe)) if safe else None,
+        "episodes": n,
+        "collisions": collisions,
+        "collision_ci": wilson_interval(collisions, n),
+        "off_road_episodes": off_road,
+        "off_road_ci": wilson_interval(off_road, n),
+        "mean_speed": mean,
         "speed_std": float(np.std(safe)) if safe else None,
+        "speed_ci": (low, high),
         "speed_episodes": len(safe),
+        "causes": causes,
+        "traffic_crashes_without_ego_mean": _mean(rs, "traffic_crashes_without_ego"),
+        "infeasible_start_steps_mean": _mean(rs, "infeasible_start_steps"),
+        "overlap_start_steps_mean": _mean(rs, "overlap_start_steps"),
+        "brake_fallback_steps_mean": _mean(rs, "brake_fallback_steps"),
+        "collisions_after_infeasible_start": sum(bool(r.get("collision_after_infeasible_start")) for r in rs),
+        "collisions_after_brake": sum(bool(r.get("collision_after_brake")) for r in rs),
     }
 
 
@@ -49,10 +108,18 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             "planner": planner, "lanes": lanes, "density": density, "episodes": len(rs),
             "collisions": stats["collisions"],
             "collision_rate": stats["collisions"] / len(rs),
+            "collision_ci_low": stats["collision_ci"][0], "collision_ci_high": stats["collision_ci"][1],
+            "off_road_episodes": stats["off_road_episodes"],
             "off_road_rate": stats["off_road_episodes"] / len(rs),
+            "off_road_ci_low": stats["off_road_ci"][0], "off_road_ci_high": stats["off_road_ci"][1],
             "mean_speed": stats["mean_speed"],
             "speed_std": stats["speed_std"],
+            "speed_ci_low": stats["speed_ci"][0], "speed_ci_high": stats["speed_ci"][1],
             "speed_episodes": stats["speed_episodes"],
+            **{f"cause_{c}": k for c, k in stats["causes"].items()},
+            **{k: stats[k] for k in ("traffic_crashes_without_ego_mean", "infeasible_start_steps_mean",
+                                     "overlap_start_steps_mean", "brake_fallback_steps_mean",
+                                     "collisions_after_infeasible_start", "collisions_after_brake")},
             "plan_ms_median": float(np.median(times)) if times.size else None,
             "plan_ms_p95": float(np.percentile(times, 95)) if times.size else None,
             "plan_failures": sum(int(r.get("plan_failures", 0)) for r in rs),
@@ -62,17 +129,42 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def format_rate(k: int, n: int, low: float | None, high: float | None) -> str:
+    """'k/n p % [low, high]' with the interval in %."""
+    if not n:
+        return "-"
+    return f"{k}/{n} {100 * k / n:.0f}% [{100 * low:.0f}, {100 * high:.0f}]"
+
+
+def format_speed(mean: float | None, low: float | None, high: float | None, m: int) -> str:
+    if mean is None:
+        return "- (0)"
+    if low is None:
+        return f"{mean:.2f} ({m})"
+    return f"{mean:.2f} [{low:.2f}, {high:.2f}] ({m})"
+
+
+def format_causes(row: dict[str, Any]) -> str:
+    short = {"rear_ended_by_traffic": "rear", "ego_into_car_ahead": "ahead", "side_ego_lane_change": "side-ego",
+             "side_other_lane_change": "side-other", "into_crashed_or_stopped": "stopped", "unknown": "?"}
+    parts = [f"{label} {row[f'cause_{c}']}" for c, label in short.items() if row.get(f"cause_{c}")]
+    return ", ".join(parts) or "-"
+
+
 def format_table(rows: list[dict[str, Any]]) -> str:
-    head = (f"{'planner':16s} {'lanes':>5s} {'density':>7s} {'eps':>4s} {'collision':>9s} {'off-road':>8s} "
-            f"{'speed m/s':>13s} {'plan ms med':>11s} {'p95':>7s} {'seeds':>9s}")
+    """Plain-text table: rates as count/episodes, % and Wilson 95 % interval; speed as the
+    collision-free mean with its 95 % t-interval and the number of those episodes."""
+    head = (f"{'planner':16s} {'lanes':>5s} {'density':>7s} {'collision [95% CI]':>22s} {'off-road [95% CI]':>22s} "
+            f"{'speed m/s [95% CI] (n)':>26s} {'plan ms med':>11s} {'p95':>7s} {'seeds':>7s}  causes")
     lines = [head]
     for r in rows:
-        speed = "-" if r["mean_speed"] is None else f"{r['mean_speed']:5.2f} +- {r['speed_std']:4.2f}"
         med = "-" if r["plan_ms_median"] is None else f"{r['plan_ms_median']:.1f}"
         p95 = "-" if r["plan_ms_p95"] is None else f"{r['plan_ms_p95']:.1f}"
-        lines.append(f"{r['planner']:16s} {r['lanes']:5d} {r['density']:7.2f} {r['episodes']:4d} "
-                     f"{100 * r['collision_rate']:8.1f}% {100 * r['off_road_rate']:7.1f}% {speed:>13s} "
-                     f"{med:>11s} {p95:>7s} {r['seeds']:>9s}")
+        collision = format_rate(r["collisions"], r["episodes"], r["collision_ci_low"], r["collision_ci_high"])
+        off_road = format_rate(r["off_road_episodes"], r["episodes"], r["off_road_ci_low"], r["off_road_ci_high"])
+        speed = format_speed(r["mean_speed"], r["speed_ci_low"], r["speed_ci_high"], r["speed_episodes"])
+        lines.append(f"{r['planner']:16s} {r['lanes']:5d} {r['density']:7.2f} {collision:>22s} {off_road:>22s} "
+                     f"{speed:>26s} {med:>11s} {p95:>7s} {r['seeds']:>7s}  {format_causes(r)}")
     return "\n".join(lines)
 
 

@@ -117,6 +117,7 @@ class ContactRoad(Road):
                 self.crash_time[vid] = self.time
 
     def step(self, dt: float) -> None:
+        self._mark_crashes()  # cars crashed before this step (e.g. placed crashed)
         before = {id(v): _state(v) for v in self.vehicles}
         for vehicle in self.vehicles:
             vehicle.step(dt)
