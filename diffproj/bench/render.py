@@ -85,7 +85,7 @@ class _Annotator:
         world = rel + origin_world
         return np.trunc((world - np.asarray(surface.origin, dtype=np.float64)) * float(surface.scaling))
 
-    def __call__(self, env, observed, plan) -> Image.Image:
+    def __call__(self, env, observed, plan, command=None) -> Image.Image:
         from ..planner import positions
 
         frame = env.render()  # the state the plan was made for (on_step runs before env.step)
@@ -115,8 +115,8 @@ class _Annotator:
         speed = float(base.vehicle.speed)
         text = (f"{self.label_name}  step {self.step + 1}/{self.sim.steps}  t={self.step * self.sim.dt:.1f} s  "
                 f"v={speed:.1f} m/s")
-        if plan is None:
-            text += "  plan failed: braking"
+        if plan is None and command is not None:
+            text += "  braking straight (fallback)"
         box = draw.textbbox((6, 4), text, font=self.font)
         label = Image.new("RGBA", image.size, (0, 0, 0, 0))
         ImageDraw.Draw(label).rectangle((box[0] - 4, box[1] - 3, box[2] + 4, box[3] + 3), fill=LABEL_BACKGROUND)
@@ -228,7 +228,7 @@ def render_episode(planner, sim, seed: int, out_path: str | Path, *, fps: float 
     frames: list[Image.Image] = []
 
     def on_step(env, observed, plan, command) -> None:
-        image = annotate(env, observed, plan)
+        image = annotate(env, observed, plan, command)
         if sink is not None:
             sink.add(image)
         else:  # palette image: a third of the RGB memory; GIF stores palettes anyway
