@@ -2,8 +2,10 @@
 
 The episode ends on a collision or at the time limit. Off-road (the ego centre more than
 ``off_road_tolerance`` beyond the lane bounds the planner was given, i.e. part of the body
-off the paved road) is recorded but does not end it. Everything in the record except the
-``timing`` entry is a deterministic function of the arguments.
+off the paved road) is recorded but does not end it. An ego collision carries its cause and
+both cars' states from ``collisions.ego_collision`` (taken where highway-env flags the
+contact). Everything in the record except the ``timing`` entry is a deterministic function
+of the arguments.
 """
 
 from __future__ import annotations
