@@ -133,9 +133,9 @@ class ProjectionConfig(_ConfigMixin):
     checkpoint: bool = _f(False, "-", "rematerialise each iteration in reverse mode (memory)")
     chunk_size: int = _f(0, "-", "project_batch works through larger batches this many at a time "
                                  "(0 = all at once)")
-    rho_schedule: tuple = _f((), "-", "factors on all four penalties, applied in equal shares of the "
-                                      "iterations (continuation); () keeps rho fixed")
-
+    rho_growth: tuple = _f((0.01, 100.0), "-", "(start, end) factor on all four penalties: grows "
+                           "geometrically from start to end over the run's iterations, then stays; "
+                           "equal values keep rho fixed")
     def __post_init__(self) -> None:
         cls = type(self)
         _require(isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 64, cls,
@@ -153,17 +153,22 @@ class ProjectionConfig(_ConfigMixin):
                  f"must be an integer >= 0, got {self.iterations!r}")
         _require(isinstance(self.checkpoint, bool), cls, "checkpoint",
                  f"must be a bool, got {self.checkpoint!r}")
-        if isinstance(self.rho_schedule, list):
-            object.__setattr__(self, "rho_schedule", tuple(self.rho_schedule))
-        _require(isinstance(self.rho_schedule, tuple) and all(
+        if isinstance(self.rho_growth, list):
+            object.__setattr__(self, "rho_growth", tuple(self.rho_growth))
+        _require(isinstance(self.rho_growth, tuple) and len(self.rho_growth) == 2 and all(
             isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-            for v in self.rho_schedule), cls, "rho_schedule",
-            f"must be a tuple of positive numbers, got {self.rho_schedule!r}")
-        _require(len(self.rho_schedule) <= max(self.iterations, 1), cls, "rho_schedule",
-                 "cannot have more levels than iterations")
+            for v in self.rho_growth), cls, "rho_growth",
+            f"must be a pair (start, end) of positive numbers, got {self.rho_growth!r}")
         _require(isinstance(self.chunk_size, int) and not isinstance(self.chunk_size, bool)
                  and self.chunk_size >= 0, cls, "chunk_size",
                  f"must be an integer >= 0, got {self.chunk_size!r}")
+
+    def scaled(self, factor: float) -> "ProjectionConfig":
+        """The same problem with all four constraint penalties multiplied by ``factor``."""
+        _finite_number(type(self), "factor", factor)
+        _require(factor > 0, type(self), "factor", f"must be > 0, got {factor!r}")
+        return self.replace(rho_obstacle=self.rho_obstacle * factor, rho_velocity=self.rho_velocity * factor,
+                            rho_acceleration=self.rho_acceleration * factor, rho_lane=self.rho_lane * factor)
 
 
 @dataclass(frozen=True)

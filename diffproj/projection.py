@@ -7,28 +7,54 @@ Solves, for one problem (``jax.vmap`` it, or use ``project_batch``),
 
 in the paper's reformulation ``F xi = e, e in C`` (F = [W; Wd; Wdd] per constraint block,
 C the product of the constraint sets, whose projections are closed form: constraints.py)
-by **scaled ADMM** with fixed penalties rho:
+by ADMM with *unscaled* duals y (one per constraint row) and a penalty that grows:
 
-    e_k      = Pi_C(F xi_k + u_{k-1})
-    u_k      = u_{k-1} + F xi_k - e_k
-    xi_{k+1} = argmin w/2 ||xi - xi*||^2 + 1/2 ||F xi - e_k + u_k||^2_rho   s.t. A xi = b
+    z_k      = F xi_k + y_k / rho_k            (per row; rho_k = s_k * rho_row)
+    e_k      = Pi_C(z_k)                        (closed form, in the row's metric)
+    y_{k+1}  = rho_k (z_k - e_k)
+    xi_{k+1} = argmin w/2 ||xi - xi*||^2 + 1/2 ||F xi - e_k + y_{k+1} / rho_k||^2_rho  s.t. A xi = b
 
-The paper's iteration keeps its multiplier only in coefficient space and projects F xi
-itself; then every feasible xi is a fixed point, and the answer can be far from the
-closest feasible trajectory (measured: cost 6x to 1100x Ipopt's; docs/convergence.md).
-With the dual u in constraint space, fixed points are KKT points of the projection.
+**Metric consistency (v2).** The obstacle step moves a point radially to the ellipse
+boundary in the normalised coordinates (dx / a, dy / b): that is the exact projection onto
+the ellipse's exterior in the metric diag(1/a^2, 1/b^2), not in the Euclidean one. ADMM's
+fixed points are KKT points only when the penalty uses the same metric as the projection,
+so the obstacle rows are penalised with rho_o * b/a on x and rho_o * a/b on y (the ratio is
+b^2/a^2 = (1/a^2)/(1/b^2); the geometric mean keeps rho_o's scale). At a fixed point,
+F xi = e and y = rho (z - e) with z - e along (e_x - c_x, e_y - c_y) in normalised
+coordinates, so the weighted dual (y_x, y_y) is parallel to ((e_x - c_x)/a^2,
+(e_y - c_y)/b^2): the ellipse's outward normal. Then w (xi - xi*) + F^T y + A^T nu = 0 is the
+KKT stationarity of the projection with multipliers mu >= 0 on the active ellipse rows.
+With a Euclidean penalty (v1) the dual pointed along (p - c) instead, and feasible points
+that are not optimal were fixed points (measured: 5 % above Ipopt after 100,000 iterations).
 
-The xi-step's KKT matrix depends only on the configuration and the number of active
-obstacles, so its inverse is computed once, in float64 with refinement, for every count
-0..K, and applied in *correction form* ``xi_{k+1} = xi_k + M (g_k; b - A xi_k)`` with
-``g_k = w (xi* - xi_k) + F^T rho (u_{k-1} - 2 u_k)``, so float32 only multiplies small
-quantities. Obstacle sums are taken before the product with W. The coefficient-space
-multiplier ``lam = -F^T rho u`` (2n,) is returned and accepted as a warm start (lifted to
-duals by a least-squares map), as the learned planners need; ``dual`` is the exact state.
+**Penalty continuation.** One factor s_k scales every row's penalty; it grows
+geometrically from ``rho_growth[0]`` to ``rho_growth[1]`` over the run (the ramp), then
+stays. Low penalties first let the iterate find a good side of each obstacle, high ones
+then drive the violation to zero (docs/convergence.md has the suite numbers). Because the
+duals are unscaled, changing s costs nothing.
+
+**The xi-step as a matrix product for any s.** With N an orthonormal basis of null(A) and
+G the penalty Gram matrix for the active obstacle count (x and y decouple), the reduced
+Hessian is N^T (w I + s G) N = V diag(w + s lambda) V^T with V, lambda from one float64
+eigendecomposition of N^T G N per count. The step in correction form is
+
+    xi_{k+1} = xi_k - NV diag(1 / (w + s lambda)) (NV^T g_k + s P r_k) + A^+ r_k,
+
+    g_k = w (xi_k - xi*) + F^T (2 y_{k+1} - y_k),   r_k = b - A xi_k,   P = V^T N^T G A^+,
+
+so float32 only multiplies small corrections by well-conditioned (orthogonal) factors.
+The coefficient-space multiplier ``lam = -F^T y`` (2n,) is returned and accepted as a warm
+start (lifted to duals by a least-squares map), as the learned planners need; ``dual`` is
+the exact state.
+
+Two modes of one iteration: ``run`` (a fixed number of iterations, ``lax.scan``: planners
+and training; jit, vmap, grad, checkpointing) and ``solve`` (``lax.while_loop`` until the
+violation and the step fall below tolerances, with the iterations used and a status).
 """
 
 from __future__ import annotations
 
+import enum
 import functools
 from typing import NamedTuple
 
@@ -36,8 +62,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
 
-from ._linalg import kkt_matrix, refined_solve
 from .basis import make_basis
 from .config import BasisConfig, BehaviourConfig, ProjectionConfig
 from .constraints import (
@@ -65,21 +91,53 @@ class Residuals(NamedTuple):
         return self.obstacle + self.velocity + self.acceleration + self.lane
 
 
+class Duals(NamedTuple):
+    """Unscaled ADMM duals y, one per constraint row (units: penalty x the row's unit).
+
+    obstacle_x, obstacle_y (K, num): per obstacle slot; velocity_x/_y, acceleration_x/_y
+    (num,); lane (num,) for lower <= y <= upper (positive pushes down, negative up).
+    Kept as separate arrays: stacking them made XLA copy and transpose every iteration.
+    """
+
+    obstacle_x: jax.Array
+    obstacle_y: jax.Array
+    velocity_x: jax.Array
+    velocity_y: jax.Array
+    acceleration_x: jax.Array
+    acceleration_y: jax.Array
+    lane: jax.Array
+
+
+class SolverState(NamedTuple):
+    """The iteration's full state: continue a run exactly from it (``run(..., state=)``).
+
+    xi (2n,) the iterate; dual the ADMM duals; iteration () int32 iterations done; ramp ()
+    int32 iterations over which the penalty factor grows (fixed at ``init``).
+    """
+
+    xi: jax.Array
+    dual: Duals
+    iteration: jax.Array
+    ramp: jax.Array
+
+
 class ProjectionState(NamedTuple):
-    """Result of a run.
+    """Result of ``run``.
 
     xi: (2n,) coefficients [c_x, c_y] of the returned iterate;
-    lam: (2n,) coefficient-space multipliers -F^T rho u (warm start for a next run);
+    lam: (2n,) coefficient-space multipliers -F^T y (warm start for a next run);
     history: Residuals with fields (N + 1,): entry k is the constraint violation
       ||F xi_k - Pi_C(F xi_k)|| of iterate k per constraint type (0 = the start, e.g. the QP
       output; N = the returned xi);
-    dual: the ADMM duals (exact warm start).
+    dual: the ADMM duals (exact warm start);
+    state: the SolverState to continue from.
     """
 
     xi: jax.Array
     lam: jax.Array
     history: Residuals
-    dual: "Duals"
+    dual: Duals
+    state: SolverState
 
     @property
     def iterations(self) -> int:
@@ -91,19 +149,55 @@ class ProjectionState(NamedTuple):
         return Residuals(*(h[..., -1] for h in self.history))
 
 
-class ProjectionMatrices(NamedTuple):
-    """float64 constants: F = [W; Wd; Wdd] and per-obstacle-count KKT inverse blocks."""
+class SolveStatus(enum.IntEnum):
+    """Per-sample outcome of ``ProjectionSolver.solve``."""
 
-    F: np.ndarray  # (3 num, n)
-    A_x: np.ndarray  # (mx, n)
-    A_y: np.ndarray  # (my, n)
-    Mx: np.ndarray  # (K + 1, n, n)    x block acting on the gradient-like term
-    Mx_eq: np.ndarray  # (K + 1, n, mx) x block acting on the equality defect
-    My: np.ndarray
-    My_eq: np.ndarray
-    lift_x: np.ndarray  # (K + 1, n, n) pinv(F^T rho F), multipliers -> duals
+    CONVERGED = 0  # violation <= tol and relative step <= step_tol
+    ITERATION_LIMIT = 1  # max_iterations reached first
+    STALLED = 2  # the penalty ramp is over, the step is ~0, and the violation is still > tol
+
+
+class SolveResult(NamedTuple):
+    """Result of ``solve``: xi, lam, dual as in ProjectionState; residual (Residuals of xi);
+    iterations () int32 used; status () int32 (SolveStatus); step () relative size of the
+    last step ||xi_k - xi_{k-1}|| / max(1, ||xi_k||)."""
+
+    xi: jax.Array
+    lam: jax.Array
+    dual: Duals
+    residual: Residuals
+    iterations: jax.Array
+    status: jax.Array
+    step: jax.Array
+
+
+class ProjectionMatrices(NamedTuple):
+    """float64 constants of the xi-step, per axis and per obstacle count 0..K.
+
+    F = [W; Wd; Wdd]; NV (K + 1, n, r) null-space eigenvectors; lam (K + 1, r) eigenvalues
+    of N^T G N; P (K + 1, r, m) the equality-defect coupling V^T N^T G A^+; A^+ (n, m);
+    lift (K + 1, n, n) = pinv(G), which maps multipliers to duals.
+    """
+
+    F: np.ndarray
+    A_x: np.ndarray
+    A_y: np.ndarray
+    pinv_x: np.ndarray
+    pinv_y: np.ndarray
+    NV_x: np.ndarray
+    NV_y: np.ndarray
+    eig_x: np.ndarray
+    eig_y: np.ndarray
+    P_x: np.ndarray
+    P_y: np.ndarray
+    lift_x: np.ndarray
     lift_y: np.ndarray
-    t: np.ndarray  # (num,)
+    t: np.ndarray
+
+
+def obstacle_metric(config: ProjectionConfig) -> tuple[float, float]:
+    """Penalty weights (x, y) of the obstacle rows: (b/a, a/b), the ellipse's own metric."""
+    return config.ellipse_b / config.ellipse_a, config.ellipse_a / config.ellipse_b
 
 
 @functools.lru_cache(maxsize=32)
@@ -112,48 +206,32 @@ def projection_matrices(basis_config: BasisConfig, behaviour_config: BehaviourCo
     basis = make_basis(basis_config)
     qpm = qp_matrices(basis_config, behaviour_config)
     n = basis.num_coefficients
-    A_x = qpm.A[: qpm.num_eq_x, :n]
-    A_y = qpm.A[qpm.num_eq_x:, n:]
+    A_x = np.asarray(qpm.A[: qpm.num_eq_x, :n])
+    A_y = np.asarray(qpm.A[qpm.num_eq_x:, n:])
     W, Wd, Wdd = basis.W, basis.Wd, basis.Wdd
-    base = (config.rho_anchor * np.eye(n) + config.rho_velocity * Wd.T @ Wd
-            + config.rho_acceleration * Wdd.T @ Wdd)
-    lane = 2.0 * config.rho_lane * W.T @ W  # G^T G with G = [W; -W]
-    out = {"x": ([], [], []), "y": ([], [], [])}
+    wx, wy = obstacle_metric(config)
+    base = config.rho_velocity * Wd.T @ Wd + config.rho_acceleration * Wdd.T @ Wdd
+    WtW = W.T @ W
+    out: dict = {k: [] for k in ("NV_x", "NV_y", "eig_x", "eig_y", "P_x", "P_y", "lift_x", "lift_y")}
+    pinv = {"x": np.linalg.pinv(A_x), "y": np.linalg.pinv(A_y)}
+    null = {"x": scipy.linalg.null_space(A_x), "y": scipy.linalg.null_space(A_y)}
     for count in range(config.max_obstacles + 1):
-        H_obs = base + count * config.rho_obstacle * W.T @ W
-        for axis, H, A in (("x", H_obs, A_x), ("y", H_obs + lane, A_y)):
-            me = A.shape[0]
-            X = refined_solve(kkt_matrix(H, A), np.eye(n + me))
-            out[axis][0].append(X[:n, :n])
-            out[axis][1].append(X[:n, n:])
-            out[axis][2].append(np.linalg.pinv(H - config.rho_anchor * np.eye(n), rcond=1e-12))
-    mats = ProjectionMatrices(
-        F=basis.stacked, A_x=A_x, A_y=A_y,
-        Mx=np.stack(out["x"][0]), Mx_eq=np.stack(out["x"][1]),
-        My=np.stack(out["y"][0]), My_eq=np.stack(out["y"][1]),
-        lift_x=np.stack(out["x"][2]), lift_y=np.stack(out["y"][2]), t=basis.t,
-    )
+        G = {"x": base + count * config.rho_obstacle * wx * WtW,
+             "y": base + count * config.rho_obstacle * wy * WtW + config.rho_lane * WtW}
+        for axis in ("x", "y"):
+            N = null[axis]
+            S = N.T @ G[axis] @ N
+            lam, V = np.linalg.eigh(0.5 * (S + S.T))
+            lam = np.maximum(lam, 0.0)
+            out[f"NV_{axis}"].append(N @ V)
+            out[f"eig_{axis}"].append(lam)
+            out[f"P_{axis}"].append(V.T @ N.T @ G[axis] @ pinv[axis])
+            out[f"lift_{axis}"].append(np.linalg.pinv(G[axis], rcond=1e-12))
+    mats = ProjectionMatrices(F=basis.stacked, A_x=A_x, A_y=A_y, pinv_x=pinv["x"], pinv_y=pinv["y"],
+                              t=basis.t, **{k: np.stack(v) for k, v in out.items()})
     for a in mats:
         a.setflags(write=False)
     return mats
-
-
-class Duals(NamedTuple):
-    """Scaled ADMM duals, one per constraint row (units of the row: m, m/s, m/s^2).
-
-    obstacle_x, obstacle_y (K, num): per obstacle slot; velocity_x/_y, acceleration_x/_y
-    (num,); lane_upper (num,) for y <= upper, lane_lower (num,) for -y <= -lower.
-    Kept as separate arrays: stacking them made XLA copy and transpose every iteration.
-    """
-
-    obstacle_x: jax.Array
-    obstacle_y: jax.Array
-    velocity_x: jax.Array
-    velocity_y: jax.Array
-    acceleration_x: jax.Array
-    acceleration_y: jax.Array
-    lane_upper: jax.Array
-    lane_lower: jax.Array
 
 
 class _Problem(NamedTuple):
@@ -166,19 +244,22 @@ class _Problem(NamedTuple):
     obs_y: jax.Array
     mask: jax.Array  # (K, 1)
     lanes: jax.Array  # (2,)
-    Mx: jax.Array
-    Mx_eq: jax.Array
-    My: jax.Array
-    My_eq: jax.Array
-    lift_x: jax.Array  # (n, n) pinv(F^T rho F) for the x axis
+    NV_x: jax.Array  # (n, r) for the active obstacle count
+    NV_y: jax.Array
+    eig_x: jax.Array  # (r,)
+    eig_y: jax.Array
+    P_x: jax.Array  # (r, m)
+    P_y: jax.Array
+    lift_x: jax.Array  # (n, n)
     lift_y: jax.Array
 
 
 class ProjectionSolver(eqx.Module):
     """Hyperparameters of the projection; all numerics are pure functions of these.
 
-    Use ``run`` for one problem and ``jax.vmap`` (or ``project_batch``) for many. Inputs
-    keep their dtype (float32 or float64); jit, vmap and grad compose.
+    ``init`` / ``step`` / ``run`` / ``solve`` act on one problem; ``jax.vmap`` them (or use
+    ``project_batch``) for many. Inputs keep their dtype (float32 or float64); jit, vmap
+    and grad compose.
     """
 
     config: ProjectionConfig = eqx.field(static=True, default=ProjectionConfig())
@@ -205,17 +286,16 @@ class ProjectionSolver(eqx.Module):
         scene = scene.astype(dtype)
         b = self.qp.rhs(scene.ego)
         t = jnp.asarray(mats.t, dtype)
-        obs = scene.obstacles
-        obs_x = obs[:, 0:1] + obs[:, 2:3] * t[None, :]
-        obs_y = obs[:, 1:2] + obs[:, 3:4] * t[None, :]
+        obs_x, obs_y = predict_obstacles(scene.obstacles, t)
         count = jnp.clip(jnp.round(jnp.sum(scene.mask)).astype(jnp.int32), 0, self.config.max_obstacles)
         cast = functools.partial(jnp.asarray, dtype=dtype)
         mx = mats.A_x.shape[0]
         return _Problem(
             anchor=xi_star.reshape(2, n), b_x=b[:mx], b_y=b[mx:], obs_x=obs_x, obs_y=obs_y,
             mask=scene.mask[:, None], lanes=scene.lanes,
-            Mx=cast(mats.Mx)[count], Mx_eq=cast(mats.Mx_eq)[count],
-            My=cast(mats.My)[count], My_eq=cast(mats.My_eq)[count],
+            NV_x=cast(mats.NV_x)[count], NV_y=cast(mats.NV_y)[count],
+            eig_x=cast(mats.eig_x)[count], eig_y=cast(mats.eig_y)[count],
+            P_x=cast(mats.P_x)[count], P_y=cast(mats.P_y)[count],
             lift_x=cast(mats.lift_x)[count], lift_y=cast(mats.lift_y)[count],
         )
 
@@ -239,90 +319,81 @@ class ProjectionSolver(eqx.Module):
             lane=safe_norm(jnp.sum(above * above + below * below)),
         )
 
-    def _step(self, prob: _Problem, carry, _):
-        c, u = carry
+    def penalty_factor(self, iteration, ramp, dtype=jnp.float32):
+        """s_k: geometric from rho_growth[0] at k = 0 to rho_growth[1] at k >= ramp."""
+        s0, s1 = (float(v) for v in self.config.rho_growth)
+        if s0 == s1:
+            return jnp.asarray(s0, dtype)
+        frac = jnp.clip(jnp.asarray(iteration, dtype) / jnp.maximum(jnp.asarray(ramp, dtype), 1.0), 0.0, 1.0)
+        return jnp.asarray(s0, dtype) * jnp.asarray(s1 / s0, dtype) ** frac
+
+    def _iterate(self, prob: _Problem, c, y: Duals, s):
+        """One ADMM iteration at penalty factor s: returns (xi_{k+1}, y_{k+1}, violation of xi_k)."""
         cfg = self.config
         F, num, pos, vel, acc = self._blocks(c)
-        x, y = pos[0], pos[1]
         norms = self._violation(pos, vel, acc, prob)
-        # e = Pi_C(F xi + u); the new dual q = (F xi + u) - e is the shifted point's residual
-        qox, qoy = obstacle_residual(x + u.obstacle_x, y + u.obstacle_y,
+        wx, wy = obstacle_metric(cfg)
+        r_ox, r_oy = s * cfg.rho_obstacle * wx, s * cfg.rho_obstacle * wy
+        r_v, r_a, r_l = s * cfg.rho_velocity, s * cfg.rho_acceleration, s * cfg.rho_lane
+        x, yy = pos[0], pos[1]
+        # z = F xi + y / rho; the new dual is rho (z - Pi_C(z)) = rho q
+        qox, qoy = obstacle_residual(x + y.obstacle_x / r_ox, yy + y.obstacle_y / r_oy,
                                      prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
-        qox = qox * prob.mask
-        qoy = qoy * prob.mask
-        qvx, qvy = velocity_residual(vel[0] + u.velocity_x, vel[1] + u.velocity_y, cfg.v_min, cfg.v_max)
-        qax, qay = acceleration_residual(acc[0] + u.acceleration_x, acc[1] + u.acceleration_y, cfg.a_max)
-        q_up = jnp.maximum(y + u.lane_upper - prob.lanes[1], 0.0)
-        q_low = jnp.maximum(u.lane_lower - y + prob.lanes[0], 0.0)
-        q = Duals(qox, qoy, qvx, qvy, qax, qay, q_up, q_low)
-        # F^T rho (u - 2 q): the xi-step's right-hand side in correction form
-        px = cfg.rho_obstacle * jnp.sum(u.obstacle_x - 2.0 * qox, axis=0)
-        py = (cfg.rho_obstacle * jnp.sum(u.obstacle_y - 2.0 * qoy, axis=0)
-              + cfg.rho_lane * ((u.lane_upper - 2.0 * q_up) - (u.lane_lower - 2.0 * q_low)))
-        vx = cfg.rho_velocity * (u.velocity_x - 2.0 * qvx)
-        vy = cfg.rho_velocity * (u.velocity_y - 2.0 * qvy)
-        ax = cfg.rho_acceleration * (u.acceleration_x - 2.0 * qax)
-        ay = cfg.rho_acceleration * (u.acceleration_y - 2.0 * qay)
+        qvx, qvy = velocity_residual(vel[0] + y.velocity_x / r_v, vel[1] + y.velocity_y / r_v, cfg.v_min, cfg.v_max)
+        qax, qay = acceleration_residual(acc[0] + y.acceleration_x / r_a, acc[1] + y.acceleration_y / r_a, cfg.a_max)
+        zl = yy + y.lane / r_l
+        ql = zl - jnp.clip(zl, prob.lanes[0], prob.lanes[1])
+        y1 = Duals(r_ox * qox * prob.mask, r_oy * qoy * prob.mask, r_v * qvx, r_v * qvy,
+                   r_a * qax, r_a * qay, r_l * ql)
+        # gradient of the xi-step's objective at xi_k: w (xi - xi*) + F^T (2 y_{k+1} - y_k)
+        px = jnp.sum(2.0 * y1.obstacle_x - y.obstacle_x, axis=0)
+        py = jnp.sum(2.0 * y1.obstacle_y - y.obstacle_y, axis=0) + (2.0 * y1.lane - y.lane)
         W, Wd, Wdd = F[:num], F[num:2 * num], F[2 * num:]
-        Tx = px @ W + vx @ Wd + ax @ Wdd
-        Ty = py @ W + vy @ Wd + ay @ Wdd
-        A_x = jnp.asarray(self.matrices.A_x, c.dtype)
-        A_y = jnp.asarray(self.matrices.A_y, c.dtype)
         w = cfg.rho_anchor
-        dx = prob.Mx @ (w * (prob.anchor[0] - c[0]) + Tx) + prob.Mx_eq @ (prob.b_x - A_x @ c[0])
-        dy = prob.My @ (w * (prob.anchor[1] - c[1]) + Ty) + prob.My_eq @ (prob.b_y - A_y @ c[1])
-        return (c + jnp.stack([dx, dy]), q), norms
-
-    def _run_schedule(self, xi_star, scene, lam0, xi0, num_iter, dual0) -> ProjectionState:
-        """rho continuation: each factor of ``rho_schedule`` for an equal share of the
-        iterations, carrying xi and the duals (rescaled: scaled duals are y / rho) across
-        levels. Every level's matrices are pre-factored like the fixed-rho ones. Measured
-        on 56 suite problems, 2000 iterations, schedule (0.1, 0.3, 1, 3, 10) x 100: 57 %
-        converged and within 5 % of Ipopt, against 38 % with rho fixed at 100."""
-        levels = self.config.rho_schedule
-        shares = [num_iter // len(levels)] * len(levels)
-        shares[-1] += num_iter - sum(shares)
-        state, histories, prev = None, [], None
-        xi, dual = xi0, dual0
-        for k, (factor, count) in enumerate(zip(levels, shares)):
-            if state is not None:
-                xi = state.xi
-                dual = Duals(*(d * (prev / factor) for d in state.dual))
-            sub = _level_solver(self, factor, count)
-            state = sub.run(xi_star, scene, lam0 if k == 0 else None, xi, count, dual)
-            histories.append(state.history if k == 0 else Residuals(*(h[1:] for h in state.history)))
-            prev = factor
-        history = Residuals(*(jnp.concatenate(parts) for parts in zip(*histories)))
-        return state._replace(history=history)
+        gx = w * (c[0] - prob.anchor[0]) + px @ W + (2.0 * y1.velocity_x - y.velocity_x) @ Wd \
+            + (2.0 * y1.acceleration_x - y.acceleration_x) @ Wdd
+        gy = w * (c[1] - prob.anchor[1]) + py @ W + (2.0 * y1.velocity_y - y.velocity_y) @ Wd \
+            + (2.0 * y1.acceleration_y - y.acceleration_y) @ Wdd
+        mats = self.matrices
+        dtype = c.dtype
+        rbx = prob.b_x - jnp.asarray(mats.A_x, dtype) @ c[0]
+        rby = prob.b_y - jnp.asarray(mats.A_y, dtype) @ c[1]
+        dx = prob.NV_x @ ((gx @ prob.NV_x + s * (prob.P_x @ rbx)) / (w + s * prob.eig_x))
+        dy = prob.NV_y @ ((gy @ prob.NV_y + s * (prob.P_y @ rby)) / (w + s * prob.eig_y))
+        cx = c[0] - dx + jnp.asarray(mats.pinv_x, dtype) @ rbx
+        cy = c[1] - dy + jnp.asarray(mats.pinv_y, dtype) @ rby
+        return jnp.stack([cx, cy]), y1, norms
 
     # ---------------------------------------------------------------- multipliers
     def zero_duals(self, dtype=jnp.float32) -> Duals:
         K, num = self.config.max_obstacles, self.basis_config.num_samples
         return Duals(jnp.zeros((K, num), dtype), jnp.zeros((K, num), dtype),
-                     *(jnp.zeros(num, dtype) for _ in range(6)))
+                     *(jnp.zeros(num, dtype) for _ in range(5)))
 
-    def _coefficient_multiplier(self, u: Duals, prob: _Problem, dtype) -> jax.Array:
-        """lam = -F^T rho u (2, n): the duals' net pull in coefficient space."""
-        cfg = self.config
+    def _coefficient_multiplier(self, y: Duals, prob: _Problem, dtype) -> jax.Array:
+        """lam = -F^T y (2, n): the duals' net pull in coefficient space."""
         F = jnp.asarray(self.matrices.F, dtype)
         num = F.shape[0] // 3
         W, Wd, Wdd = F[:num], F[num:2 * num], F[2 * num:]
-        px = cfg.rho_obstacle * jnp.sum(u.obstacle_x * prob.mask, axis=0)
-        py = cfg.rho_obstacle * jnp.sum(u.obstacle_y * prob.mask, axis=0) + cfg.rho_lane * (u.lane_upper - u.lane_lower)
-        lx = px @ W + cfg.rho_velocity * u.velocity_x @ Wd + cfg.rho_acceleration * u.acceleration_x @ Wdd
-        ly = py @ W + cfg.rho_velocity * u.velocity_y @ Wd + cfg.rho_acceleration * u.acceleration_y @ Wdd
+        px = jnp.sum(y.obstacle_x * prob.mask, axis=0)
+        py = jnp.sum(y.obstacle_y * prob.mask, axis=0) + y.lane
+        lx = px @ W + y.velocity_x @ Wd + y.acceleration_x @ Wdd
+        ly = py @ W + y.velocity_y @ Wd + y.acceleration_y @ Wdd
         return -jnp.stack([lx, ly])
 
     def _lift(self, lam, prob: _Problem, dtype) -> Duals:
-        """Duals u = -F pinv(F^T rho F) lam, so that -F^T rho u = lam (least-squares lift)."""
+        """Duals y = -R F pinv(G) lam (R the rows' penalties), so that -F^T y = lam."""
+        cfg = self.config
         F = jnp.asarray(self.matrices.F, dtype)
         num = F.shape[0] // 3
         d = jnp.stack([prob.lift_x @ lam[0], prob.lift_y @ lam[1]])  # (2, n)
         pos, vel, acc = -d @ F[:num].T, -d @ F[num:2 * num].T, -d @ F[2 * num:].T
         K = self.config.max_obstacles
-        ox = jnp.broadcast_to(pos[0][None], (K, num)) * prob.mask
-        oy = jnp.broadcast_to(pos[1][None], (K, num)) * prob.mask
-        return Duals(ox, oy, vel[0], vel[1], acc[0], acc[1], pos[1], -pos[1])
+        wx, wy = obstacle_metric(cfg)
+        ox = jnp.broadcast_to(cfg.rho_obstacle * wx * pos[0][None], (K, num)) * prob.mask
+        oy = jnp.broadcast_to(cfg.rho_obstacle * wy * pos[1][None], (K, num)) * prob.mask
+        return Duals(ox, oy, cfg.rho_velocity * vel[0], cfg.rho_velocity * vel[1],
+                     cfg.rho_acceleration * acc[0], cfg.rho_acceleration * acc[1], cfg.rho_lane * pos[1])
 
     # ---------------------------------------------------------------- public API
     def residuals(self, xi, scene: Scene) -> Residuals:
@@ -332,47 +403,128 @@ class ProjectionSolver(eqx.Module):
         _, _, pos, vel, acc = self._blocks(xi.reshape(2, -1))
         return self._violation(pos, vel, acc, prob)
 
-    def run(self, xi_star, scene: Scene, lam0=None, xi0=None, iterations: int | None = None,
-            dual0: Duals | None = None) -> ProjectionState:
-        """Project anchor xi* (2n,) in ``scene``.
-
-        Warm starts: ``xi0`` (2n,) initial iterate (default xi*); ``dual0`` exact duals from
-        a previous state; or ``lam0`` (2n,) coefficient-space multipliers, lifted to duals.
-        ``iterations`` overrides the config (it is static: a new value recompiles).
-        """
+    @staticmethod
+    def _float(xi_star):
         xi_star = jnp.asarray(xi_star)
         if not jnp.issubdtype(xi_star.dtype, jnp.floating):
             xi_star = xi_star.astype(jnp.result_type(float))
+        return xi_star
+
+    def init(self, xi_star, scene: Scene, *, xi0=None, duals: Duals | None = None, lam=None,
+             ramp: int | None = None) -> SolverState:
+        """Starting state for anchor xi* (2n,): iterate ``xi0`` (default xi*); duals from
+        ``duals`` (exact) or ``lam`` (2n,) coefficient-space multipliers (lifted), else 0.
+        ``ramp``: iterations over which the penalty grows (default ``config.iterations``)."""
+        xi_star = self._float(xi_star)
         dtype = xi_star.dtype
         n = self.num_coefficients
-        num_iter = self.config.iterations if iterations is None else int(iterations)
-        if self.config.rho_schedule:
-            return self._run_schedule(xi_star, scene, lam0, xi0, num_iter, dual0)
         prob = self._problem(xi_star, scene)
         c0 = prob.anchor if xi0 is None else jnp.asarray(xi0, dtype).reshape(2, n)
-        if dual0 is not None:
-            u0 = Duals(*(jnp.asarray(a, dtype) for a in dual0))
-        elif lam0 is not None:
-            u0 = self._lift(jnp.asarray(lam0, dtype).reshape(2, n), prob, dtype)
+        if duals is not None:
+            y0 = Duals(*(jnp.asarray(a, dtype) for a in duals))
+        elif lam is not None:
+            y0 = self._lift(jnp.asarray(lam, dtype).reshape(2, n), prob, dtype)
         else:
             # derived from c0 (not fresh constants) so that the carry has the same type as
             # the scan's output under shard_map, where the batch axis is "varying"
-            u0 = jax.tree_util.tree_map(lambda a: a + jnp.zeros_like(c0[0, 0]), self.zero_duals(dtype))
-        step = functools.partial(self._step, prob)
-        (c, u), hist = _scan(step, (c0, u0), num_iter, self.config.checkpoint)
+            y0 = jax.tree_util.tree_map(lambda a: a + jnp.zeros_like(c0[0, 0]), self.zero_duals(dtype))
+        ramp = self.config.iterations if ramp is None else int(ramp)
+        zero = jnp.zeros((), jnp.int32) + jnp.zeros_like(c0[0, 0]).astype(jnp.int32)
+        return SolverState(xi=c0.reshape(-1), dual=y0, iteration=zero, ramp=zero + ramp)
+
+    def step(self, xi_star, scene: Scene, state: SolverState) -> SolverState:
+        """One iteration from ``state`` (pure; the problem data are rebuilt from xi*, scene)."""
+        xi_star = self._float(xi_star)
+        prob = self._problem(xi_star, scene)
+        s = self.penalty_factor(state.iteration, state.ramp, xi_star.dtype)
+        c, y, _ = self._iterate(prob, state.xi.reshape(2, -1), state.dual, s)
+        return SolverState(c.reshape(-1), y, state.iteration + 1, state.ramp)
+
+    def run(self, xi_star, scene: Scene, lam0=None, xi0=None, iterations: int | None = None,
+            dual0: Duals | None = None, *, state: SolverState | None = None) -> ProjectionState:
+        """Project anchor xi* (2n,) in ``scene`` for a fixed number of iterations.
+
+        Warm starts: ``xi0`` (2n,) initial iterate (default xi*); ``dual0`` exact duals from
+        a previous state; or ``lam0`` (2n,) coefficient-space multipliers, lifted to duals;
+        or ``state`` (a SolverState) to continue a run exactly, penalty ramp included.
+        ``iterations`` overrides the config (it is static: a new value recompiles); without
+        ``state`` the penalty ramp spans these iterations.
+        """
+        xi_star = self._float(xi_star)
+        dtype = xi_star.dtype
+        num_iter = self.config.iterations if iterations is None else int(iterations)
+        if state is None:
+            state = self.init(xi_star, scene, xi0=xi0, duals=dual0, lam=lam0, ramp=num_iter)
+        prob = self._problem(xi_star, scene)
+
+        def body(carry, _):
+            c, y, k = carry
+            s = self.penalty_factor(k, state.ramp, dtype)
+            c1, y1, norms = self._iterate(prob, c, y, s)
+            return (c1, y1, k + 1), norms
+
+        c0 = state.xi.reshape(2, -1).astype(dtype)
+        (c, y, k), hist = _scan(body, (c0, state.dual, state.iteration), num_iter, self.config.checkpoint)
         _, _, pos, vel, acc = self._blocks(c)
         final = self._violation(pos, vel, acc, prob)
         history = Residuals(*(jnp.concatenate([h, f[None]]) for h, f in zip(hist, final)))
-        lam = self._coefficient_multiplier(u, prob, dtype)
-        return ProjectionState(xi=c.reshape(-1), lam=lam.reshape(-1), history=history, dual=u)
+        lam = self._coefficient_multiplier(y, prob, dtype)
+        out = SolverState(c.reshape(-1), y, k, state.ramp)
+        return ProjectionState(xi=out.xi, lam=lam.reshape(-1), history=history, dual=y, state=out)
+
+    def solve(self, xi_star, scene: Scene, *, tol: float | None = None, step_tol: float | None = None,
+              max_iterations: int | None = None, xi0=None, duals: Duals | None = None,
+              lam=None) -> SolveResult:
+        """Iterate until the violation c_res <= ``tol`` and the relative step <= ``step_tol``
+        (defaults: diffproj.tolerances for the dtype), or ``max_iterations`` (default
+        3 x config.iterations). The penalty ramp spans ``config.iterations``. Under vmap
+        every sample stops on its own (finished samples are frozen)."""
+        from .tolerances import tolerances_for
+
+        xi_star = self._float(xi_star)
+        dtype = xi_star.dtype
+        tols = tolerances_for(dtype)
+        tol = tols.projection_residual if tol is None else float(tol)
+        step_tol = tols.projection_step if step_tol is None else float(step_tol)
+        max_iterations = 3 * max(self.config.iterations, 1) if max_iterations is None else int(max_iterations)
+        init = self.init(xi_star, scene, xi0=xi0, duals=duals, lam=lam)
+        prob = self._problem(xi_star, scene)
+        c0 = init.xi.reshape(2, -1)
+        _, _, pos, vel, acc = self._blocks(c0)
+        big = jnp.asarray(jnp.inf, dtype)
+
+        def cond(carry):
+            _, _, k, _, status = carry
+            return (status < 0) & (k < max_iterations)
+
+        def body(carry):
+            c, y, k, _, _ = carry
+            s = self.penalty_factor(k, init.ramp, dtype)
+            c1, y1, _ = self._iterate(prob, c, y, s)
+            _, _, pos, vel, acc = self._blocks(c1)
+            viol = self._violation(pos, vel, acc, prob).total
+            step = jnp.linalg.norm(c1 - c) / jnp.maximum(1.0, jnp.linalg.norm(c1))
+            done = (viol <= tol) & (step <= step_tol)
+            stalled = (k + 1 >= init.ramp) & (step <= 1e-3 * step_tol) & (viol > tol)
+            status = jnp.where(done, int(SolveStatus.CONVERGED),
+                               jnp.where(stalled, int(SolveStatus.STALLED), -1)).astype(jnp.int32)
+            return c1, y1, k + 1, step, status
+
+        carry0 = (c0, init.dual, init.iteration, big, jnp.full((), -1, jnp.int32) + init.iteration * 0)
+        c, y, k, step, status = jax.lax.while_loop(cond, body, carry0)
+        status = jnp.where(status < 0, int(SolveStatus.ITERATION_LIMIT), status).astype(jnp.int32)
+        _, _, pos, vel, acc = self._blocks(c)
+        lam_out = self._coefficient_multiplier(y, prob, dtype)
+        return SolveResult(xi=c.reshape(-1), lam=lam_out.reshape(-1), dual=y,
+                           residual=self._violation(pos, vel, acc, prob), iterations=k, status=status,
+                           step=step)
 
 
-def _level_solver(solver: "ProjectionSolver", factor: float, iterations: int) -> "ProjectionSolver":
-    cfg = solver.config
-    scaled = cfg.replace(rho_obstacle=cfg.rho_obstacle * factor, rho_velocity=cfg.rho_velocity * factor,
-                         rho_acceleration=cfg.rho_acceleration * factor, rho_lane=cfg.rho_lane * factor,
-                         rho_schedule=(), iterations=iterations)
-    return ProjectionSolver(scaled, solver.basis_config, solver.behaviour_config)
+def predict_obstacles(obstacles, t):
+    """Constant-velocity centres (x_o, y_o), each (K, num), for obstacles (K, 4) [x, y, vx, vy]
+    (m, m/s) at times t (num,) in s."""
+    return (obstacles[:, 0:1] + obstacles[:, 2:3] * t[None, :],
+            obstacles[:, 1:2] + obstacles[:, 3:4] * t[None, :])
 
 
 def _scan(step, carry, length: int, checkpoint: bool):

@@ -26,6 +26,9 @@ class Tolerances(NamedTuple):
     projection_residual: float
     # Relative error of jax.grad against central finite differences.
     gradient: float
+    # ProjectionSolver.solve stops when, besides c_res <= projection_residual, the last step
+    # ||xi_k - xi_{k-1}|| / max(1, ||xi_k||) is at most this (the iterate has settled).
+    projection_step: float
 
 
 TOLERANCES: dict[str, Tolerances] = {
@@ -35,6 +38,7 @@ TOLERANCES: dict[str, Tolerances] = {
         projection_dtype_agreement=0.0,  # not used: float64 is the reference
         projection_residual=1e-3,
         gradient=1e-5,
+        projection_step=1e-6,
     ),
     "float32": Tolerances(
         qp_kkt=1e-5,  # ~100 x float32 epsilon: rounding of two small matrix products
@@ -42,6 +46,7 @@ TOLERANCES: dict[str, Tolerances] = {
         projection_dtype_agreement=1e-3,  # relative; measured in tests/test_projection.py
         projection_residual=1e-2,
         gradient=1e-2,
+        projection_step=1e-4,
     ),
 }
 

@@ -137,28 +137,27 @@ class Chain:
         if length not in self._fns:
             solver = self.solver
 
-            def one(x, s, x0, d0):
-                return solver.run(x, s, xi0=x0, iterations=length, dual0=d0)
+            def one(x, s, st):
+                return solver.run(x, s, iterations=length, state=st)
 
-            per_scene = jax.vmap(one, in_axes=(0, None, 0, 0))
-            self._fns[length] = jax.jit(jax.vmap(per_scene, in_axes=(0, 0, 0, 0)))
+            per_scene = jax.vmap(one, in_axes=(0, None, 0))
+            self._fns[length] = jax.jit(jax.vmap(per_scene, in_axes=(0, 0, 0)))
         return self._fns[length]
 
     def run(self, xi_star, scenes: Scene, checkpoints, dtype):
         """xi_star (S, B, 2n). Returns (xis at checkpoints (C, S, B, 2n) float64,
         residual history dict type -> (S, B, checkpoints[-1] + 1) float64)."""
-        S, B, _ = xi_star.shape
         x_star = jnp.asarray(xi_star, dtype)
         sc = scenes._replace(**{f: jnp.asarray(getattr(scenes, f), dtype) for f in Scene._fields})
-        zero = self.solver.zero_duals(dtype)
-        dual = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (S, B) + a.shape), zero)
-        xi = x_star
-        xis = [np.asarray(xi, np.float64)]
+        solver = self.solver
+        init = jax.vmap(jax.vmap(lambda x, s: solver.init(x, s, ramp=checkpoints[-1]), in_axes=(0, None)))
+        st = init(x_star, sc)
+        xis = [np.asarray(x_star, np.float64)]
         hist = {t: [] for t in TYPES}
         for k0, k1 in zip(checkpoints[:-1], checkpoints[1:]):
-            state = self._fn(k1 - k0)(x_star, sc, xi, dual)
-            xi, dual = state.xi, state.dual
-            xis.append(np.asarray(xi, np.float64))
+            state = self._fn(k1 - k0)(x_star, sc, st)
+            st = state.state
+            xis.append(np.asarray(state.xi, np.float64))
             for t in TYPES:
                 h = np.asarray(getattr(state.history, t), np.float64)
                 hist[t].append(h if not hist[t] else h[..., 1:])

@@ -21,7 +21,7 @@ One iteration: e from xi^k; lam^{k+1} = lam^k - sum_b rho_b F_b^T (F_b xi^k - e_
 sign under which lam accumulates the pull of the violated constraints);
 xi^{k+1} = argmin L(., lam^{k+1}, e) s.t. A xi = b, an affine map of a KKT matrix that is
 factorised once per number of active obstacles (float64). Fixed rho (the config's
-rho_* values; ``rho_schedule`` is not used), anchor = the QP output xi*, one ellipse size
+rho_* values; ``rho_growth`` is not used), anchor = the QP output xi*, one ellipse size
 (the config's), masked obstacle slots ignored. Basis and equality constraints are the
 project's (``diffproj.basis``, ``diffproj.qp``). NumPy float64 throughout.
 

@@ -77,6 +77,33 @@ def diffproj_solver(xi_star, scene, iterations, config):
     return np.asarray(xi), np.asarray(res)
 
 
+@functools.lru_cache(maxsize=16)
+def _diffproj_solve_fn(config, iterations: int):
+    import jax
+
+    from diffproj.projection import ProjectionSolver
+
+    solver = ProjectionSolver(config.replace(iterations=iterations))
+
+    def solve(xi_star, scene):
+        out = jax.vmap(lambda x: solver.solve(x, scene, max_iterations=iterations))(xi_star)
+        return out.xi, out.residual.total, out.iterations
+
+    return jax.jit(solve)
+
+
+def diffproj_solve_solver(xi_star, scene, iterations, config):
+    """This project's tolerance mode (``ProjectionSolver.solve``): the penalty ramp spans
+    ``iterations``, which is also the cap; each sample stops once converged. The iterations
+    used are kept in ``diffproj_solve_solver.last_iterations`` (B,)."""
+    import jax.numpy as jnp
+
+    xi_star = jnp.asarray(xi_star)
+    xi, res, its = _diffproj_solve_fn(config, int(iterations))(xi_star, scene.astype(xi_star.dtype))
+    diffproj_solve_solver.last_iterations = np.asarray(its)
+    return np.asarray(xi), np.asarray(res)
+
+
 def paper_solver(xi_star, scene, iterations, config):
     """The paper's fixed-point iteration (reference/paper.py), NumPy float64."""
     from .paper import paper_projection
@@ -88,6 +115,7 @@ def paper_solver(xi_star, scene, iterations, config):
 #: name -> solver; adding a built-in plug-in is one line here
 SOLVERS: dict[str, Solver] = {
     "diffproj": diffproj_solver,
+    "diffproj-solve": diffproj_solve_solver,
     "paper": paper_solver,
 }
 

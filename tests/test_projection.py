@@ -131,17 +131,23 @@ def test_zero_obstacles_is_valid(free_scene):
 
 
 def test_warm_start_continues_the_run(x64, easy_scene):
-    """(xi, dual) is the whole state: N + M iterations == N, then M warm-started."""
+    """SolverState is the whole state: N + M iterations == N, then M continued from it."""
     xs, full = _project(easy_scene, CONVERGING, 30)
-    solver = ProjectionSolver(ProjectionConfig(iterations=10))
-    first = project_batch(solver, xs, easy_scene, iterations=20)
-    second = project_batch(solver, xs, easy_scene, xi0=first.xi, dual0=first.dual)
+    solver = ProjectionSolver(ProjectionConfig(iterations=30))
+    init = jax.vmap(lambda x: solver.init(x, easy_scene))(xs)
+    first = jax.vmap(lambda x, st: solver.run(x, easy_scene, iterations=20, state=st))(xs, init)
+    second = jax.vmap(lambda x, st: solver.run(x, easy_scene, iterations=10, state=st))(xs, first.state)
+    assert np.all(np.asarray(second.state.iteration) == 30)
+    # step() is one iteration of the same map
+    one = jax.vmap(lambda x, st: solver.step(x, easy_scene, st))(xs, first.state)
+    ten = jax.vmap(lambda x, st: solver.run(x, easy_scene, iterations=1, state=st))(xs, first.state)
+    np.testing.assert_allclose(one.xi, ten.xi, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(second.xi, full.xi, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(second.history.total[:, -1], full.history.total[:, -1], atol=1e-9)
 
 
 def test_multiplier_warm_start_is_an_exact_lift(x64, easy_scene, rng):
-    """lam0 (coefficient space) is lifted to duals u with -F^T rho u = lam0."""
+    """lam0 (coefficient space) is lifted to duals y with -F^T y = lam0."""
     solver = ProjectionSolver(ProjectionConfig(iterations=0))
     xs = BehaviouralQP().solve(jnp.asarray(CONVERGING[0]), jnp.asarray(easy_scene.ego))
     lam0 = jnp.asarray(rng.normal(size=22))
@@ -186,20 +192,66 @@ def test_creeping_speed_is_not_a_violation():
     assert float(rx[0]) == pytest.approx(-0.5)  # below v_min: pushed to v_min along +x
 
 
-def test_rho_schedule_runs_levels_in_sequence(x64, easy_scene):
-    """A schedule equals running each level by hand with rescaled duals."""
+def test_penalty_grows_geometrically_over_the_ramp(x64, easy_scene):
+    """rho_growth (s0, s1): s_k = s0 (s1 / s0)^(k / ramp), then s1; equal values keep rho
+    fixed, and a fixed run at s equals a run of the scaled config."""
+    solver = ProjectionSolver(ProjectionConfig(iterations=10, rho_growth=(0.1, 10.0)))
+    s = [float(solver.penalty_factor(k, 10, jnp.float64)) for k in (0, 5, 10, 20)]
+    np.testing.assert_allclose(s, [0.1, 1.0, 10.0, 10.0], rtol=1e-12)
     xs = BehaviouralQP().solve(jnp.asarray(CONVERGING[0]), jnp.asarray(easy_scene.ego))
-    sched = ProjectionSolver(ProjectionConfig(iterations=20, rho_schedule=(0.1, 1.0)))
-    st = sched.run(xs, easy_scene)
-    assert st.history.total.shape == (21,)
-    lo = ProjectionSolver(ProjectionConfig(iterations=10, rho_obstacle=10.0, rho_velocity=10.0,
-                                           rho_acceleration=10.0, rho_lane=10.0)).run(xs, easy_scene)
-    from diffproj.projection import Duals
+    fixed = ProjectionSolver(ProjectionConfig(iterations=20, rho_growth=(3.0, 3.0))).run(xs, easy_scene)
+    scaled = ProjectionSolver(ProjectionConfig(iterations=20, rho_growth=(1.0, 1.0)).scaled(3.0)).run(xs, easy_scene)
+    np.testing.assert_allclose(fixed.xi, scaled.xi, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="rho_growth"):
+        ProjectionConfig(rho_growth=(1.0, -2.0))
+    with pytest.raises(ValueError, match="rho_growth"):
+        ProjectionConfig(rho_growth=(1.0,))
+    assert ProjectionConfig.from_dict({"rho_growth": [0.1, 1.0]}).rho_growth == (0.1, 1.0)
 
-    hi = ProjectionSolver(ProjectionConfig(iterations=10)).run(
-        xs, easy_scene, xi0=lo.xi, dual0=Duals(*(d * 0.1 for d in lo.dual)))
-    np.testing.assert_allclose(st.xi, hi.xi, rtol=1e-10, atol=1e-10)
-    np.testing.assert_allclose(st.history.total[:11], lo.history.total, atol=1e-12)
-    with pytest.raises(ValueError, match="rho_schedule"):
-        ProjectionConfig(rho_schedule=(1.0, -2.0))
-    assert ProjectionConfig.from_dict({"rho_schedule": [0.1, 1.0]}).rho_schedule == (0.1, 1.0)
+
+def test_obstacle_penalty_uses_the_ellipse_metric(x64):
+    """At a converged point next to one elliptic obstacle, the obstacle duals of each time
+    sample are parallel to the ellipse's outward normal ((x - x_o)/a^2, (y - y_o)/b^2):
+    the condition that makes ADMM's fixed points KKT points (v1 pointed them along p - c)."""
+    scene = make_scene(lanes=(-5.0, 9.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)])
+    cfg = ProjectionConfig(iterations=3000)
+    solver = ProjectionSolver(cfg)
+    xs = BehaviouralQP().solve(jnp.asarray([14.0, 14.0, 14.0, 14.0, 0.0, 2.0, 2.0, 2.0]), jnp.asarray(scene.ego))
+    st = solver.run(xs, scene)
+    assert float(st.residual.total) <= tolerances_for("float64").projection_residual
+    from diffproj.basis import make_basis
+
+    basis = make_basis()
+    x, y = basis.W @ np.asarray(st.xi[:11]), basis.W @ np.asarray(st.xi[11:])
+    ox, oy = 25.0 + 8.0 * basis.t, 0.0 * basis.t
+    yx, yy = np.asarray(st.dual.obstacle_x[0]), np.asarray(st.dual.obstacle_y[0])
+    active = np.hypot(yx, yy) > 1e-3 * np.max(np.hypot(yx, yy))
+    assert active.sum() >= 1
+    nx, ny = (x - ox) / cfg.ellipse_a**2, (y - oy) / cfg.ellipse_b**2
+    yx, yy, nx, ny = yx[active], yy[active], nx[active], ny[active]
+    cross = (yx * ny - yy * nx) / (np.hypot(yx, yy) * np.hypot(nx, ny))
+    assert np.max(np.abs(cross)) < 1e-3
+    # the duals push away from the obstacle: -y is along the outward normal
+    assert np.all(yx * nx + yy * ny < 0)
+
+
+def test_solve_stops_on_tolerance_with_a_status(x64, easy_scene, dense_scene):
+    """solve(): converged samples meet both tolerances and report the iterations they used;
+    a cap that is too small reports ITERATION_LIMIT."""
+    from diffproj.projection import SolveStatus
+
+    solver = ProjectionSolver(ProjectionConfig(iterations=300))
+    xs = BehaviouralQP().solve(jnp.asarray(CONVERGING), jnp.asarray(easy_scene.ego))
+    out = jax.jit(jax.vmap(lambda x: solver.solve(x, easy_scene, max_iterations=3000)))(xs)
+    tol = tolerances_for("float64")
+    assert np.all(np.asarray(out.status) == int(SolveStatus.CONVERGED))
+    assert np.all(np.asarray(out.residual.total) <= tol.projection_residual)
+    assert np.all(np.asarray(out.step) <= tol.projection_step)
+    its = np.asarray(out.iterations)
+    assert np.all((its > 0) & (its < 3000))
+    # the answer is the run's iterate after the same number of iterations
+    ref = solver.run(xs[0], easy_scene, iterations=int(its[0]), state=solver.init(xs[0], easy_scene))
+    np.testing.assert_allclose(out.xi[0], ref.xi, rtol=1e-10, atol=1e-10)
+    capped = jax.vmap(lambda x: solver.solve(x, easy_scene, max_iterations=3))(xs)
+    assert np.all(np.asarray(capped.status) == int(SolveStatus.ITERATION_LIMIT))
+    assert np.all(np.asarray(capped.iterations) == 3)

@@ -299,19 +299,21 @@ def residual_sum_loss(p, lam0, scene: Scene, solver: ProjectionSolver) -> jax.Ar
 def _path(solver: ProjectionSolver, xi_star, scene: Scene, lam0):
     """(xi (N + 1, 2n), lam (N + 1, 2n)): start, then N single-iteration runs chained.
 
-    The solver's full state is carried: ``dual`` when its states have one (then lam0 only
-    seeds the first run), else the coefficient-space multipliers ``lam``.
+    The solver's full state is carried: its ``state`` (duals, iteration count and penalty
+    ramp) when it has one (then lam0 only seeds the first run), else the multipliers ``lam``.
     """
-    first = solver.run(xi_star, scene, lam0=lam0, xi0=xi_star, iterations=1)
-    exact = getattr(first, "dual", None)
+    ramp = solver.config.iterations
+    first = solver.run(xi_star, scene, lam0=lam0, xi0=xi_star, iterations=1,
+                       state=solver.init(xi_star, scene, lam=lam0, ramp=ramp))
+    exact = getattr(first, "state", None)
 
     def body(carry, _):
-        xi, lam, dual = carry
+        xi, lam, st = carry
         if exact is None:
             state = solver.run(xi_star, scene, lam0=lam, xi0=xi, iterations=1)
-        else:
-            state = solver.run(xi_star, scene, xi0=xi, iterations=1, dual0=dual)
-        return (state.xi, state.lam, getattr(state, "dual", None)), (state.xi, state.lam)
+        else:  # the full solver state (duals, iteration count, penalty ramp)
+            state = solver.run(xi_star, scene, iterations=1, state=st)
+        return (state.xi, state.lam, getattr(state, "state", None)), (state.xi, state.lam)
 
     carry = (first.xi, first.lam, exact)
     _, (xis, lams) = jax.lax.scan(body, carry, None, length=max(solver.config.iterations - 1, 0))

@@ -1,0 +1,48 @@
+"""The solver's suite criteria, judged against stored Ipopt/SOCP references (fast: JAX only).
+
+docs/figures/compare_full.jsonl holds, per built-in suite sample, Ipopt's multi-start
+reference objective and the SOCP optimum, from ``python -m reference.compare`` (its
+command is in docs/convergence.md). Here only the JAX side is re-run, at the defaults
+(1000 iterations, float64). Floors are the levels reached (a regression breaks them);
+the issue's goals stay strict xfails until met.
+"""
+
+import pytest
+
+from diffproj.config import ProjectionConfig
+from diffproj.tolerances import tolerances_for
+from verify import tolerances_reference as TOL
+from verify.suite_scores import load_stored, project_suite, scores
+
+# Measured with solver v2 at the defaults (docs/convergence.md, "Solver v2").
+HEADLINE_FLOOR = 0.58  # measured 0.604 (84 of 139); v1 reached 0.36
+CONVERGED_FLOOR = 0.74  # measured 0.763
+OBSTACLE_FREE_FLOOR = 0.875  # measured 0.917 (22 of 24)
+
+
+@pytest.fixture(scope="module")
+def suite_scores():
+    suite = load_stored()
+    obj, res, _ = project_suite(suite, ProjectionConfig(iterations=1000))
+    out = scores(suite, obj, res, tolerances_for("float64").projection_residual)
+    print(out)
+    return out
+
+
+def test_suite_levels_reached(suite_scores):
+    assert suite_scores["obstacle_samples_with_reference"] >= 100
+    assert suite_scores["headline_fraction"] >= HEADLINE_FLOOR
+    assert suite_scores["converged_fraction"] >= CONVERGED_FLOOR
+    assert suite_scores["obstacle_free_pass_fraction"] >= OBSTACLE_FREE_FLOOR
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="solver v2 reaches the HEADLINE_FLOOR level, not 90 % (docs/convergence.md)")
+def test_suite_headline_goal(suite_scores):
+    assert suite_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="at 1000 iterations some obstacle-free samples are not yet converged")
+def test_suite_obstacle_free_goal(suite_scores):
+    assert suite_scores["obstacle_free_pass_fraction"] == 1.0
