@@ -349,7 +349,7 @@ def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner:
                    help="road type(s): 2 or 4 lanes (default 4)")
     p.add_argument("--density", nargs=nargs, type=_positive_float, default=[1.5] if multiple else 1.5,
                    help="highway-env vehicles_density value(s), 1.0-3.0 (default 1.5)")
-    p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="episode i uses seed SEED + i (default 0)")
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu",
                    help="cpu: short episodes sized for 2 cores; paper: the full protocol (default cpu)")
     p.add_argument("--traffic", choices=("protocol", "upstream"), default="protocol",
@@ -427,7 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--unroll", type=_positive_int, default=None, help="projection iterations in the loss")
     tr.add_argument("--batch-size", type=_positive_int, default=None)
     tr.add_argument("--learning-rate", type=_positive_float, default=None)
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train_command)
 
@@ -435,12 +435,25 @@ def build_parser() -> argparse.ArgumentParser:
     _add_driving_options(render, multiple=False)
     render.add_argument("--out", default="episode.gif", help="output .gif or .mp4 (default episode.gif)")
     render.set_defaults(func=_render_command)
+    for choice in sub.choices.values():  # every subcommand: bad flags give one line, exit 2
+        choice.error = types.MethodType(_one_line_error, choice)  # type: ignore[method-assign]
     return parser
 
 
 def _one_line_error(self: argparse.ArgumentParser, message: str):
     """argparse error as one line on stderr, exit status 2."""
     self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _seed(text: str) -> int:
+    """A seed: an integer in [0, 2^32 - 1] (NumPy's and highway-env's range)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"seed must be in [0, 2^32 - 1], got {value}")
+    return value
 
 
 def _positive_int(text: str) -> int:

@@ -327,3 +327,15 @@ def test_strict_json_and_jsonl_writer(tmp_path):
     assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 3  # visible before finish
     w.finish({"done": True})
     assert json.loads((tmp_path / "r.jsonl.summary.json").read_text()) == {"done": True}
+
+
+@pytest.mark.parametrize("command", [["bench", "--planner", "idm"], ["render", "--planner", "idm"]])
+def test_negative_seed_is_one_line_exit_2(command, capsys):
+    """bench/render --seed -5: a one-line argparse error (exit 2), not a traceback."""
+    from diffproj.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(command + ["--seed", "-5"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seed must be in [0, 2^32 - 1], got -5" in err[0]
