@@ -14,6 +14,8 @@ import time
 import types
 from typing import Any, Sequence
 
+from .argtypes import positive_int as _positive_int
+
 
 def _set_dtype(name: str) -> None:
     import jax
@@ -453,16 +455,6 @@ def _seed(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
     if not 0 <= value < 2**32:
         raise argparse.ArgumentTypeError(f"seed must be in [0, 2^32 - 1], got {value}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
     return value
 
 

@@ -359,23 +359,14 @@ def _print_summary(summary: dict[str, Any], solver_label: str) -> None:
 
 
 # ------------------------------------------------------------------------------------ CLI
+from diffproj.argtypes import int_at_least  # noqa: E402
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with a single-line error and exit status 2."""
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def _int_at_least(low: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
-        return value
-    return parse
 
 
 def _positive_seconds(text: str) -> float:
@@ -395,17 +386,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "summary to FILE.summary.json at the end")
     ap.add_argument("--solver", default="diffproj",
                     help="solver under test: diffproj (default), paper, or module:function (docs/solver-plugins.md)")
-    ap.add_argument("--iterations", type=_int_at_least(1), default=1000,
+    ap.add_argument("--iterations", type=int_at_least(1), default=1000,
                     help="projection iterations, >= 1 (default 1000: the obstacle-free tolerance needs them)")
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float64")
-    ap.add_argument("--samples", type=_int_at_least(1), default=4,
+    ap.add_argument("--samples", type=int_at_least(1), default=4,
                     help="behavioural inputs per scene, >= 1 (built-in suite, or scenes that give none)")
     ap.add_argument("--max-wall-time", type=_positive_seconds, default=TOL.IPOPT_MAX_WALL_TIME_S,
                     help=f"Ipopt wall-clock limit per solve in s, > 0 (default {TOL.IPOPT_MAX_WALL_TIME_S:g})")
-    ap.add_argument("--ipopt-max-iter", type=_int_at_least(1), default=TOL.IPOPT_MAX_ITER,
+    ap.add_argument("--ipopt-max-iter", type=int_at_least(1), default=TOL.IPOPT_MAX_ITER,
                     help=f"Ipopt iteration limit per solve, >= 1 (default {TOL.IPOPT_MAX_ITER})")
-    ap.add_argument("--limit", type=_int_at_least(1), default=None, help="only the first N scenes")
-    ap.add_argument("--seed", type=_int_at_least(0), default=0)
+    ap.add_argument("--limit", type=int_at_least(1), default=None, help="only the first N scenes")
+    ap.add_argument("--seed", type=int_at_least(0), default=0)
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
 
