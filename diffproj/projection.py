@@ -490,7 +490,6 @@ class ProjectionSolver(eqx.Module):
         init = self.init(xi_star, scene, xi0=xi0, duals=duals, lam=lam)
         prob = self._problem(xi_star, scene)
         c0 = init.xi.reshape(2, -1)
-        _, _, pos, vel, acc = self._blocks(c0)
         big = jnp.asarray(jnp.inf, dtype)
 
         def cond(carry):
