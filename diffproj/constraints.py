@@ -22,7 +22,7 @@ from jax import lax
 TINY_SQUARED_NORM = 1e-12
 
 
-def _safe_inverse_norm(u, v):
+def safe_inverse_norm(u, v):
     """(ok, 1/||(u, v)||) where ok marks vectors long enough to have a direction."""
     sq = u * u + v * v
     ok = sq > TINY_SQUARED_NORM
@@ -43,7 +43,7 @@ def obstacle_residual(x, y, obs_x, obs_y, a, b):
     """
     wc = x - obs_x
     ws = y - obs_y
-    ok, inv_r = _safe_inverse_norm(wc / a, ws / b)
+    ok, inv_r = safe_inverse_norm(wc / a, ws / b)
     push = jnp.maximum(inv_r - 1.0, 0.0)  # max(1, r) / r - 1
     rx = jnp.where(ok, -wc * push, wc - a)
     ry = jnp.where(ok, -ws * push, ws)
@@ -52,7 +52,7 @@ def obstacle_residual(x, y, obs_x, obs_y, a, b):
 
 def velocity_residual(xd, yd, v_min, v_max):
     """Residual of the speed bound v_min <= ||(xd, yd)|| <= v_max, shapes (num,)."""
-    ok, inv_s = _safe_inverse_norm(xd, yd)
+    ok, inv_s = safe_inverse_norm(xd, yd)
     shrink = 1.0 - jnp.clip(1.0, v_min * inv_s, v_max * inv_s)  # 1 - clip(s, lo, hi) / s
     if v_min > 0:  # no direction: project onto the lower bound along +x
         rx = jnp.where(ok, xd * shrink, xd - v_min)
@@ -65,7 +65,7 @@ def velocity_residual(xd, yd, v_min, v_max):
 
 def acceleration_residual(xdd, ydd, a_max):
     """Residual of ||(xdd, ydd)|| <= a_max, shapes (num,)."""
-    ok, inv_s = _safe_inverse_norm(xdd, ydd)
+    ok, inv_s = safe_inverse_norm(xdd, ydd)
     shrink = jnp.maximum(1.0 - a_max * inv_s, 0.0)
     rx = jnp.where(ok, xdd * shrink, 0.0)
     ry = jnp.where(ok, ydd * shrink, 0.0)

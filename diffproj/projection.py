@@ -70,9 +70,11 @@ from .constraints import (
     acceleration_residual,
     lane_residual,
     obstacle_residual,
+    safe_inverse_norm,
     safe_norm,
     velocity_residual,
 )
+from .polish import solve_inequality_qp
 from .qp import BehaviouralQP, qp_matrices
 from .scene import Scene
 
@@ -169,6 +171,20 @@ class SolveResult(NamedTuple):
     iterations: jax.Array
     status: jax.Array
     step: jax.Array
+
+
+class PolishResult(NamedTuple):
+    """Result of ``polish``: xi (2n,) the chosen point (the input when no polished iterate
+    beat it); residual (Residuals of xi); objective () 1/2 ||xi - xi*||^2; polished () bool,
+    whether xi comes from the polish; steps () int32, the convex steps taken to reach xi;
+    qp_gap () mean complementarity of the last convex subproblem (its accuracy)."""
+
+    xi: jax.Array
+    residual: Residuals
+    objective: jax.Array
+    polished: jax.Array
+    steps: jax.Array
+    qp_gap: jax.Array
 
 
 class ProjectionMatrices(NamedTuple):
@@ -517,6 +533,149 @@ class ProjectionSolver(eqx.Module):
         return SolveResult(xi=c.reshape(-1), lam=lam_out.reshape(-1), dual=y,
                            residual=self._violation(pos, vel, acc, prob), iterations=k, status=status,
                            step=step)
+
+    # ---------------------------------------------------------------- polish
+    def _half_planes(self, z, prob: _Problem, frame):
+        """Every constraint as a half-plane G z <= h at the reduced point z = [z_x, z_y].
+
+        Obstacles: the tangent of the ellipse at the radial projection of the point onto its
+        boundary (inside the feasible exterior, since the ellipse is convex); speed and
+        acceleration bounds: the tangent of the circle at the radially scaled point (an outer
+        approximation that re-linearisation tightens); lanes: exact. Unused obstacle slots
+        get G = 0, h = 1. Rows are scaled to unit normals (metres, m/s, m/s^2)."""
+        cfg = self.config
+        (Bx, By), (Dx, Dy), (Ex, Ey), (x0, y0, vx0, vy0, ax0, ay0) = frame
+        rx = Bx.shape[1]
+        zx, zy = z[:rx], z[rx:]
+        x, y = x0 + Bx @ zx, y0 + By @ zy
+        vx, vy = vx0 + Dx @ zx, vy0 + Dy @ zy
+        ax, ay = ax0 + Ex @ zx, ay0 + Ey @ zy
+        a, b = cfg.ellipse_a, cfg.ellipse_b
+        u, v = (x - prob.obs_x) / a, (y - prob.obs_y) / b  # (K, num)
+        ok, inv_r = safe_inverse_norm(u, v)
+        u, v = jnp.where(ok, u * inv_r, 1.0), jnp.where(ok, v * inv_r, 0.0)  # on the unit circle
+        ex, ey = prob.obs_x + a * u, prob.obs_y + b * v  # boundary point
+        nx, ny = u / a, v / b  # outward normal there
+        inv_n = jax.lax.rsqrt(nx * nx + ny * ny)
+        nx, ny = nx * inv_n, ny * inv_n
+        active = prob.mask > 0
+        # n . p >= n . e  <=>  -n_x Bx z_x - n_y By z_y <= n_x x0 + n_y y0 - n . e
+        G_obs = jnp.concatenate([-nx[..., None] * Bx[None], -ny[..., None] * By[None]], axis=-1)
+        h_obs = nx * x0[None] + ny * y0[None] - (nx * ex + ny * ey)
+        G_obs = jnp.where(active[..., None], G_obs, 0.0).reshape(-1, z.shape[0])
+        h_obs = jnp.where(active, h_obs, 1.0).reshape(-1)
+
+        def circle(px, py, DX, DY, px0, py0, radius, outer=True):
+            okc, inv = safe_inverse_norm(px, py)
+            ux, uy = jnp.where(okc, px * inv, 1.0), jnp.where(okc, py * inv, 0.0)
+            sign = 1.0 if outer else -1.0  # u . p <= radius (upper bound) or -u . p <= -radius
+            G = sign * jnp.concatenate([ux[:, None] * DX, uy[:, None] * DY], axis=1)
+            h = sign * (radius - ux * px0 - uy * py0)
+            return G, h
+
+        blocks = [(G_obs, h_obs), circle(vx, vy, Dx, Dy, vx0, vy0, cfg.v_max),
+                  circle(ax, ay, Ex, Ey, ax0, ay0, cfg.a_max)]
+        if cfg.v_min > 0:
+            blocks.append(circle(vx, vy, Dx, Dy, vx0, vy0, cfg.v_min, outer=False))
+        zeros = jnp.zeros_like(Bx)
+        blocks.append((jnp.concatenate([zeros, By], axis=1), prob.lanes[1] - y0))
+        blocks.append((jnp.concatenate([zeros, -By], axis=1), y0 - prob.lanes[0]))
+        return jnp.concatenate([g for g, _ in blocks]), jnp.concatenate([h for _, h in blocks])
+
+    def polish(self, xi_star, scene: Scene, xi, *, steps: int = 16, qp_iterations: int = 40,
+               elastic_penalty: float = 1e6, tol: float | None = None) -> PolishResult:
+        """Refine a projection answer xi (2n,) to a KKT point of the projection problem.
+
+        Sequential convex programming: each of ``steps`` steps replaces every constraint by
+        a half-plane at the current point (``_half_planes``) and solves the resulting QP in
+        the null space of the boundary equalities exactly, by an interior-point method
+        (diffproj/polish.py, ``qp_iterations`` Newton steps). Obstacle half-planes lie in
+        the feasible set, so a feasible start stays collision-free and the objective does
+        not increase; at a fixed point the QP's KKT conditions are those of the projection.
+        Returns the best of the input and the iterates: feasible (c_res <= ``tol``, default
+        ``tolerances.projection_residual``) before infeasible, then the lower objective
+        (feasible) or the lower c_res (infeasible). Meant for float64 verification and for
+        users who need an exact answer; the planners do not call it."""
+        from .tolerances import tolerances_for
+
+        xi_star = self._float(xi_star)
+        dtype = xi_star.dtype
+        tol = tolerances_for(dtype).projection_residual if tol is None else float(tol)
+        n = self.num_coefficients
+        mats = self.matrices
+        prob = self._problem(xi_star, scene)
+        cast = functools.partial(jnp.asarray, dtype=dtype)
+        N_x, N_y = cast(mats.NV_x[0]), cast(mats.NV_y[0])  # orthonormal bases of null(A)
+        xp_x, xp_y = cast(mats.pinv_x) @ prob.b_x, cast(mats.pinv_y) @ prob.b_y
+        F = cast(mats.F)
+        num = F.shape[0] // 3
+        W, Wd, Wdd = F[:num], F[num:2 * num], F[2 * num:]
+        frame = ((W @ N_x, W @ N_y), (Wd @ N_x, Wd @ N_y), (Wdd @ N_x, Wdd @ N_y),
+                 (W @ xp_x, W @ xp_y, Wd @ xp_x, Wd @ xp_y, Wdd @ xp_x, Wdd @ xp_y))
+        rx = N_x.shape[1]
+        z_star = jnp.concatenate([N_x.T @ prob.anchor[0], N_y.T @ prob.anchor[1]])
+
+        def lift(z):
+            return jnp.concatenate([xp_x + N_x @ z[:rx], xp_y + N_y @ z[rx:]])
+
+        def score(c):
+            _, _, pos, vel, acc = self._blocks(c.reshape(2, n))
+            res = self._violation(pos, vel, acc, prob)
+            return res, 0.5 * jnp.sum((c - xi_star) ** 2)
+
+        def better(res_a, obj_a, res_b, obj_b):
+            fa, fb = res_a.total <= tol, res_b.total <= tol
+            return (fa & ~fb) | ((fa == fb) & jnp.where(fa, obj_a < obj_b, res_a.total < res_b.total))
+
+        xi = jnp.asarray(xi, dtype).reshape(-1)
+        res0, obj0 = score(xi)
+        c = xi.reshape(2, n)
+        z0 = jnp.concatenate([N_x.T @ (c[0] - xp_x), N_y.T @ (c[1] - xp_y)])
+
+        K, num_s = prob.obs_x.shape
+        r = z_star.shape[0]
+        eye = jnp.eye(r, dtype=dtype)
+        zero_x, zero_y = jnp.zeros((num_s, r - rx), dtype), jnp.zeros((num_s, rx), dtype)
+        jac_v = jnp.stack([jnp.concatenate([frame[1][0], zero_x], 1), jnp.concatenate([zero_y, frame[1][1]], 1)], 1)
+        jac_a = jnp.stack([jnp.concatenate([frame[2][0], zero_x], 1), jnp.concatenate([zero_y, frame[2][1]], 1)], 1)
+
+        def curvature(z, mult):
+            """sum_j lambda_j J_j^T Hess(||.||) J_j over the speed and acceleration rows: the
+            Lagrangian's curvature from the (convex) norm bounds; obstacles add none here
+            (their curvature is concave and the tangent half-planes already keep the step safe)."""
+            C = jnp.zeros((r, r), dtype)
+            for jac, first in ((jac_v, K * num_s), (jac_a, (K + 1) * num_s)):
+                lam_j = mult[first:first + num_s]
+                vec = jac @ z + jnp.stack([frame[3][2], frame[3][3]] if jac is jac_v else
+                                          [frame[3][4], frame[3][5]], 1)  # (num, 2)
+                ok, inv = safe_inverse_norm(vec[:, 0], vec[:, 1])
+                u = vec * inv[:, None]
+                P = jnp.eye(2, dtype=dtype)[None] - u[:, :, None] * u[:, None, :]
+                w = jnp.where(ok, lam_j * inv, 0.0)
+                C = C + jnp.einsum("j,jai,jab,jbk->ik", w, jac, P, jac)
+            return C
+
+        def body(carry, k):
+            z, mult, best = carry
+            G, h = self._half_planes(z, prob, frame)
+            H = eye + curvature(z, mult)
+            sol = solve_inequality_qp(H, z - z_star - H @ z, G, h, z, penalty=elastic_penalty, iterations=qp_iterations)
+            fine = jnp.all(jnp.isfinite(sol.z))
+            z1 = jnp.where(fine, sol.z, z)
+            mult1 = jnp.where(fine, sol.multiplier, 0.0)
+            c1 = lift(z1)
+            res1, obj1 = score(c1)
+            take = better(res1, obj1, best[1], best[2])
+            best = jax.tree_util.tree_map(lambda new, old: jnp.where(take, new, old),
+                                          (c1, res1, obj1, jnp.asarray(True), k + 1, sol.gap), best)
+            return (z1, mult1, best), None
+
+        best0 = (xi, res0, obj0, jnp.asarray(False), jnp.zeros((), jnp.int32), jnp.zeros((), dtype))
+        m_rows = (K + 2 + (1 if self.config.v_min > 0 else 0) + 2) * num_s
+        (_, _, best), _ = jax.lax.scan(body, (z0, jnp.zeros(m_rows, dtype), best0),
+                                       jnp.arange(steps, dtype=jnp.int32))
+        c, res, obj, polished, k, gap = best
+        return PolishResult(xi=c, residual=res, objective=obj, polished=polished, steps=k, qp_gap=gap)
 
 
 def predict_obstacles(obstacles, t):
