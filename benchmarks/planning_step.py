@@ -40,7 +40,8 @@ def main(argv=None) -> int:
 
     from diffproj.config import PlannerConfig
     from diffproj.io import atomic_write_json
-    from diffproj.planners import make_planner
+    from diffproj.learn.weights import load_planner_model
+    from diffproj.planners import LEARNED_NAMES, make_planner
     from diffproj.planners.base import StepContext
     from diffproj.sim.config import SimConfig, projection_for
     from diffproj.sim.env import make_env
@@ -64,7 +65,8 @@ def main(argv=None) -> int:
             continue
         batch, iterations = (int(v) for v in size.split("x"))
         config = PlannerConfig(projection=projection_for(sim, iterations=iterations))
-        planner = make_planner(name, config, batch, mppi_iterations=30)
+        model = load_planner_model(name) if name in LEARNED_NAMES else None
+        planner = make_planner(name, config, batch, mppi_iterations=30, model=model)
         planner.reset(0)
         context = StepContext(step=0, dt=sim.dt, displacement=np.zeros(2))
         t0 = time.perf_counter()

@@ -19,7 +19,7 @@ def main(argv=None) -> int:
     from diffproj.config import ProjectionConfig
     from diffproj.io import atomic_write_json
     from diffproj.tolerances import tolerances_for
-    from verify.suite_scores import load_stored, project_suite, scores
+    from reference.suite_scores import load_stored, project_suite, scores
 
     suite = load_stored()
     tol = tolerances_for("float64").projection_residual

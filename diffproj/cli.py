@@ -223,8 +223,8 @@ def _planner_names() -> tuple[str, ...]:
 
 
 def _settings(args: argparse.Namespace):
-    from .bench.runner import BenchSettings
     from .sim.config import get_preset
+    from .sim.settings import BenchSettings
 
     return BenchSettings(preset=get_preset(args.preset), traffic=args.traffic, batch=args.batch,
                          iterations=args.iterations, duration=args.duration, dtype=args.dtype)
@@ -308,16 +308,16 @@ def _collect_command(args: argparse.Namespace) -> int:
 
 
 def _train_command(args: argparse.Namespace) -> int:
-    from .bench.runner import BenchSettings, planner_config
     from .learn.data import DatasetError
     from .learn.train import TRAIN_PRESETS, export_weights, train
     from .sim.config import get_preset
+    from .sim.settings import BenchSettings, planner_config
 
     cfg = TRAIN_PRESETS[args.preset].replace(kind=args.model, projection=not args.no_projection, seed=args.seed)
     changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("batch_size", args.batch_size),
                                  ("learning_rate", args.learning_rate)) if v is not None}
     cfg = cfg.replace(**changes)
-    pconf = planner_config(BenchSettings(preset=get_preset("cpu")), 4, 1.5)
+    pconf = planner_config(BenchSettings(preset=get_preset(args.sim_preset)), args.lanes, args.density)
     try:
         result = train(args.data, args.out, cfg, pconf, progress=not args.quiet)
     except (DatasetError, ValueError, FloatingPointError) as exc:
@@ -425,6 +425,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--preset", choices=("cpu", "gpu"), default="cpu",
                     help="cpu: 3 x 256, batch 128; gpu: the paper's 4 x 2048, batch 8000")
     tr.add_argument("--no-projection", action="store_true", help="the ablation: train on the QP output only")
+    tr.add_argument("--sim-preset", choices=("cpu", "paper"), default="cpu",
+                    help="driving preset whose planner configuration (projection iterations, obstacle "
+                         "ellipse, v_des) the training uses (default cpu)")
+    tr.add_argument("--lanes", type=int, choices=(2, 4), default=4,
+                    help="road whose planner configuration the training uses (default 4)")
+    tr.add_argument("--density", type=_positive_float, default=1.5,
+                    help="traffic density of that road (default 1.5)")
     tr.add_argument("--steps", type=_positive_int, default=None)
     tr.add_argument("--unroll", type=_positive_int, default=None, help="projection iterations in the loss")
     tr.add_argument("--batch-size", type=_positive_int, default=None)

@@ -35,7 +35,7 @@ from diffproj.qp import qp_matrices
 
 from verify import tolerances_reference as _tol
 
-from .common import equality_rhs_np, obstacle_trajectories
+from verify.common import equality_rhs_np, obstacle_trajectories
 
 DEFAULT_MAX_WALL_TIME_S = _tol.IPOPT_MAX_WALL_TIME_S
 # Ipopt termination: its defaults (tol 1e-8 on the scaled KKT error) except a larger

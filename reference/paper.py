@@ -40,7 +40,7 @@ from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, BehaviourConfig, ProjectionConfig
 from diffproj.qp import qp_matrices
 
-from .common import equality_rhs_np, obstacle_trajectories
+from verify.common import equality_rhs_np, obstacle_trajectories
 
 
 def _unit(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

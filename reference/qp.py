@@ -25,7 +25,7 @@ import numpy as np
 from diffproj.config import BasisConfig, BehaviourConfig
 from diffproj.qp import qp_matrices
 
-from .common import equality_rhs_np
+from verify.common import equality_rhs_np
 
 SOLVERS = ("OSQP", "CLARABEL")
 

@@ -28,7 +28,7 @@ from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, BehaviourConfig, ProjectionConfig
 from diffproj.qp import qp_matrices
 
-from .common import equality_rhs_np
+from verify.common import equality_rhs_np
 
 # Interior-point tolerances, tighter than Clarabel's 1e-8 defaults (reached in ~20-30 steps).
 CLARABEL_SOCP_OPTIONS = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 500}

@@ -148,7 +148,8 @@ def test_meta_cost_scores_match_the_projection(x64):
 def test_idm_ego_meets_the_same_traffic():
     from highway_env.vehicle.behavior import IDMVehicle
 
-    from diffproj.bench.runner import BenchSettings, Job, run_job
+    from diffproj.bench.runner import Job, run_job
+    from diffproj.sim.settings import BenchSettings
     from diffproj.sim.config import Preset
 
     preset = Preset(name="test", sim=SimConfig(duration=2.0), batch=8, iterations=3, episodes=1)

@@ -9,7 +9,8 @@ import sys
 import pytest
 
 from diffproj.bench.records import read_records, without_timing
-from diffproj.bench.runner import BenchSettings, jobs_for, run_bench
+from diffproj.bench.runner import jobs_for, run_bench
+from diffproj.sim.settings import BenchSettings
 from diffproj.sim.config import Preset, SimConfig
 
 TINY = Preset(name="test", sim=SimConfig(duration=0.6, simulation_frequency=10, policy_frequency=5),
@@ -17,7 +18,7 @@ TINY = Preset(name="test", sim=SimConfig(duration=0.6, simulation_frequency=10, 
 
 
 def test_missing_ray_gives_an_install_hint(monkeypatch):
-    from diffproj.bench import distributed
+    from diffproj import jobs as distributed
 
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` fail
     with pytest.raises(RuntimeError, match=r"pip install 'diffproj\[ray\]'"):
@@ -27,7 +28,7 @@ def test_missing_ray_gives_an_install_hint(monkeypatch):
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray")
-    from diffproj.bench.distributed import connect
+    from diffproj.jobs import connect
 
     connect("local", num_cpus=2)
     yield ray
@@ -59,7 +60,7 @@ def _dies_once(marker: str, value: int) -> int:
 
 
 def test_a_lost_worker_costs_only_its_task_which_is_retried(ray_local, tmp_path):
-    from diffproj.bench.distributed import ray_imap
+    from diffproj.jobs import ray_imap
 
     retries: list = []
     items = [(str(tmp_path / "marker"), 21)]
@@ -69,7 +70,7 @@ def test_a_lost_worker_costs_only_its_task_which_is_retried(ray_local, tmp_path)
 
 
 def test_retries_are_bounded(ray_local, tmp_path):
-    from diffproj.bench.distributed import ray_imap
+    from diffproj.jobs import ray_imap
 
     def always_dies(x):
         os._exit(1)

@@ -10,7 +10,8 @@ import pytest
 
 from diffproj.behaviour import constant_behaviour
 from diffproj.bench.records import append_record, read_records, without_timing
-from diffproj.bench.runner import BenchSettings, Job, jobs_for, run_bench, run_job
+from diffproj.bench.runner import Job, jobs_for, run_bench, run_job
+from diffproj.sim.settings import BenchSettings
 from diffproj.bench.summary import summarise
 from diffproj.config import PlannerConfig
 from diffproj.planners import PLANNER_NAMES, make_planner

@@ -12,12 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffproj.bench.runner import BenchSettings, Job, planner_config, run_job
+from diffproj.bench.runner import Job, run_job
+from diffproj.sim.settings import BenchSettings, planner_config
 from diffproj.learn.collect import collect
 from diffproj.learn.data import DatasetError, load_dataset, read_manifest
 from diffproj.learn.models import CVAE, BehaviourMLP, ModelConfig
 from diffproj.learn.train import TrainConfig, init_model, loss_fn, make_optimizer, train
-from diffproj.learn.weights import WeightsError, load_weights, save_weights
+from diffproj.learn.weights import WeightsError, load_planner_model, load_weights, save_weights
 from diffproj.planner import Planner
 from diffproj.planners.cem import CEMConfig
 from diffproj.sim.config import Preset, SimConfig, get_preset
@@ -158,7 +159,8 @@ def test_shipped_weights_load_and_plan_finite_on_builtin_scenes(name):
     from diffproj.planners.base import StepContext
     from diffproj.scene import builtin_scenes
 
-    planner = make_planner(name, _pconf().replace(projection=_pconf().projection.replace(iterations=10)), 32)
+    planner = make_planner(name, _pconf().replace(projection=_pconf().projection.replace(iterations=10)), 32,
+                           model=load_planner_model(name))
     for spec in builtin_scenes():
         planner.reset(0)
         out = planner.plan(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
@@ -174,9 +176,9 @@ def test_missing_weights_for_a_learned_planner_is_a_clear_error(tmp_path):
     from diffproj.planners import make_planner
 
     with pytest.raises(WeightsError, match="does not exist"):
-        make_planner("supervised", _pconf(), 8, weights=tmp_path / "nothing.eqx")
+        make_planner("supervised", _pconf(), 8, model=load_planner_model("supervised", tmp_path / "nothing.eqx"))
     bad = tmp_path / "bad.eqx"
     bad.write_bytes(b"not weights")
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(WeightsError, match="not valid JSON"):
-        make_planner("self-supervised", _pconf(), 8, weights=bad)
+        make_planner("self-supervised", _pconf(), 8, model=load_planner_model("self-supervised", bad))

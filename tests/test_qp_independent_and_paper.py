@@ -66,7 +66,7 @@ def test_paper_iteration_reduces_the_residual_and_keeps_feasible_anchors(x64):
     assert np.all(np.isfinite(xi)) and np.all(after < before), (before, after)
     # equality constraints hold exactly (the xi step is an equality-constrained solve)
     from diffproj.qp import qp_matrices
-    from reference.common import equality_rhs_np
+    from verify.common import equality_rhs_np
 
     np.testing.assert_allclose(xi @ qp_matrices().A.T, np.broadcast_to(equality_rhs_np(scene.ego), (2, 7)),
                                atol=1e-8)

@@ -21,7 +21,7 @@ from diffproj.projection import ProjectionSolver, project_batch
 from diffproj.qp import BehaviouralQP, equality_rhs, qp_matrices
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
-from reference.common import equality_rhs_np
+from verify.common import equality_rhs_np
 from reference.ipopt import solve_projection_ipopt
 from reference.qp import qp_problem, solve_qp_reference
 from reference.socp import solve_projection_socp

@@ -12,7 +12,7 @@ import pytest
 from diffproj.config import ProjectionConfig
 from diffproj.tolerances import tolerances_for
 from verify import tolerances_reference as TOL
-from verify.suite_scores import load_stored, project_suite, scores
+from reference.suite_scores import load_stored, project_suite, scores
 
 # Measured with solver v2 at the defaults (docs/convergence.md, "Solver v2").
 HEADLINE_FLOOR = 0.58  # measured 0.604 (84 of 139); v1 reached 0.36

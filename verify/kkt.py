@@ -26,7 +26,7 @@ import scipy.optimize
 from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, BehaviourConfig, ProjectionConfig
 from diffproj.qp import qp_matrices
-from reference.common import equality_rhs_np, obstacle_trajectories
+from verify.common import equality_rhs_np, obstacle_trajectories
 
 GROUPS = ("obstacle", "speed_max", "speed_min", "acceleration", "lane_upper", "lane_lower")
 _TINY = np.finfo(np.float64).tiny

@@ -9,16 +9,14 @@ atomically after every episode.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
-from ..config import PlannerConfig
 from ..io import atomic_write_json
-from ..sim.config import Preset, SimConfig, projection_for
+from ..jobs import pending, run_jobs
+from ..sim.settings import BenchSettings, planner_config
 from .records import append_record, read_records
 from .summary import summarise, write_summary
 
@@ -34,40 +32,6 @@ class Job(NamedTuple):
         return (self.planner, int(self.lanes), float(self.density), int(self.seed))
 
 
-@dataclass(frozen=True)
-class BenchSettings:
-    """What defines a benchmark run's results (stored in ``run.json``)."""
-
-    preset: Preset
-    traffic: str = "protocol"
-    batch: int | None = None  # None: the preset's
-    iterations: int | None = None
-    duration: float | None = None  # s; None: the preset's
-    dtype: str = "float32"
-
-    def sim(self, lanes: int, density: float) -> SimConfig:
-        changes: dict[str, Any] = {"lanes": int(lanes), "vehicles_density": float(density), "traffic": self.traffic}
-        if self.duration is not None:
-            changes["duration"] = float(self.duration)
-        return self.preset.sim.replace(**changes)
-
-    @property
-    def planner_batch(self) -> int:
-        return self.batch or self.preset.batch
-
-    @property
-    def planner_iterations(self) -> int:
-        return self.iterations or self.preset.iterations
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"preset": self.preset.to_dict(), "traffic": self.traffic, "batch": self.planner_batch,
-                "iterations": self.planner_iterations, "duration": self.duration, "dtype": self.dtype}
-
-    def fingerprint(self) -> str:
-        text = json.dumps(self.to_dict(), sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:12]
-
-
 def jobs_for(planners: Sequence[str], lanes: Sequence[int], densities: Sequence[float], episodes: int,
              seed: int) -> list[Job]:
     """Every (planner, lanes, density, seed) combination, seeds seed .. seed + episodes - 1."""
@@ -75,17 +39,17 @@ def jobs_for(planners: Sequence[str], lanes: Sequence[int], densities: Sequence[
             for i in range(episodes)]
 
 
-def planner_config(settings: BenchSettings, lanes: int, density: float) -> PlannerConfig:
-    sim = settings.sim(lanes, density)
-    return PlannerConfig(projection=projection_for(sim, iterations=settings.planner_iterations),
-                         selection=PlannerConfig().selection.replace(v_des=sim.v_des))
-
-
 def build_planner(name: str, settings: BenchSettings, lanes: int, density: float):
-    from ..planners import make_planner
+    """Planner ``name`` for one road, compiled; learned planners get the shipped weights."""
+    from ..planners import LEARNED_NAMES, make_planner
 
+    model = None
+    if name in LEARNED_NAMES:
+        from ..learn.weights import load_planner_model
+
+        model = load_planner_model(name)
     planner = make_planner(name, planner_config(settings, lanes, density), settings.planner_batch,
-                           mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype)
+                           mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model)
     planner.warm_up()  # compile now, so that planning times are not dominated by it
     return planner
 
@@ -115,24 +79,24 @@ def check_run_file(out: Path, settings: BenchSettings) -> None:
     atomic_write_json(run_file, mine)
 
 
-def _local_records(todo: list[Job], settings: BenchSettings, executor: Callable | None):
-    """Episodes one after another in this process, reusing one planner per (name, road, density)."""
+def _local_runner(settings: BenchSettings, executor: Callable | None) -> Callable:
+    """``run(job, settings)`` for this process, reusing one planner per (name, road, density)."""
     planners: dict[tuple, Any] = {}
-    for job in todo:
+
+    def run(job: tuple, job_settings: BenchSettings) -> dict[str, Any]:
+        job = Job(*job)
         if executor is not None:
-            yield job, executor(job, settings)
-            continue
+            return executor(job, job_settings)
         cache_key = (job.planner, job.lanes, job.density)
         if cache_key not in planners:
-            planners[cache_key] = build_planner(job.planner, settings, job.lanes, job.density)
-        yield job, run_job(job, settings, planners[cache_key])
+            planners[cache_key] = build_planner(job.planner, job_settings, job.lanes, job.density)
+        return run_job(job, job_settings, planners[cache_key])
+
+    return run
 
 
-def _run_job_task(job: Job, settings: BenchSettings) -> dict[str, Any]:
+def _run_job_task(job: tuple, settings: BenchSettings) -> dict[str, Any]:
     """What a Ray worker runs: one episode, exactly as ``run_job`` runs it locally."""
-    from .distributed import worker_dtype
-
-    worker_dtype(settings.dtype)
     return run_job(Job(*job), settings)
 
 
@@ -143,7 +107,7 @@ def run_bench(jobs: Iterable[Job], settings: BenchSettings, out: str | Path, *, 
 
     Locally the episodes run in order in this process (``executor(job, settings)`` replaces
     ``run_job`` when given); with ``ray_address`` each episode is a Ray task and records are
-    appended in the order the tasks finish (``distributed.ray_imap``).
+    appended in the order the tasks finish (``diffproj.jobs.run_jobs``).
     """
     from tqdm import tqdm
 
@@ -154,19 +118,12 @@ def run_bench(jobs: Iterable[Job], settings: BenchSettings, out: str | Path, *, 
     records = read_records(path, repair=True)
     done = {Job(r["planner"], r["lanes"], r["density"], r["seed"]).key for r in records}
     jobs = list(jobs)
-    todo = [j for j in jobs if j.key not in done]
-    if len(todo) < len(jobs):
-        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} episodes already in {path}", file=sys.stderr)
-    if ray_address is not None and todo:
-        from .distributed import ray_imap
-
-        retries: list = []
-        source = ((job if isinstance(job, Job) else Job(*job), rec) for (job, _), rec in
-                  ray_imap(_run_job_task, [(tuple(j), settings) for j in todo], ray_address,
-                           max_retries=max_retries, retries_out=retries))
-    else:
-        retries = []
-        source = _local_records(todo, settings, executor)
+    todo = pending(jobs, done, key=lambda j: j.key, where=str(path))
+    retries: list = []
+    source = ((Job(*item[0]), record) for item, record in
+              run_jobs([(tuple(j), settings) for j in todo], _local_runner(settings, executor),
+                       remote=_run_job_task, ray_address=ray_address, dtype=settings.dtype,
+                       max_retries=max_retries, retries_out=retries))
     bar = tqdm(total=len(todo), desc="bench", unit="episode", file=sys.stderr, disable=not progress)
     collisions = 0
     try:

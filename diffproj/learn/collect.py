@@ -14,11 +14,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..bench.runner import BenchSettings, planner_config
+from ..jobs import pending, run_jobs
 from ..planner import positions
 from ..planners.cem import CEMConfig, CEMPlanner
 from ..scene import to_observation
 from ..sim.episode import run_episode
+from ..sim.settings import BenchSettings, planner_config
 from .data import finished_shards, write_shard
 
 
@@ -58,13 +59,6 @@ def collect_episode(lanes: int, density: float, seed: int, settings: BenchSettin
     return arrays, episode
 
 
-def _collect_task(lanes, density, seed, settings, cem):
-    from ..bench.distributed import worker_dtype
-
-    worker_dtype(settings.dtype)
-    return collect_episode(lanes, density, seed, settings, cem)
-
-
 def collect(out: str | Path, settings: BenchSettings, *, lanes: Sequence[int], densities: Sequence[float],
             episodes: int, seed: int, cem: CEMConfig = CEMConfig(), progress: bool = True,
             ray_address: str | None = None, max_retries: int = 2) -> list[dict[str, Any]]:
@@ -75,26 +69,18 @@ def collect(out: str | Path, settings: BenchSettings, *, lanes: Sequence[int], d
     recipe = {"settings": settings.to_dict(), "cem": cem.to_dict(), "planner": "cem"}
     done = finished_shards(out)
     jobs = [(l, d, seed + i) for l in lanes for d in densities for i in range(episodes)]
-    todo = [j for j in jobs if shard_name(*j) not in done]
-    if len(todo) < len(jobs):
-        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} episodes already in {out}", file=sys.stderr)
-    if ray_address is not None and todo:
-        from ..bench.distributed import ray_imap
+    todo = pending(jobs, done, key=lambda j: shard_name(*j), where=str(out))
+    planners: dict[tuple, CEMPlanner] = {}
 
-        source = ((item[:3], result) for item, result in
-                  ray_imap(_collect_task, [(l, d, s, settings, cem) for l, d, s in todo], ray_address,
-                           max_retries=max_retries))
-    else:
-        planners: dict[tuple, CEMPlanner] = {}
+    def local(l, d, s, settings, cem):
+        if (l, d) not in planners:
+            planners[(l, d)] = CEMPlanner(planner_config(settings, l, d), settings.planner_batch,
+                                          dtype=settings.dtype, cem=cem)
+        return collect_episode(l, d, s, settings, cem, planners[(l, d)])
 
-        def local():
-            for l, d, s in todo:
-                if (l, d) not in planners:
-                    planners[(l, d)] = CEMPlanner(planner_config(settings, l, d), settings.planner_batch,
-                                                  dtype=settings.dtype, cem=cem)
-                yield (l, d, s), collect_episode(l, d, s, settings, cem, planners[(l, d)])
-
-        source = local()
+    source = ((item[:3], result) for item, result in
+              run_jobs([(l, d, s, settings, cem) for l, d, s in todo], local, remote=collect_episode,
+                       ray_address=ray_address, dtype=settings.dtype, max_retries=max_retries))
     entries = []
     for (l, d, s), (rows, episode) in tqdm(source, total=len(todo), desc="collect", unit="episode",
                                            file=sys.stderr, disable=not progress):

@@ -13,9 +13,11 @@ import equinox as eqx
 import jax
 
 from ..io import atomic_write_bytes, atomic_write_json
+from ..planners.learned import LearnedModel
 from .models import CVAE, BehaviourMLP, ModelConfig
 
 KINDS = {"cvae": CVAE, "mlp": BehaviourMLP}
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "data" / "weights"
 
 
 class WeightsError(ValueError):
@@ -68,3 +70,23 @@ def load_weights(path: str | Path, kind: str | None = None):
     except (KeyError, ValueError, RuntimeError, TypeError) as exc:
         raise WeightsError(f"{path} cannot be loaded: {exc}") from None
     return model, meta
+
+
+def shipped_weights(name: str) -> Path:
+    """Path of the CPU-preset weights shipped for planner ``name``."""
+    kind = planner_kind(name)
+    suffix = "-noproj" if name.endswith("-noproj") else ""
+    return WEIGHTS_DIR / f"{kind}{suffix}-cpu.eqx"
+
+
+def planner_kind(name: str) -> str:
+    """The network kind a learned planner uses: 'cvae' (supervised*) or 'mlp' (self-supervised*)."""
+    return "cvae" if name.startswith("supervised") else "mlp"
+
+
+def load_planner_model(name: str, weights: str | Path | None = None) -> LearnedModel:
+    """The network for learned planner ``name`` from ``weights`` (default: the shipped file),
+    checked to be of the kind that planner uses; ``WeightsError`` on any failure."""
+    path = Path(weights) if weights is not None else shipped_weights(name)
+    network, meta = load_weights(path, planner_kind(name))
+    return LearnedModel(network, meta, path)

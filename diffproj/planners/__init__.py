@@ -13,9 +13,10 @@ PLANNER_NAMES = ("grid", "batch", "mppi") + LEARNED_NAMES + ("cem", "idm")
 
 
 def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iterations: int = 10,
-                 dtype: str = "float32", weights=None) -> MotionPlanner:
-    """The planner called ``name`` on the command line (learned ones load ``weights``, default
-    the shipped CPU-preset weights)."""
+                 dtype: str = "float32", model=None) -> MotionPlanner:
+    """The planner called ``name`` on the command line. The learned ones need ``model``, a
+    loaded network (``planners.learned.LearnedModel``; ``diffproj.learn.weights.
+    load_planner_model(name)`` reads the shipped CPU-preset weights or a given file)."""
     if name == "grid":
         return GridPlanner(config, batch, dtype=dtype)
     if name == "batch":
@@ -25,8 +26,11 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
     if name in LEARNED_NAMES:
         from .learned import SelfSupervisedPlanner, SupervisedPlanner
 
+        if model is None:
+            raise ValueError(f"planner {name!r} needs its trained network: "
+                             "model=diffproj.learn.weights.load_planner_model(name)")
         cls = SupervisedPlanner if name.startswith("supervised") else SelfSupervisedPlanner
-        return cls(config, batch, dtype=dtype, weights=weights, name=name)
+        return cls(config, batch, dtype=dtype, model=model, name=name)
     if name == "cem":
         from .cem import CEMPlanner
 

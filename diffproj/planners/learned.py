@@ -11,7 +11,7 @@ drive with the same projection at inference, so only the training differs.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -22,14 +22,14 @@ from ..config import PlannerConfig
 from ..scene import Scene, to_observation
 from .base import ProjectionPlanner, StepContext
 
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "data" / "weights"
 
+class LearnedModel(NamedTuple):
+    """A trained network as the learned planners take it (``diffproj.learn.weights.
+    load_planner_model`` reads one from disk): planners/ never imports learn/."""
 
-def shipped_weights(name: str) -> Path:
-    """Path of the CPU-preset weights shipped for planner ``name``."""
-    kind = "cvae" if name.startswith("supervised") else "mlp"
-    suffix = "-noproj" if name.endswith("-noproj") else ""
-    return WEIGHTS_DIR / f"{kind}{suffix}-cpu.eqx"
+    network: Any  # CVAE (decode(z, obs) -> (p, lam)) or BehaviourMLP (obs -> (p, lam))
+    meta: dict  # the weights' .json description (kind, model config, sha256, ...)
+    path: Path  # the .eqx file it came from
 
 
 @eqx.filter_jit
@@ -45,15 +45,14 @@ def _mean(model, obs):
 class _LearnedPlanner(ProjectionPlanner):
     kind = "cvae"
 
-    def __init__(self, config: PlannerConfig, batch: int, *, dtype: str = "float32",
-                 weights: str | Path | None = None, name: str | None = None) -> None:
+    def __init__(self, config: PlannerConfig, batch: int, *, model: LearnedModel, dtype: str = "float32",
+                 name: str | None = None) -> None:
         super().__init__(config, batch, dtype=dtype)
-        from ..learn.weights import load_weights
-
         if name is not None:
             self.name = name
-        self.weights_path = Path(weights) if weights is not None else shipped_weights(self.name)
-        self.model, self.weights_meta = load_weights(self.weights_path, self.kind)
+        if model.meta.get("kind") != self.kind:
+            raise ValueError(f"planner {self.name!r} needs a {self.kind!r} network, got {model.meta.get('kind')!r}")
+        self.model, self.weights_meta, self.weights_path = model.network, model.meta, Path(model.path)
 
     def _key(self, context: StepContext):
         return jax.random.fold_in(jax.random.PRNGKey(self.seed), context.step)

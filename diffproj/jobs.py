@@ -1,4 +1,9 @@
-"""Fan episodes out to a Ray cluster: one episode per task, results streamed to the driver.
+"""The resumable job loop of ``diffproj bench`` and ``diffproj collect``, local or on Ray.
+
+A run is a list of jobs (one episode each). ``pending`` drops the jobs whose results are
+already on disk; ``run_jobs`` runs the rest, one after another in this process or as Ray
+tasks, and yields ``(item, result)`` pairs for the caller to write (the driver does all the
+writing, so resume and interruption behave the same either way).
 
 ``ray_imap(fn, items, address)`` runs ``fn(*item)`` as Ray tasks and yields ``(item, result)``
 as tasks finish; the driver does all the writing (the same atomic appends as a local run), so
@@ -11,7 +16,7 @@ optional dependency: ``pip install 'diffproj[ray]'``.
 from __future__ import annotations
 
 import sys
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Hashable, Iterable, Iterator, Sequence
 
 RAY_MISSING = ("--ray needs the optional Ray dependency, which is not installed: "
                "pip install 'diffproj[ray]' (or pip install 'ray[default]>=2.60,<2.61')")
@@ -87,3 +92,46 @@ def worker_dtype(dtype: str) -> None:
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
+
+
+def pending(jobs: Sequence, done: set, *, key: Callable[[Any], Hashable] = lambda job: job,
+            where: str = "") -> list:
+    """The jobs whose ``key`` is not in ``done``, in order; says on stderr how many were skipped."""
+    todo = [job for job in jobs if key(job) not in done]
+    if len(todo) < len(jobs):
+        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} episodes already in {where}", file=sys.stderr)
+    return todo
+
+
+def _in_worker(fn: Callable, dtype: str, *args):
+    """What a Ray task runs: ``fn(*args)`` after setting the run's dtype in the worker."""
+    worker_dtype(dtype)
+    return fn(*args)
+
+
+def run_jobs(items: Iterable[tuple], local: Callable, *, remote: Callable | None = None,
+             ray_address: str | None = None, dtype: str = "float32", max_retries: int = 2,
+             retries_out: list | None = None) -> Iterator[tuple[tuple, Any]]:
+    """Yield ``(item, result)`` for every argument tuple in ``items``.
+
+    Without ``ray_address``: ``local(*item)`` in order, in this process (``local`` may keep
+    state, e.g. a planner per road). With it: ``remote(*item)`` as one Ray task per item, in
+    the order the tasks finish, each worker switched to ``dtype`` first; ``remote`` must be a
+    module-level function (Ray pickles it by reference) and returns what ``local`` would.
+    Lost workers are retried up to ``max_retries`` times (``ray_imap``).
+    """
+    items = list(items)
+    if ray_address is None or not items:
+        for item in items:
+            yield item, local(*item)
+        return
+    if remote is None:
+        raise ValueError("run_jobs on Ray needs a module-level remote function")
+    wrapped = [(remote, dtype) + tuple(item) for item in items]
+    lost: list = []
+    try:
+        for full, result in ray_imap(_in_worker, wrapped, ray_address, max_retries=max_retries, retries_out=lost):
+            yield tuple(full[2:]), result
+    finally:
+        if retries_out is not None:
+            retries_out.extend((tuple(full[2:]), attempt, error) for full, attempt, error in lost)

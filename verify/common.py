@@ -1,4 +1,8 @@
-"""Small NumPy helpers shared by the reference solvers and verify/ (float64 throughout)."""
+"""Small NumPy helpers shared by verify/ and the reference solvers (float64 throughout).
+
+They live in verify/ because verify/ sits below reference/: reference/ may import them,
+verify/ never imports reference/.
+"""
 
 from __future__ import annotations
 
