@@ -77,6 +77,17 @@ class Basis(NamedTuple):
         return b0, b1 / self.horizon, b2 / self.horizon**2
 
 
+def evaluate_axes(xi, M):
+    """(x, y) = (c_x M^T, c_y M^T) for coefficients xi (..., 2n) = [c_x, c_y].
+
+    ``M`` is a basis matrix (num, n) (W, Wd, Wdd or one from ``Basis.evaluate``: positions
+    in m, velocities in m/s, accelerations in m/s^2) or a single row (n,), which gives
+    (...)-shaped values. NumPy in, NumPy out; JAX in, JAX out (cast M to xi's dtype first).
+    """
+    n = M.shape[-1]
+    return xi[..., :n] @ M.T, xi[..., n:] @ M.T
+
+
 @functools.lru_cache(maxsize=32)
 def make_basis(config: BasisConfig = BasisConfig()) -> Basis:
     """Basis for a config (cached: configs are hashable and the matrices read-only)."""

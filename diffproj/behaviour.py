@@ -1,9 +1,12 @@
-"""Behavioural inputs p = [v_1..v_m, y_1..y_m]: layout helpers and the default grid."""
+"""Behavioural inputs p = [v_1..v_m, y_1..y_m]: layout helpers, the default grid, and the
+clipping of inputs to their ranges (used by every sampler and by training)."""
 
 from __future__ import annotations
 
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .config import BehaviourConfig
@@ -34,3 +37,24 @@ def default_grid(scene: Scene, batch: int, *, speed_span: float = 16.0,
     offsets = np.linspace(lower, upper, n_off) if n_off > 1 else np.array([0.5 * (lower + upper)])
     sv, ov = np.meshgrid(speeds, offsets, indexing="ij")
     return constant_behaviour(sv.ravel(), ov.ravel(), config.num_segments)
+
+
+def clip_behaviour(p, lanes, v_max: float, num_segments: int):
+    """Inputs p (..., 2m) with speeds clipped to [0, v_max] (m/s) and offsets to the lane
+    bounds ``lanes`` (2,) [lower, upper] (m): the ranges every sampler draws from.
+
+    NumPy in, NumPy out (float64 kept; ``lanes`` read as two floats); a JAX array or
+    tracer gives a JAX array (``lanes`` may be traced, e.g. one road per training row).
+    Clipped entries get a zero gradient.
+    """
+    m = int(num_segments)
+    if isinstance(p, jax.Array) or isinstance(lanes, jax.Array):
+        p = jnp.asarray(p)
+        speeds = jnp.clip(p[..., :m], 0.0, v_max)
+        offsets = jnp.clip(p[..., m:], lanes[0], lanes[1])
+        return jnp.concatenate([speeds, offsets], axis=-1)
+    lower, upper = (float(v) for v in np.asarray(lanes))
+    p = np.array(p, dtype=np.float64, copy=True)
+    p[..., :m] = np.clip(p[..., :m], 0.0, v_max)
+    p[..., m:] = np.clip(p[..., m:], lower, upper)
+    return p

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .basis import make_basis
+from .basis import evaluate_axes, make_basis
 from .config import BasisConfig, VehicleConfig
 
 
@@ -32,11 +32,8 @@ class Controls(NamedTuple):
 def trajectory_derivatives(xi, times, basis_config: BasisConfig = BasisConfig()):
     """x, y, xd, yd, xdd, ydd at ``times`` (s, NumPy, static) for xi (..., 2n)."""
     xi = jnp.asarray(xi)
-    basis = make_basis(basis_config)
-    n = basis.num_coefficients
-    b0, b1, b2 = (jnp.asarray(m, xi.dtype) for m in basis.evaluate(np.asarray(times)))
-    cx, cy = xi[..., :n], xi[..., n:]
-    return cx @ b0.T, cy @ b0.T, cx @ b1.T, cy @ b1.T, cx @ b2.T, cy @ b2.T
+    b0, b1, b2 = (jnp.asarray(m, xi.dtype) for m in make_basis(basis_config).evaluate(np.asarray(times)))
+    return evaluate_axes(xi, b0) + evaluate_axes(xi, b1) + evaluate_axes(xi, b2)
 
 
 def controls_from_trajectory(xi, times=None, basis_config: BasisConfig = BasisConfig(),

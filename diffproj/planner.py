@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .basis import make_basis
+from .basis import evaluate_axes, make_basis
 from .config import PlannerConfig
 from .feasibility import check_feasible
 from .projection import ProjectionSolver, Residuals, project_batch
@@ -46,9 +46,7 @@ def positions(xi, basis_config=None):
 
     basis = make_basis(basis_config or BasisConfig())
     xi = jnp.asarray(xi)
-    n = basis.num_coefficients
-    W = jnp.asarray(basis.W, xi.dtype)
-    return jnp.stack([xi[..., :n] @ W.T, xi[..., n:] @ W.T], axis=-1)
+    return jnp.stack(evaluate_axes(xi, jnp.asarray(basis.W, xi.dtype)), axis=-1)
 
 
 class Planner(eqx.Module):

@@ -73,6 +73,7 @@ from .constraints import (
     safe_norm,
     velocity_residual,
 )
+from .obstacles import predict_obstacles  # noqa: F401  (re-exported: diffproj.projection.predict_obstacles)
 from .qp import BehaviouralQP, qp_matrices
 from .scene import Scene
 
@@ -517,13 +518,6 @@ class ProjectionSolver(eqx.Module):
         return SolveResult(xi=c.reshape(-1), lam=lam_out.reshape(-1), dual=y,
                            residual=self._violation(pos, vel, acc, prob), iterations=k, status=status,
                            step=step)
-
-
-def predict_obstacles(obstacles, t):
-    """Constant-velocity centres (x_o, y_o), each (K, num), for obstacles (K, 4) [x, y, vx, vy]
-    (m, m/s) at times t (num,) in s."""
-    return (obstacles[:, 0:1] + obstacles[:, 2:3] * t[None, :],
-            obstacles[:, 1:2] + obstacles[:, 3:4] * t[None, :])
 
 
 def _scan(step, carry, length: int, checkpoint: bool):

@@ -17,7 +17,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._linalg import kkt_matrix, refined_solve
+from ._linalg import equality_qp_maps
 from .basis import Basis, make_basis
 from .config import BasisConfig, BehaviourConfig
 
@@ -76,14 +76,7 @@ def qp_matrices(basis_config: BasisConfig = BasisConfig(),
     for axis in ("x", "y"):
         Q, L = _axis_cost(basis, S, cfg, axis)
         A = _axis_equalities(basis, cfg, axis)
-        me = A.shape[0]
-        K = kkt_matrix(Q, A)
-        # [c; nu] = K^-1 [-L s; b]  ->  columns for s and for b
-        rhs = np.zeros((n + me, m + me))
-        rhs[:n, :m] = -L
-        rhs[n:, m:] = np.eye(me)
-        X = refined_solve(K, rhs)
-        blocks[axis] = (Q, L, A, X[:n, :m], X[:n, m:], X[n:, :m], X[n:, m:])
+        blocks[axis] = (Q, L, A) + equality_qp_maps(Q, A, -L)  # cost 1/2 c^T Q c + c^T L s
     (Qx, Lx, Ax, Px, Bx, nPx, nBx), (Qy, Ly, Ay, Py, By, nPy, nBy) = blocks["x"], blocks["y"]
     z = np.zeros
     Q = np.block([[Qx, z((n, n))], [z((n, n)), Qy]])

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .basis import make_basis
+from .basis import evaluate_axes, make_basis
 from .config import BasisConfig, SelectionConfig
 
 
@@ -27,9 +27,7 @@ class Selection(NamedTuple):
 def speed_deviation(xi, v_des, basis_config: BasisConfig = BasisConfig()):
     """||xd(t) - v_des||_2 over the samples, for xi (..., 2n); m/s."""
     xi = jnp.asarray(xi)
-    basis = make_basis(basis_config)
-    n = basis.num_coefficients
-    xd = xi[..., :n] @ jnp.asarray(basis.Wd, xi.dtype).T
+    xd, _ = evaluate_axes(xi, jnp.asarray(make_basis(basis_config).Wd, xi.dtype))
     dev = xd - jnp.asarray(v_des, xi.dtype)[..., None]
     return jnp.sqrt(jnp.sum(dev * dev, axis=-1))
 

@@ -47,11 +47,13 @@ from diffproj.io import atomic_write_json  # noqa: E402
 from diffproj.projection import ProjectionSolver  # noqa: E402
 from diffproj.qp import BehaviouralQP  # noqa: E402
 from diffproj.scene import Scene  # noqa: E402
+from diffproj.tolerances import tolerances_for  # noqa: E402
 from reference.ipopt import solve_projection_ipopt  # noqa: E402
 from reference.socp import solve_projection_socp  # noqa: E402
 from reference.suite import builtin_suite  # noqa: E402
 from verify.gradcheck import check_gradient, compare_gradients  # noqa: E402
 from verify.gradcheck import reconstruction_loss, residual_sum_loss  # noqa: E402
+from verify import tolerances_reference as TOL  # noqa: E402
 
 # Subset of the built-in suite: every traffic category, every adversarial corner, and
 # obstacle-free scenes at low and high speed (16 scenes x 8 inputs = 128 problems).
@@ -77,8 +79,11 @@ GRAD_SCENES_QUICK = ["2-lane-medium-00"]
 GRAD_EPS = np.concatenate([np.full(8, 1e-6), np.full(22, 1e-4)])
 # finite differences whose steps h and h/2 disagree by more than this (relative to the
 # gradient) do not resolve a derivative (same limit as tests/test_gradients.py)
-SPREAD_LIMIT = 1e-2
-VIOLATION_TARGET = 1e-3  # diffproj.tolerances float64 projection_residual
+SPREAD_LIMIT = TOL.FD_SPREAD_LIMIT
+VIOLATION_TARGET = tolerances_for("float64").projection_residual
+FLOAT32_RESIDUAL = tolerances_for("float32").projection_residual
+GRADIENT_TOLERANCE = tolerances_for("float64").gradient
+RATIO_LIMIT = TOL.IPOPT_OBJECTIVE_RATIO  # JAX / Ipopt objective accepted by reference.compare
 PLOT_FLOOR = 1e-12  # exact zeros (constraint satisfied) are drawn here on log axes
 TYPES = ("obstacle", "velocity", "acceleration", "lane")
 BASE = ProjectionConfig()
@@ -269,7 +274,7 @@ def fig_ipopt(out, cps, dist, ratio, n_ok, n_total):
     ax = axes[1]
     band(ax, x[1:], ratio[:, 1:], "ratio", "C1", floor=1e-6)
     ax.axhline(1.0, color="k", lw=0.8, label="equal objective")
-    ax.axhline(1.05, color="k", ls="--", lw=0.8, label="1.05 (reference.compare tolerance)")
+    ax.axhline(RATIO_LIMIT, color="k", ls="--", lw=0.8, label=f"{RATIO_LIMIT:g} (reference.compare tolerance)")
     ax.set_yscale("log")
     _iter_axis(ax, cps[-1])
     ax.set_xlim(1, cps[-1])
@@ -361,7 +366,8 @@ def fig_gradient(out, grad_rows):
                 ax.plot(*zip(*bad), "x", color="k", ms=11, mew=2)
         ax.plot([], [], "x", color="k", ms=11, mew=2,
                 label=f"FD not resolved (h vs h/2 spread > {SPREAD_LIMIT:g})")
-        ax.axhline(1e-5, color="k", ls="--", lw=0.8, label="float64 gradient tolerance 1e-5")
+        ax.axhline(GRADIENT_TOLERANCE, color="k", ls="--", lw=0.8,
+                   label=f"float64 gradient tolerance {GRADIENT_TOLERANCE:g}")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("unrolled projection iterations N")
@@ -390,7 +396,7 @@ def headline(nb):
     for k, v in b["at"].items():
         print(f"   k={k:>5}: distance median {v['distance']['median']:.2e} p90 {v['distance']['p90']:.2e}; "
               f"J/J_ipopt median {v['objective_ratio']['median']:.4f} p90 {v['objective_ratio']['p90']:.3f}; "
-              f"converged and ratio <= 1.05: {v['fraction_converged_and_ratio_le_1.05']:.3f}")
+              f"converged and ratio <= {RATIO_LIMIT:g}: {v['fraction_converged_and_ratio_le_1.05']:.3f}")
     for k, v in c["at"].items():
         dd = v["distance_32_64"]
         print(f"c. k={k:>5}: |xi32 - xi64| median {dd['median']:.2e} p90 {dd['p90']:.2e} max {dd['max']:.2e}; "
@@ -519,8 +525,8 @@ def main(argv=None) -> int:
             ok_k = (tot64[:, k] <= VIOLATION_TARGET)[use]
             b["at"][str(k)] = {
                 "distance": summary(dist[ci]), "objective_ratio": summary(r),
-                "fraction_ratio_le_1.05": float(np.mean(r <= 1.05)),
-                "fraction_converged_and_ratio_le_1.05": float(np.mean(ok_k & (r <= 1.05))),
+                "fraction_ratio_le_1.05": float(np.mean(r <= RATIO_LIMIT)),
+                "fraction_converged_and_ratio_le_1.05": float(np.mean(ok_k & (r <= RATIO_LIMIT))),
                 "fraction_ratio_lt_1": float(np.mean(r < 1.0 - 1e-9)),
                 "fraction_converged_and_ratio_lt_1": float(np.mean(ok_k & (r < 1.0 - 1e-9)))}
     numbers["b_ipopt"] = b
@@ -543,7 +549,7 @@ def main(argv=None) -> int:
             c["at"][str(k)] = {"distance_32_64": summary(d3264[ci]),
                                "float32_total": summary(tot32[:, k]), "float64_total": summary(tot64[:, k]),
                                "float32_fraction_total_le_target": float(np.mean(tot32[:, k] <= VIOLATION_TARGET)),
-                               "float32_fraction_total_le_1e-2": float(np.mean(tot32[:, k] <= 1e-2))}
+                               "float32_fraction_total_le_1e-2": float(np.mean(tot32[:, k] <= FLOAT32_RESIDUAL))}
     c["float32_median_total_first_stays_below_target"] = first_stay_below(np.median(tot32, axis=0),
                                                                           VIOLATION_TARGET)
     c["float32_median_total_min"] = float(np.min(np.median(tot32, axis=0)))

@@ -29,6 +29,7 @@ from diffproj.config import ProjectionConfig
 from diffproj.projection import ProjectionSolver
 from diffproj.scene import Scene, builtin_scenes, make_scene
 from diffproj.tolerances import tolerances_for
+from verify.tolerances_reference import FD_SPREAD_LIMIT
 from verify.gradcheck import (
     DirectionalCheck,
     GradCheckResult,
@@ -56,7 +57,7 @@ DIRECTION_EPS = 1e-5
 # finite differences whose steps h and h/2, or eps and eps / RESOLUTION_FACTOR, disagree by
 # more than this (relative to the gradient) do not resolve a derivative; measured ~1e-4
 # where f is smooth but curved, 1e-2 to 1 where kinks or chaos lie within the stencil
-SPREAD_LIMIT = 1e-2
+SPREAD_LIMIT = FD_SPREAD_LIMIT
 RESOLUTION_FACTOR = 20.0
 SCENES = {
     # ego slightly drifting and accelerating; a slow car ahead, a faster one behind-left

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from diffproj.config import BehaviourConfig
+from diffproj.obstacles import predict_obstacles
 
 
 def equality_rhs_np(ego, behaviour_config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:
@@ -30,6 +31,4 @@ def obstacle_trajectories(scene, t) -> tuple[np.ndarray, np.ndarray]:
     moving at constant velocity: x_o(t) = x + vx t, y_o(t) = y + vy t; t (num,) in s."""
     obs = np.asarray(scene.obstacles, dtype=np.float64).reshape(-1, 4)
     mask = np.asarray(scene.mask, dtype=np.float64).reshape(-1) > 0.5
-    obs = obs[mask]
-    t = np.asarray(t, dtype=np.float64)
-    return obs[:, 0:1] + obs[:, 2:3] * t[None, :], obs[:, 1:2] + obs[:, 3:4] * t[None, :]
+    return predict_obstacles(obs[mask], np.asarray(t, dtype=np.float64))

@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffproj.basis import make_basis
+from diffproj.basis import evaluate_axes, make_basis
+from diffproj.obstacles import predict_obstacles
 from diffproj.projection import ProjectionSolver, ProjectionState
 from diffproj.scene import Scene
 
@@ -271,9 +272,7 @@ def project_behaviour(p, lam0, scene: Scene, solver: ProjectionSolver) -> Projec
 def trajectory_positions(xi, solver: ProjectionSolver) -> jax.Array:
     """Sampled positions (2 num,) = [W c_x, W c_y] (m) of coefficients xi (2n,)."""
     xi = jnp.asarray(xi)
-    W = jnp.asarray(make_basis(solver.basis_config).W, xi.dtype)
-    c = xi.reshape(2, -1)
-    return (c @ W.T).reshape(-1)
+    return jnp.concatenate(evaluate_axes(xi, jnp.asarray(make_basis(solver.basis_config).W, xi.dtype)))
 
 
 def reconstruction_loss(p, lam0, scene: Scene, expert_xy, solver: ProjectionSolver) -> jax.Array:
@@ -355,13 +354,9 @@ class _Samples(NamedTuple):
 def _samples(xi, scene: Scene, solver: ProjectionSolver) -> _Samples:
     basis = make_basis(solver.basis_config)
     xi = np.asarray(xi, dtype=np.float64)
-    n = basis.num_coefficients
-    cx, cy = xi[..., :n], xi[..., n:]
     obs = np.asarray(scene.obstacles, dtype=np.float64)[np.asarray(scene.mask) > 0]
-    t = basis.t[None, :]
-    return _Samples(cx @ basis.W.T, cy @ basis.W.T, cx @ basis.Wd.T, cy @ basis.Wd.T,
-                    cx @ basis.Wdd.T, cy @ basis.Wdd.T,
-                    obs[:, 0:1] + obs[:, 2:3] * t, obs[:, 1:2] + obs[:, 3:4] * t)
+    return _Samples(*evaluate_axes(xi, basis.W), *evaluate_axes(xi, basis.Wd), *evaluate_axes(xi, basis.Wdd),
+                    *predict_obstacles(obs, basis.t))
 
 
 def kink_margin(xi, scene: Scene, solver: ProjectionSolver) -> dict[str, float]:

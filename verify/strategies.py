@@ -43,6 +43,8 @@ from hypothesis import strategies as st
 
 from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, ProjectionConfig
+from diffproj.feasibility import infeasibility_reasons
+from diffproj.obstacles import predict_obstacles
 from diffproj.scene import Scene, SceneSpec, make_scene, scene_to_json
 
 #: half-width (m) of the band the ego centre may occupy, per road kind
@@ -132,24 +134,12 @@ def note_scene(scene: Scene, behaviour=None, name: str | None = None) -> None:
 def start_violations(scene: Scene, config: ProjectionConfig = ProjectionConfig()) -> list[str]:
     """Reasons why the ego state at t = 0 violates a projection constraint (empty: feasible).
 
-    Checks: ego strictly outside every active ellipse ((x/a)^2 + (y/b)^2 > 1), lower <= 0 <=
-    upper, v_min <= |(vx, vy)| <= v_max and |(ax, ay)| <= a_max.
+    The one check diffproj itself uses, ``diffproj.feasibility.infeasibility_reasons``: lower
+    <= 0 <= upper, v_min <= |(vx, vy)| <= v_max, |(ax, ay)| <= a_max, and the ego not
+    strictly inside an active ellipse ((x/a)^2 + (y/b)^2 < 1 is a violation; on the ellipse
+    the constraint holds with equality, so it is feasible).
     """
-    reasons = []
-    obs = np.asarray(scene.obstacles, dtype=np.float64)[np.asarray(scene.mask) > 0]
-    for i, (x, y, _, _) in enumerate(obs):
-        if (x / config.ellipse_a) ** 2 + (y / config.ellipse_b) ** 2 <= 1.0:
-            reasons.append(f"ego inside the ellipse of obstacle {i}")
-    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
-    if not lower <= 0.0 <= upper:
-        reasons.append("ego outside the lane bounds")
-    vx, vy, ax, ay = np.asarray(scene.ego, dtype=np.float64)
-    speed = math.hypot(vx, vy)
-    if speed > config.v_max or speed < config.v_min:
-        reasons.append(f"ego speed {speed} outside [{config.v_min}, {config.v_max}]")
-    if math.hypot(ax, ay) > config.a_max:
-        reasons.append(f"ego acceleration {math.hypot(ax, ay)} above {config.a_max}")
-    return reasons
+    return infeasibility_reasons(scene, config)
 
 
 def is_feasible_at_start(scene: Scene, config: ProjectionConfig = ProjectionConfig()) -> bool:
@@ -164,8 +154,9 @@ def cruise_conflicts(scene: Scene, config: ProjectionConfig = ProjectionConfig()
     t = make_basis(basis_config).t
     obs = np.asarray(scene.obstacles, dtype=np.float64)
     vx = float(np.asarray(scene.ego, dtype=np.float64)[0])
-    dx = vx * t[None, :] - (obs[:, 0:1] + obs[:, 2:3] * t[None, :])
-    dy = -(obs[:, 1:2] + obs[:, 3:4] * t[None, :])
+    ox, oy = predict_obstacles(obs, t)
+    dx = vx * t[None, :] - ox
+    dy = -oy
     r2 = (dx / config.ellipse_a) ** 2 + (dy / config.ellipse_b) ** 2
     return np.any(r2 <= (1.0 + margin) ** 2, axis=1) & (np.asarray(scene.mask) > 0)
 

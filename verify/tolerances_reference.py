@@ -45,6 +45,11 @@ IPOPT_PASS_FRACTION = 0.9
 IPOPT_MAX_ITER = 3000
 IPOPT_MAX_WALL_TIME_S = 10.0
 
+# Central finite differences whose estimates at steps h and h/2 disagree by more than this
+# (relative to the gradient) do not resolve a derivative (kinks or chaos in the stencil);
+# tests/test_gradients.py and docs/make_convergence.py skip or flag them.
+FD_SPREAD_LIMIT = 1e-2
+
 # Independent behavioural QP (reference.qp_independent) against the JAX QP: relative
 # max-norm distance of xi, float64 (the QP is well conditioned once built in float64;
 # the float32 bound is diffproj.tolerances' qp_solution).

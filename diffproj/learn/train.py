@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..behaviour import clip_behaviour
 from ..config import PlannerConfig, _ConfigMixin, _f, _require
 from ..io import atomic_write_bytes, atomic_write_json
 from ..planner import Planner, positions
@@ -89,7 +90,11 @@ def _scenes(rows) -> Scene:
 
 
 def _project(planner: Planner, p, lam, scenes: Scene, unroll: int):
-    """Project a batch where every sample has its own scene; returns the ProjectionState."""
+    """Project a batch where every sample has its own scene; returns the ProjectionState.
+    The inputs are first clipped to their ranges (``behaviour.clip_behaviour``), exactly as
+    the learned planners clip them when driving."""
+    v_max, m = planner.config.projection.v_max, planner.config.behaviour.num_segments
+    p = jax.vmap(lambda pp, lanes: clip_behaviour(pp, lanes, v_max, m))(p, scenes.lanes)
     xi_star = jax.vmap(planner.qp.solve)(p, scenes.ego)
     return jax.vmap(lambda x, l, s: planner.solver.run(x, s, lam0=l, iterations=unroll))(xi_star, lam, scenes)
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .._linalg import kkt_matrix, refined_solve
+from .._linalg import equality_qp_maps
 from ..basis import make_basis
 from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, _ConfigMixin, _f
 from ..qp import _axis_cost, segment_matrix
@@ -29,7 +29,6 @@ from .base import ProjectionPlanner, StepContext
 def goal_qp_maps(basis_config: BasisConfig, behaviour_config: BehaviourConfig):
     """Per axis (goal column (n,), map from the equality right-hand side (n, me))."""
     basis = make_basis(basis_config)
-    n = basis.num_coefficients
     S = segment_matrix(basis.num_samples, behaviour_config.num_segments)
     maps = []
     for axis in ("x", "y"):
@@ -38,12 +37,9 @@ def goal_qp_maps(basis_config: BasisConfig, behaviour_config: BehaviourConfig):
             A = np.stack([basis.W[0], basis.Wd[0], basis.Wdd[0], basis.Wd[-1], basis.Wdd[-1]])
         else:  # y(0), yd(0), ydd(0), yd(T), y(T), ydd(T)
             A = np.stack([basis.W[0], basis.Wd[0], basis.Wdd[0], basis.Wd[-1], basis.W[-1], basis.Wdd[-1]])
-        me = A.shape[0]
-        rhs = np.zeros((n + me, 1 + me))
-        rhs[:n, 0] = -L @ np.ones(S.shape[1])  # the same set point in every segment
-        rhs[n:, 1:] = np.eye(me)
-        X = refined_solve(kkt_matrix(Q, A), rhs)
-        maps.append((X[:n, 0], X[:n, 1:]))
+        goal = (-L @ np.ones(S.shape[1]))[:, None]  # the same set point in every segment
+        C_goal, C_b, _, _ = equality_qp_maps(Q, A, goal)
+        maps.append((C_goal[:, 0], C_b))
     return maps
 
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..behaviour import default_grid
+from ..behaviour import clip_behaviour, default_grid
 from ..config import PlannerConfig, _ConfigMixin, _f
 from ..planner import Planner
 from ..scene import Scene, validate_scene
@@ -53,18 +53,15 @@ class CEMPlanner(MotionPlanner):
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
         validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
         m = self.config.behaviour.num_segments
-        p = default_grid(scene, self.batch, config=self.config.behaviour)
-        p[:, :m] = np.clip(p[:, :m], 0.0, self.config.projection.v_max)
+        v_max = self.config.projection.v_max
+        p = clip_behaviour(default_grid(scene, self.batch, config=self.config.behaviour), scene.lanes, v_max, m)
         rng = np.random.default_rng([self.seed, context.step])
         scene_d = Scene(*(np.asarray(a, self.dtype) for a in scene))
         best = None
         mean, std = p.mean(axis=0), p.std(axis=0)
-        lower, upper = (float(v) for v in np.asarray(scene.lanes))
         for r in range(self.cem.rounds):
             if r > 0:
-                p = mean + std * rng.standard_normal((p.shape[0], p.shape[1]))
-                p[:, :m] = np.clip(p[:, :m], 0.0, self.config.projection.v_max)
-                p[:, m:] = np.clip(p[:, m:], lower, upper)
+                p = clip_behaviour(mean + std * rng.standard_normal((p.shape[0], p.shape[1])), scene.lanes, v_max, m)
             xi, lam, total, cost = jax.device_get(_round(self.planner, scene_d, jnp.asarray(p, self.dtype)))
             cost = np.where(np.isfinite(cost), cost, np.inf)
             order = np.argsort(cost, kind="stable")

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ..behaviour import default_grid
+from ..behaviour import clip_behaviour, default_grid
 from ..config import PlannerConfig, _ConfigMixin, _f
 from ..scene import Scene
 from .base import ProjectionPlanner, StepContext
@@ -34,8 +34,7 @@ class GridPlanner(ProjectionPlanner):
 
     def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
         p = default_grid(scene, self.batch, speed_span=self.speed_span, config=self.config.behaviour)
-        p[:, : self.config.behaviour.num_segments] = np.clip(
-            p[:, : self.config.behaviour.num_segments], 0.0, self.config.projection.v_max)
+        p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
         return np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64)))
 
     def describe(self) -> dict[str, Any]:

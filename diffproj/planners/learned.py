@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..behaviour import clip_behaviour
 from ..config import PlannerConfig
 from ..scene import Scene, to_observation
 from .base import ProjectionPlanner, StepContext
@@ -76,10 +77,7 @@ class SupervisedPlanner(_LearnedPlanner):
         """QP anchors for inputs p (B, 2m); speeds are clipped to [0, v_max] and offsets to
         the lane bounds, the ranges every hand-made sampler uses (unclipped MLP samples put
         the ego on the road edge: 7 of 10 episodes off-road at density 1.5)."""
-        m = self.config.behaviour.num_segments
-        lower, upper = (float(v) for v in np.asarray(scene.lanes))
-        p[:, :m] = np.clip(p[:, :m], 0.0, self.config.projection.v_max)
-        p[:, m:] = np.clip(p[:, m:], lower, upper)
+        p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
         xi_star = np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64)))
         return xi_star, lam
 

@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from ..basis import make_basis
+from ..basis import evaluate_axes, make_basis
+from ..obstacles import predict_obstacles
 from ..config import PlannerConfig, _ConfigMixin, _f
 from ..projection import ProjectionSolver
 from ..qp import qp_matrices
@@ -92,16 +93,13 @@ class _Core(eqx.Module):
     def cost(self, xi, scene: Scene):
         """(cost (S,), discounted constraint penalty (S,)) of samples xi (S, 2n)."""
         cfg, proj = self.cfg, self.solver.config
-        n = self.W.shape[1]
-        cx, cy = xi[..., :n], xi[..., n:]
-        x, y = cx @ self.W.T, cy @ self.W.T
-        xd, yd = cx @ self.Wd.T, cy @ self.Wd.T
-        xdd, ydd = cx @ self.Wdd.T, cy @ self.Wdd.T
+        x, y = evaluate_axes(xi, self.W)
+        xd, yd = evaluate_axes(xi, self.Wd)
+        xdd, ydd = evaluate_axes(xi, self.Wdd)
         t = self.t
         w = self.discount / jnp.sum(self.discount)  # (num,) sums to 1
         # obstacles: penetration depth 1 - r of the normalised ellipse distance, at every sample
-        ox = scene.obstacles[:, 0][:, None] + scene.obstacles[:, 2][:, None] * t[None, :]  # (K, num)
-        oy = scene.obstacles[:, 1][:, None] + scene.obstacles[:, 3][:, None] * t[None, :]
+        ox, oy = predict_obstacles(scene.obstacles, t)  # (K, num)
         dx = (x[:, None, :] - ox[None]) / proj.ellipse_a
         dy = (y[:, None, :] - oy[None]) / proj.ellipse_b
         r = jnp.sqrt(dx * dx + dy * dy + 1e-12)

@@ -11,8 +11,8 @@ import functools
 
 import numpy as np
 
-from .._linalg import kkt_matrix, refined_solve
-from ..basis import make_basis
+from .._linalg import equality_qp_maps
+from ..basis import evaluate_axes, make_basis
 from ..config import BasisConfig, BehaviourConfig
 from ..qp import equality_rhs, qp_matrices
 
@@ -29,12 +29,8 @@ def _fit_maps(basis_config: BasisConfig, behaviour_config: BehaviourConfig):
     maps = []
     for rows in (slice(0, nx), slice(nx, mats.A.shape[0])):
         A = mats.A[rows][:, :n] if rows.start == 0 else mats.A[rows][:, n:]
-        me = A.shape[0]
-        rhs = np.zeros((n + me, W.shape[0] + me))
-        rhs[:n, : W.shape[0]] = 2.0 * W.T
-        rhs[n:, W.shape[0]:] = np.eye(me)
-        X = refined_solve(kkt_matrix(H, A), rhs)
-        maps.append((X[:n, : W.shape[0]], X[:n, W.shape[0]:]))
+        C_xy, C_b, _, _ = equality_qp_maps(H, A, 2.0 * W.T)  # least squares ||W c - xy||^2
+        maps.append((C_xy, C_b))
     return maps
 
 
@@ -54,14 +50,13 @@ def shift_plan(xi, dt: float, displacement, ego, basis_config: BasisConfig = Bas
     """The plan ``xi`` advanced by ``dt`` s, seen from an ego that moved by ``displacement`` (2,) m."""
     xi = np.asarray(xi, dtype=np.float64)
     basis = make_basis(basis_config)
-    n = basis.num_coefficients
     t = basis.t + dt
     inside = np.minimum(t, basis.horizon)
     b0, b1, _ = basis.evaluate(inside)
     e0, e1, _ = (m[0] for m in basis.evaluate(np.array([basis.horizon])))
-    cx, cy = xi[:n], xi[n:]
     extra = np.maximum(t - basis.horizon, 0.0)
-    x = b0 @ cx + extra * (e1 @ cx)
-    y = b0 @ cy + extra * (e1 @ cy)
+    (x0, y0), (x_end, y_end) = evaluate_axes(xi, b0), evaluate_axes(xi, e1)
+    x = x0 + extra * x_end
+    y = y0 + extra * y_end
     xy = np.stack([x, y], axis=1) - np.asarray(displacement, dtype=np.float64)[None, :]
     return fit_positions(xy, ego, basis_config, behaviour_config)

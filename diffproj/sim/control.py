@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..basis import make_basis
+from ..basis import evaluate_axes, make_basis
 from ..config import BasisConfig
 
 
@@ -34,11 +34,8 @@ class Command(NamedTuple):
 def plan_state(xi, t: float, basis_config: BasisConfig = BasisConfig()):
     """(position (2,), velocity (2,), acceleration (2,)) of the plan at time t (s)."""
     xi = np.asarray(xi, dtype=np.float64)
-    basis = make_basis(basis_config)
-    n = basis.num_coefficients
-    b0, b1, b2 = (m[0] for m in basis.evaluate(np.array([t])))
-    cx, cy = xi[:n], xi[n:]
-    return (np.array([b0 @ cx, b0 @ cy]), np.array([b1 @ cx, b1 @ cy]), np.array([b2 @ cx, b2 @ cy]))
+    rows = (m[0] for m in make_basis(basis_config).evaluate(np.array([t])))
+    return tuple(np.array(evaluate_axes(xi, row)) for row in rows)
 
 
 def _solve_beta(target: float, c: float) -> float:

@@ -19,8 +19,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..basis import evaluate_axes
 from ..basis import make_basis as _make_basis
 from ..config import PlannerConfig
+from ..obstacles import predict_obstacles
 
 make_basis = functools.lru_cache(maxsize=8)(_make_basis)
 
@@ -35,8 +37,7 @@ def residual_norms(pos, vel, acc, scene, proj, t) -> tuple[float, float, float, 
     (2, num) at times t (num,) s, as the projection defines them (ProjectionConfig ``proj``)."""
     obs = np.asarray(scene.obstacles, dtype=np.float64)
     mask = np.asarray(scene.mask, dtype=np.float64) > 0
-    ox = obs[:, 0:1] + obs[:, 2:3] * t[None, :]
-    oy = obs[:, 1:2] + obs[:, 3:4] * t[None, :]
+    ox, oy = predict_obstacles(obs, t)
     wc, ws = pos[0][None, :] - ox, pos[1][None, :] - oy
     r = np.hypot(wc / proj.ellipse_a, ws / proj.ellipse_b)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -62,10 +63,9 @@ def _score(pos, vel, acc, scene, config: PlannerConfig, t) -> Scored:
 def score_plan(xi, scene, config: PlannerConfig) -> Scored:
     """Meta-cost of trajectory coefficients xi (2n,) in ``scene``."""
     basis = make_basis(config.basis)
-    n = basis.num_coefficients
     xi = np.asarray(xi, dtype=np.float64)
-    c = np.stack([xi[:n], xi[n:]])
-    return _score(c @ basis.W.T, c @ basis.Wd.T, c @ basis.Wdd.T, scene, config, basis.t)
+    pos, vel, acc = (np.stack(evaluate_axes(xi, M)) for M in (basis.W, basis.Wd, basis.Wdd))
+    return _score(pos, vel, acc, scene, config, basis.t)
 
 
 def brake_samples(scene, a_max: float, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
