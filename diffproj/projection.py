@@ -74,6 +74,7 @@ from .constraints import (
     safe_norm,
     velocity_residual,
 )
+from .obstacles import predict_obstacles  # noqa: F401  (re-exported: diffproj.projection.predict_obstacles)
 from .polish import solve_inequality_qp
 from .qp import BehaviouralQP, qp_matrices
 from .scene import Scene
@@ -676,13 +677,6 @@ class ProjectionSolver(eqx.Module):
                                        jnp.arange(steps, dtype=jnp.int32))
         c, res, obj, polished, k, gap = best
         return PolishResult(xi=c, residual=res, objective=obj, polished=polished, steps=k, qp_gap=gap)
-
-
-def predict_obstacles(obstacles, t):
-    """Constant-velocity centres (x_o, y_o), each (K, num), for obstacles (K, 4) [x, y, vx, vy]
-    (m, m/s) at times t (num,) in s."""
-    return (obstacles[:, 0:1] + obstacles[:, 2:3] * t[None, :],
-            obstacles[:, 1:2] + obstacles[:, 3:4] * t[None, :])
 
 
 def _scan(step, carry, length: int, checkpoint: bool):

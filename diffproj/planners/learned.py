@@ -11,25 +11,26 @@ drive with the same projection at inference, so only the training differs.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..behaviour import clip_behaviour
 from ..config import PlannerConfig
 from ..scene import Scene, to_observation
 from .base import ProjectionPlanner, StepContext
 
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "data" / "weights"
 
+class LearnedModel(NamedTuple):
+    """A trained network as the learned planners take it (``diffproj.learn.weights.
+    load_planner_model`` reads one from disk): planners/ never imports learn/."""
 
-def shipped_weights(name: str) -> Path:
-    """Path of the CPU-preset weights shipped for planner ``name``."""
-    kind = "cvae" if name.startswith("supervised") else "mlp"
-    suffix = "-noproj" if name.endswith("-noproj") else ""
-    return WEIGHTS_DIR / f"{kind}{suffix}-cpu.eqx"
+    network: Any  # CVAE (decode(z, obs) -> (p, lam)) or BehaviourMLP (obs -> (p, lam))
+    meta: dict  # the weights' .json description (kind, model config, sha256, ...)
+    path: Path  # the .eqx file it came from
 
 
 @eqx.filter_jit
@@ -45,15 +46,14 @@ def _mean(model, obs):
 class _LearnedPlanner(ProjectionPlanner):
     kind = "cvae"
 
-    def __init__(self, config: PlannerConfig, batch: int, *, dtype: str = "float32",
-                 weights: str | Path | None = None, name: str | None = None) -> None:
+    def __init__(self, config: PlannerConfig, batch: int, *, model: LearnedModel, dtype: str = "float32",
+                 name: str | None = None) -> None:
         super().__init__(config, batch, dtype=dtype)
-        from ..learn.weights import load_weights
-
         if name is not None:
             self.name = name
-        self.weights_path = Path(weights) if weights is not None else shipped_weights(self.name)
-        self.model, self.weights_meta = load_weights(self.weights_path, self.kind)
+        if model.meta.get("kind") != self.kind:
+            raise ValueError(f"planner {self.name!r} needs a {self.kind!r} network, got {model.meta.get('kind')!r}")
+        self.model, self.weights_meta, self.weights_path = model.network, model.meta, Path(model.path)
 
     def _key(self, context: StepContext):
         return jax.random.fold_in(jax.random.PRNGKey(self.seed), context.step)
@@ -77,10 +77,7 @@ class SupervisedPlanner(_LearnedPlanner):
         """QP anchors for inputs p (B, 2m); speeds are clipped to [0, v_max] and offsets to
         the lane bounds, the ranges every hand-made sampler uses (unclipped MLP samples put
         the ego on the road edge: 7 of 10 episodes off-road at density 1.5)."""
-        m = self.config.behaviour.num_segments
-        lower, upper = (float(v) for v in np.asarray(scene.lanes))
-        p[:, :m] = np.clip(p[:, :m], 0.0, self.config.projection.v_max)
-        p[:, m:] = np.clip(p[:, m:], lower, upper)
+        p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
         xi_star = np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64)))
         return xi_star, lam
 
