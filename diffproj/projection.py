@@ -163,7 +163,8 @@ class SolveStatus(enum.IntEnum):
 class SolveResult(NamedTuple):
     """Result of ``solve``: xi, lam, dual as in ProjectionState; residual (Residuals of xi);
     iterations () int32 used; status () int32 (SolveStatus); step () relative size of the
-    last step ||xi_k - xi_{k-1}|| / max(1, ||xi_k||)."""
+    last step ||xi_k - xi_{k-1}|| / max(1, ||xi_k||); polished () bool, whether xi comes
+    from ``polish`` (``solve(..., polish=True)``)."""
 
     xi: jax.Array
     lam: jax.Array
@@ -172,6 +173,7 @@ class SolveResult(NamedTuple):
     iterations: jax.Array
     status: jax.Array
     step: jax.Array
+    polished: jax.Array | bool = False
 
 
 class PolishResult(NamedTuple):
@@ -491,11 +493,14 @@ class ProjectionSolver(eqx.Module):
 
     def solve(self, xi_star, scene: Scene, *, tol: float | None = None, step_tol: float | None = None,
               max_iterations: int | None = None, xi0=None, duals: Duals | None = None,
-              lam=None) -> SolveResult:
+              lam=None, polish: bool = False) -> SolveResult:
         """Iterate until the violation c_res <= ``tol`` and the relative step <= ``step_tol``
         (defaults: diffproj.tolerances for the dtype), or ``max_iterations`` (default
         3 x config.iterations). The penalty ramp spans ``config.iterations``. Under vmap
-        every sample stops on its own (finished samples are frozen)."""
+        every sample stops on its own (finished samples are frozen). With ``polish``, the
+        answer is then refined by ``polish`` (float64 recommended); the status becomes
+        CONVERGED when the polished answer meets ``tol``. ``dual`` and ``lam`` stay those
+        of the ADMM iterate."""
         from .tolerances import tolerances_for
 
         xi_star = self._float(xi_star)
@@ -531,9 +536,14 @@ class ProjectionSolver(eqx.Module):
         status = jnp.where(status < 0, int(SolveStatus.ITERATION_LIMIT), status).astype(jnp.int32)
         _, _, pos, vel, acc = self._blocks(c)
         lam_out = self._coefficient_multiplier(y, prob, dtype)
-        return SolveResult(xi=c.reshape(-1), lam=lam_out.reshape(-1), dual=y,
-                           residual=self._violation(pos, vel, acc, prob), iterations=k, status=status,
-                           step=step)
+        residual = self._violation(pos, vel, acc, prob)
+        xi_out, polished = c.reshape(-1), jnp.asarray(False)
+        if polish:
+            refined = self.polish(xi_star, scene, xi_out, tol=tol)
+            xi_out, residual, polished = refined.xi, refined.residual, refined.polished
+            status = jnp.where(residual.total <= tol, int(SolveStatus.CONVERGED), status).astype(jnp.int32)
+        return SolveResult(xi=xi_out, lam=lam_out.reshape(-1), dual=y, residual=residual, iterations=k,
+                           status=status, step=step, polished=polished)
 
     # ---------------------------------------------------------------- polish
     def _half_planes(self, z, prob: _Problem, frame):
@@ -593,9 +603,12 @@ class ProjectionSolver(eqx.Module):
         (diffproj/polish.py, ``qp_iterations`` Newton steps). Obstacle half-planes lie in
         the feasible set, so a feasible start stays collision-free and the objective does
         not increase; at a fixed point the QP's KKT conditions are those of the projection.
-        Returns the best of the input and the iterates: feasible (c_res <= ``tol``, default
-        ``tolerances.projection_residual``) before infeasible, then the lower objective
-        (feasible) or the lower c_res (infeasible). Meant for float64 verification and for
+        Returns the best of the input and the iterates, ranked first by feasibility
+        (c_res <= 1e-3 ``tol``, then <= ``tol``, default ``tolerances.projection_residual``,
+        then the rest), then by recency (first tier), the lower objective (second) or the lower
+        c_res (third).
+        The strict first tier matters: a point that violates a bound by 1e-4 can have a lower
+        objective than the KKT point, and must not win over it. Meant for float64 verification and for
         users who need an exact answer; the planners do not call it."""
         from .tolerances import tolerances_for
 
@@ -624,9 +637,16 @@ class ProjectionSolver(eqx.Module):
             res = self._violation(pos, vel, acc, prob)
             return res, 0.5 * jnp.sum((c - xi_star) ** 2)
 
+        def tier(res):
+            # 0: feasible to 1e-3 tol (the polished iterates' level), 1: within tol, 2: not
+            return jnp.where(res.total <= 1e-3 * tol, 0, jnp.where(res.total <= tol, 1, 2))
+
         def better(res_a, obj_a, res_b, obj_b):
-            fa, fb = res_a.total <= tol, res_b.total <= tol
-            return (fa & ~fb) | ((fa == fb) & jnp.where(fa, obj_a < obj_b, res_a.total < res_b.total))
+            ta, tb = tier(res_a), tier(res_b)
+            # (a is the newer point) in tier 0 the newer iterate wins: the sequence converges
+            # to the KKT point, and an earlier one that is 1e-7 infeasible may have a lower objective
+            same = jnp.where(ta == 0, True, jnp.where(ta == 1, obj_a < obj_b, res_a.total < res_b.total))
+            return (ta < tb) | ((ta == tb) & same)
 
         xi = jnp.asarray(xi, dtype).reshape(-1)
         res0, obj0 = score(xi)

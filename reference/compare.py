@@ -11,7 +11,9 @@ each of its behavioural inputs:
     solver's answer. The "multi-start reference" objective is the lower of the two
     successful solves; cold-only numbers are reported too.
 
-The solver under test is ``--solver NAME`` (``diffproj``, the default, or ``paper``) or
+The solver under test is ``--solver NAME`` (``diffproj-polish``, the default: the fixed
+ADMM iterations then ``ProjectionSolver.polish``; ``diffproj``, ADMM only; ``diffproj-solve``;
+``paper``) or
 ``--solver module:function`` following the protocol of reference/solvers.py
 (docs/solver-plugins.md). Criteria (verify/tolerances_reference.py, diffproj/tolerances.py):
   * headline: among the obstacle samples Ipopt solved, the fraction where the solver
@@ -95,10 +97,10 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
     from .qp import solve_qp_reference
     from .qp_independent import qp_cost, solve_qp_independent
     from .socp import solve_projection_socp
-    from .solvers import diffproj_solver
+    from .solvers import diffproj_polish_solver
 
     config = config or ProjectionConfig(iterations=iterations)
-    solver = solver or diffproj_solver
+    solver = solver or diffproj_polish_solver
     tol = tolerances_for(dtype)
     qp = BehaviouralQP()
     p_np = _behaviours_for(spec, samples, seed)
@@ -384,8 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenes", help=f"scene file ({SCENE_DOC}); default: the built-in suite")
     ap.add_argument("--json", help="append one JSON Lines record per scene to this file, and write the "
                                    "summary to FILE.summary.json at the end")
-    ap.add_argument("--solver", default="diffproj",
-                    help="solver under test: diffproj (default), paper, or module:function (docs/solver-plugins.md)")
+    ap.add_argument("--solver", default="diffproj-polish",
+                    help="solver under test: diffproj-polish (default: ADMM then polish), diffproj (ADMM only), "
+                         "diffproj-solve, paper, or module:function (docs/solver-plugins.md)")
     ap.add_argument("--iterations", type=int_at_least(1), default=1000,
                     help="projection iterations, >= 1 (default 1000: the obstacle-free tolerance needs them)")
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float64")

@@ -104,6 +104,33 @@ def diffproj_solve_solver(xi_star, scene, iterations, config):
     return np.asarray(xi), np.asarray(res)
 
 
+@functools.lru_cache(maxsize=16)
+def _diffproj_polish_fn(config, iterations: int):
+    import jax
+
+    from diffproj.projection import ProjectionSolver, project_batch
+
+    solver = ProjectionSolver(config)
+
+    def run(xi_star, scene):
+        state = project_batch(solver, xi_star, scene, iterations=iterations)
+        out = jax.vmap(lambda x, xi: solver.polish(x, scene, xi))(xi_star, state.xi)
+        return out.xi, out.residual.total
+
+    return jax.jit(run)
+
+
+def diffproj_polish_solver(xi_star, scene, iterations, config):
+    """The batched projection (``iterations`` fixed ADMM iterations, as ``diffproj``) followed
+    by ``ProjectionSolver.polish``: sequential convex steps with exact interior-point QPs
+    that end at a KKT point near the ADMM answer. The default of ``reference.compare``."""
+    import jax.numpy as jnp
+
+    xi_star = jnp.asarray(xi_star)
+    xi, res = _diffproj_polish_fn(config, int(iterations))(xi_star, scene.astype(xi_star.dtype))
+    return np.asarray(xi), np.asarray(res)
+
+
 def paper_solver(xi_star, scene, iterations, config):
     """The paper's fixed-point iteration (reference/paper.py), NumPy float64."""
     from .paper import paper_projection
@@ -114,6 +141,7 @@ def paper_solver(xi_star, scene, iterations, config):
 
 #: name -> solver; adding a built-in plug-in is one line here
 SOLVERS: dict[str, Solver] = {
+    "diffproj-polish": diffproj_polish_solver,
     "diffproj": diffproj_solver,
     "diffproj-solve": diffproj_solve_solver,
     "paper": paper_solver,

@@ -63,7 +63,8 @@ def load_stored(path: Path | str = STORED) -> StoredSuite:
 
 def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(objective (S,), c_res (S,), iterations (S,)) of the JAX projection, float64.
-    ``mode``: "run" (config.iterations fixed) or "solve" (stops on tolerance, cap 3x)."""
+    ``mode``: "run" (config.iterations fixed), "polish" (run, then ``polish``: compare's
+    default solver) or "solve" (stops on tolerance, cap 3x)."""
     import jax
     import jax.numpy as jnp
 
@@ -77,9 +78,11 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> tuple[np.
                                                for sp in suite.specs])[suite.scene_index]) for f in Scene._fields])
         p = jnp.asarray(suite.behaviour)
         xs = jax.vmap(lambda pp, e: BehaviouralQP().solve(pp, e))(p, scenes.ego)
-        if mode == "run":
+        if mode in ("run", "polish"):
             out = jax.jit(jax.vmap(lambda x, s: solver.run(x, s)))(xs, scenes)
             its = np.full(len(p), config.iterations)
+            if mode == "polish":
+                out = jax.jit(jax.vmap(solver.polish))(xs, scenes, out.xi)
         else:
             out = jax.jit(jax.vmap(lambda x, s: solver.solve(x, s)))(xs, scenes)
             its = np.asarray(out.iterations)

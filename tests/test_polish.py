@@ -1,0 +1,149 @@
+"""The polish step: its interior-point QP against Clarabel, and ``ProjectionSolver.polish``
+against the KKT conditions of the projection problem (verify.kkt)."""
+
+import cvxpy as cp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffproj.config import ProjectionConfig
+from diffproj.polish import cholesky_solve, solve_inequality_qp
+from diffproj.projection import ProjectionSolver, SolveStatus
+from diffproj.qp import BehaviouralQP
+from diffproj.scene import make_scene
+from diffproj.tolerances import tolerances_for
+from verify.kkt import projection_constraints, projection_kkt_residual
+
+TOL64 = tolerances_for("float64")
+# KKT stationarity (relative, verify.kkt) that a polished answer must reach; the ADMM answers
+# converged to c_res <= 1e-3 reach a median of 0.016 and a max of 0.55 (tests/test_reference.py).
+POLISHED_KKT_STATIONARITY = 1e-4
+
+
+def _random_qp(rng, r, m, shift):
+    A = rng.normal(size=(r, r))
+    H = A @ A.T / r + np.eye(r)
+    return H, rng.normal(size=r) * 3, rng.normal(size=(m, r)), rng.uniform(0.1, 2.0, m) - shift
+
+
+def _clarabel(H, g, G, h, penalty):
+    r, m = G.shape[1], G.shape[0]
+    z, t = cp.Variable(r), cp.Variable(m)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, H) + g @ z + penalty * cp.sum(t)), [G @ z <= h + t, t >= 0])
+    prob.solve(solver="CLARABEL")
+    return z.value, t.value
+
+
+def test_cholesky_solve_matches_numpy(x64):
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(9, 9))
+    M, b = A @ A.T + 0.1 * np.eye(9), rng.normal(size=9)
+    got = np.asarray(cholesky_solve(jnp.asarray(M), jnp.asarray(b)))
+    np.testing.assert_allclose(got, np.linalg.solve(M, b), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("shift", [0.0, 3.0], ids=["feasible", "elastic"])
+def test_interior_point_qp_matches_clarabel(x64, shift):
+    """Feasible QPs are solved exactly (t = 0); infeasible ones at their exact-penalty optimum."""
+    rng = np.random.default_rng(1)
+    solve = jax.jit(lambda H, g, G, h: solve_inequality_qp(H, g, G, h, jnp.zeros(H.shape[0]), penalty=50.0,
+                                                           iterations=40))
+    for _ in range(3):
+        H, g, G, h = _random_qp(rng, 6, 60, shift)
+        z_ref, t_ref = _clarabel(H, g, G, h, 50.0)
+        sol = solve(*map(jnp.asarray, (H, g, G, h)))
+        assert np.max(np.abs(np.asarray(sol.z) - z_ref)) <= 1e-6 * max(1.0, np.max(np.abs(z_ref)))
+        assert abs(float(jnp.sum(sol.elastic)) - float(np.sum(t_ref))) <= 1e-6 * max(1.0, float(np.sum(t_ref)))
+        if shift == 0.0:
+            assert float(jnp.sum(sol.elastic)) <= 1e-8
+        assert float(jnp.min(sol.multiplier)) >= 0.0
+
+
+SCENES = [
+    make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)]),
+    make_scene(lanes=(-7.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0),
+               obstacles=[(20.0, 0.0, 9.0, 0.0), (30.0, 3.5, 11.0, 0.0)]),
+    make_scene(lanes=(-7.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0),
+               obstacles=[(18.0, 4.0, 11.0, 0.0), (-12.5, 0.0, 10.8, 0.0), (35.0, -3.5, 9.0, 0.0)]),
+]
+
+
+@pytest.fixture(scope="module")
+def polished_cases():
+    """Per scene 3 anchors: the ADMM answer after 300 iterations and its polish (float64)."""
+    with jax.enable_x64(True):
+        cfg = ProjectionConfig(iterations=300)
+        solver = ProjectionSolver(cfg)
+        rng = np.random.default_rng(4)
+        run = jax.jit(jax.vmap(lambda x, s: solver.run(x, s).xi, in_axes=(0, None)))
+        polish = jax.jit(jax.vmap(solver.polish, in_axes=(0, None, 0)))
+        cases = []
+        for scene in SCENES:
+            p = np.concatenate([rng.uniform(8.0, 22.0, (3, 4)), rng.uniform(-4.0, 4.0, (3, 4))], axis=1)
+            xs = jax.vmap(lambda pp: BehaviouralQP().solve(pp, jnp.asarray(scene.ego)))(jnp.asarray(p))
+            admm = run(xs, scene)
+            out = polish(xs, scene, admm)
+            for i in range(3):
+                cases.append(dict(scene=scene, cfg=cfg, xi_star=np.asarray(xs[i]), admm=np.asarray(admm[i]),
+                                  xi=np.asarray(out.xi[i]), residual=float(out.residual.total[i]),
+                                  objective=float(out.objective[i]), polished=bool(out.polished[i])))
+        return cases
+
+
+def _objective(xi, xi_star):
+    return 0.5 * float(np.sum((np.asarray(xi) - np.asarray(xi_star)) ** 2))
+
+
+def test_polish_never_returns_a_worse_point(polished_cases):
+    for c in polished_cases:
+        res_in = float(ProjectionSolver(c["cfg"]).residuals(jnp.asarray(c["admm"]), c["scene"]).total)
+        if res_in <= TOL64.projection_residual:
+            assert c["residual"] <= TOL64.projection_residual
+            assert c["objective"] <= _objective(c["admm"], c["xi_star"]) * (1 + 1e-12)
+        else:
+            assert c["residual"] <= res_in
+        assert c["objective"] == pytest.approx(_objective(c["xi"], c["xi_star"]), rel=1e-12)
+
+
+def test_polished_answers_are_feasible_kkt_points(polished_cases):
+    """Every polished answer is feasible and meets KKT stationarity with right-signed
+    multipliers, far below the level the ADMM answers reach."""
+    assert all(c["polished"] for c in polished_cases)
+    for c in polished_cases:
+        assert c["residual"] <= TOL64.projection_residual
+        assert projection_constraints(c["xi"], c["scene"], c["cfg"]).max_violation <= 1e-6
+        kkt = projection_kkt_residual(c["xi"], c["xi_star"], c["scene"], c["cfg"], active_tol=1e-6)
+        assert kkt["stationarity"] <= POLISHED_KKT_STATIONARITY, kkt
+        assert kkt["dual"] <= POLISHED_KKT_STATIONARITY, kkt
+
+
+def test_polish_lowers_the_objective_of_converged_admm_answers(polished_cases):
+    gains = [_objective(c["admm"], c["xi_star"]) - c["objective"] for c in polished_cases]
+    assert min(gains) >= 0.0
+    assert max(gains) > 0.0  # it does something: the ADMM answers are not yet optimal
+
+
+def test_solve_with_polish_reports_converged(x64):
+    scene = SCENES[0]
+    solver = ProjectionSolver(ProjectionConfig(iterations=200))
+    xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4), jnp.asarray(scene.ego))
+    out = jax.jit(lambda x: solver.solve(x, scene, max_iterations=200, polish=True))(xs)
+    assert int(out.status) == int(SolveStatus.CONVERGED)
+    assert bool(out.polished)
+    assert float(out.residual.total) <= TOL64.projection_residual
+    plain = solver.solve(xs, scene, max_iterations=200)
+    assert not bool(plain.polished)
+    assert _objective(out.xi, xs) <= _objective(plain.xi, xs) * (1 + 1e-12)
+
+
+def test_polish_keeps_float32_and_stays_finite():
+    scene = SCENES[1]
+    solver = ProjectionSolver(ProjectionConfig(iterations=100))
+    xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4, jnp.float32), jnp.asarray(scene.ego, jnp.float32))
+    admm = solver.run(xs, scene).xi
+    out = jax.jit(lambda x, xi: solver.polish(x, scene, xi, steps=4))(xs, admm)
+    assert out.xi.dtype == jnp.float32
+    assert bool(jnp.all(jnp.isfinite(out.xi)))
+    # the rule "never worse than the input" holds in float32 too
+    assert float(out.residual.total) <= float(solver.residuals(admm, scene).total) + 1e-6
