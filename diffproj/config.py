@@ -136,6 +136,9 @@ class ProjectionConfig(_ConfigMixin):
     rho_growth: tuple = _f((0.01, 100.0), "-", "(start, end) factor on all four penalties: grows "
                            "geometrically from start to end over the run's iterations, then stays; "
                            "equal values keep rho fixed")
+    history: bool = _f(True, "-", "record the violation of every iterate (False: of the final "
+                       "iterate only, which saves a full constraint pass per iteration: planner mode)")
+
     def __post_init__(self) -> None:
         cls = type(self)
         _require(isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 64, cls,
@@ -153,6 +156,7 @@ class ProjectionConfig(_ConfigMixin):
                  f"must be an integer >= 0, got {self.iterations!r}")
         _require(isinstance(self.checkpoint, bool), cls, "checkpoint",
                  f"must be a bool, got {self.checkpoint!r}")
+        _require(isinstance(self.history, bool), cls, "history", f"must be a bool, got {self.history!r}")
         if isinstance(self.rho_growth, list):
             object.__setattr__(self, "rho_growth", tuple(self.rho_growth))
         _require(isinstance(self.rho_growth, tuple) and len(self.rho_growth) == 2 and all(

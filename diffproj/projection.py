@@ -131,7 +131,8 @@ class ProjectionState(NamedTuple):
     lam: (2n,) coefficient-space multipliers -F^T y (warm start for a next run);
     history: Residuals with fields (N + 1,): entry k is the constraint violation
       ||F xi_k - Pi_C(F xi_k)|| of iterate k per constraint type (0 = the start, e.g. the QP
-      output; N = the returned xi);
+      output; N = the returned xi); with ``ProjectionConfig.history=False`` only the last
+      entry, fields (1,);
     dual: the ADMM duals (exact warm start);
     state: the SolverState to continue from.
     """
@@ -144,6 +145,7 @@ class ProjectionState(NamedTuple):
 
     @property
     def iterations(self) -> int:
+        """Iterations recorded in ``history`` (0 without history; ``state.iteration`` counts)."""
         return self.history.obstacle.shape[-1] - 1
 
     @property
@@ -476,17 +478,23 @@ class ProjectionSolver(eqx.Module):
             state = self.init(xi_star, scene, xi0=xi0, duals=dual0, lam=lam0, ramp=num_iter)
         prob = self._problem(xi_star, scene)
 
+        record = self.config.history
+
         def body(carry, _):
             c, y, k = carry
             s = self.penalty_factor(k, state.ramp, dtype)
             c1, y1, norms = self._iterate(prob, c, y, s)
-            return (c1, y1, k + 1), norms
+            # without history the norms are unused and the scan drops their computation
+            return (c1, y1, k + 1), (norms if record else None)
 
         c0 = state.xi.reshape(2, -1).astype(dtype)
         (c, y, k), hist = _scan(body, (c0, state.dual, state.iteration), num_iter, self.config.checkpoint)
         _, _, pos, vel, acc = self._blocks(c)
         final = self._violation(pos, vel, acc, prob)
-        history = Residuals(*(jnp.concatenate([h, f[None]]) for h, f in zip(hist, final)))
+        if record:
+            history = Residuals(*(jnp.concatenate([h, f[None]]) for h, f in zip(hist, final)))
+        else:
+            history = Residuals(*(f[None] for f in final))
         lam = self._coefficient_multiplier(y, prob, dtype)
         out = SolverState(c.reshape(-1), y, k, state.ramp)
         return ProjectionState(xi=out.xi, lam=lam.reshape(-1), history=history, dual=y, state=out)

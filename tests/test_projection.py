@@ -185,6 +185,23 @@ def test_chunked_batch_equals_unchunked(x64, dense_scene, rng):
     np.testing.assert_allclose(parts.history.total, whole.history.total, rtol=1e-10, atol=1e-10)
 
 
+def test_planner_mode_without_history_gives_the_same_answer(dense_scene, rng):
+    """history=False keeps only the final violation; the iterate, duals and final residual
+    are those of the full-history run (float32, jit and vmap as the planners use it)."""
+    from .conftest import random_behaviours
+
+    p = random_behaviours(rng, 8, lanes=(-7, 7)).astype(np.float32)
+    xs = BehaviouralQP().solve(jnp.asarray(p), jnp.asarray(dense_scene.ego, jnp.float32))
+    run = jax.jit(lambda x, solver: project_batch(solver, x, dense_scene), static_argnums=1)
+    full = run(xs, ProjectionSolver(ProjectionConfig(iterations=20)))
+    lean = run(xs, ProjectionSolver(ProjectionConfig(iterations=20, history=False)))
+    assert lean.history.total.shape == (8, 1) and full.history.total.shape == (8, 21)
+    assert lean.xi.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(lean.xi), np.asarray(full.xi))
+    np.testing.assert_array_equal(np.asarray(lean.residual.total), np.asarray(full.residual.total))
+    np.testing.assert_array_equal(np.asarray(lean.dual.obstacle_x), np.asarray(full.dual.obstacle_x))
+
+
 def test_creeping_speed_is_not_a_violation():
     rx, ry = velocity_residual(jnp.array([5e-7, 0.0]), jnp.array([0.0, 0.0]), 0.0, 30.0)
     assert float(jnp.max(jnp.abs(rx))) == 0.0 and float(jnp.max(jnp.abs(ry))) == 0.0

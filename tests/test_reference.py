@@ -66,6 +66,12 @@ def _project(solver, xi_star, scene, iterations):
     return project_batch(solver, xi_star, scene, iterations=iterations).xi
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def _polish(solver, xi_star, scene, xi):
+    """compare's default solver after the ADMM iterations: ``ProjectionSolver.polish``."""
+    return jax.vmap(solver.polish, in_axes=(0, None, 0))(xi_star, scene, xi).xi
+
+
 def _rel(a, ref):
     """max |a - ref| / max(1, max |ref|)."""
     a, ref = np.asarray(a, np.float64), np.asarray(ref, np.float64)
@@ -318,8 +324,11 @@ def obstacle_free_cases(x64_module):
     cases = []
     for scene in OBSTACLE_FREE_SCENES:
         xs, xj = _draw_and_project(scene, rng, (0.3, 40.3), (-9.0, 9.0), OBSTACLE_FREE_ITERATIONS)
-        for x, j in zip(xs, xj):
-            cases.append(dict(scene=scene, xi_star=x, jax=j, socp=solve_projection_socp(x, scene, CFG)))
+        # compare's default: 1000 ADMM iterations, then the polish
+        admm = _project(ProjectionSolver(CFG), jnp.asarray(xs), scene, NONCONVEX_ITERATIONS)
+        xp = np.asarray(_polish(ProjectionSolver(CFG), jnp.asarray(xs), scene, admm))
+        for x, j, q in zip(xs, xj, xp):
+            cases.append(dict(scene=scene, xi_star=x, jax=j, polished=q, socp=solve_projection_socp(x, scene, CFG)))
     return cases
 
 
@@ -333,6 +342,17 @@ def test_obstacle_free_jax_projection_is_feasible(obstacle_free_cases):
     # The SOCP optimum is a lower bound of every feasible point's objective.
     for c in obstacle_free_cases:
         assert c["socp"].objective <= _objective(c["jax"], c["xi_star"]) * (1 + 1e-6) + 1e-6
+
+
+@pytest.mark.verification
+def test_obstacle_free_polished_answers_match_socp(obstacle_free_cases):
+    """1000 ADMM iterations plus the polish: feasible and at the SOCP optimum on every case
+    (the criterion the ADMM iterations alone miss, above)."""
+    viol = [projection_constraints(c["polished"], c["scene"], CFG).max_violation for c in obstacle_free_cases]
+    assert max(viol) <= tol.PROJECTION_VIOLATION, viol
+    gaps = [(_objective(c["polished"], c["xi_star"]) - c["socp"].objective) / max(1.0, c["socp"].objective)
+            for c in obstacle_free_cases]
+    assert max(np.abs(gaps)) <= tol.SOCP_OBJECTIVE_GAP, np.round(gaps, 6).tolist()
 
 
 @pytest.mark.verification
@@ -370,12 +390,15 @@ def nonconvex_cases(x64_module):
     cases = []
     for scene in NONCONVEX_SCENES:
         xs, xj = _draw_and_project(scene, rng, (5.0, 25.0), (-6.0, 6.0), NONCONVEX_ITERATIONS)
-        res = np.asarray(jax.vmap(lambda x: ProjectionSolver(CFG).residuals(x, scene).total)(jnp.asarray(xj)))
-        for x, j, r in zip(xs, xj, res):
+        xp = np.asarray(_polish(ProjectionSolver(CFG), jnp.asarray(xs), scene, jnp.asarray(xj)))
+        residual = jax.vmap(lambda x: ProjectionSolver(CFG).residuals(x, scene).total)
+        res, res_p = np.asarray(residual(jnp.asarray(xj))), np.asarray(residual(jnp.asarray(xp)))
+        for x, j, r, q, rq in zip(xs, xj, res, xp, res_p):
             cases.append(dict(
-                scene=scene, xi_star=x, jax=j, jax_residual=float(r),
+                scene=scene, xi_star=x, jax=j, jax_residual=float(r), polished=q, polished_residual=float(rq),
                 cold=solve_projection_ipopt(x, scene, CFG, max_wall_time_s=IPOPT_WALL_TIME_S),
-                warm=solve_projection_ipopt(x, scene, CFG, xi0=j, max_wall_time_s=IPOPT_WALL_TIME_S)))
+                warm=solve_projection_ipopt(x, scene, CFG, xi0=j, max_wall_time_s=IPOPT_WALL_TIME_S),
+                warm_polished=solve_projection_ipopt(x, scene, CFG, xi0=q, max_wall_time_s=IPOPT_WALL_TIME_S)))
     return cases
 
 
@@ -392,28 +415,33 @@ def test_nonconvex_ipopt_references_are_kkt_points(nonconvex_cases):
             assert kkt["complementarity"] <= tol.IPOPT_KKT_COMPLEMENTARITY, kkt
 
 
-def _converged(c):
-    return c["jax_residual"] <= TOL64.projection_residual
+# The answers judged: "jax" (ADMM iterations only) or "polished" (then the polish, compare's
+# default); each has its residual and its Ipopt warm start.
+ADMM, POLISHED = ("jax", "jax_residual", "warm"), ("polished", "polished_residual", "warm_polished")
 
 
-def _reference_objective(c):
+def _converged(c, which=ADMM):
+    return c[which[1]] <= TOL64.projection_residual
+
+
+def _reference_objective(c, which=ADMM):
     """Multi-start reference: the lower of the successful Ipopt cold and warm objectives."""
-    objs = [r.objective for r in (c["cold"], c["warm"]) if r.success]
+    objs = [r.objective for r in (c["cold"], c[which[2]]) if r.success]
     return min(objs) if objs else None
 
 
-def _headline_fraction(cases):
+def _headline_fraction(cases, which=ADMM):
     """compare's criterion: among samples with a reference, converged and within 5 %."""
-    solved = [c for c in cases if _reference_objective(c) is not None]
-    good = [c for c in solved if _converged(c)
-            and _objective(c["jax"], c["xi_star"]) <= tol.IPOPT_OBJECTIVE_RATIO * _reference_objective(c)]
+    solved = [c for c in cases if _reference_objective(c, which) is not None]
+    good = [c for c in solved if _converged(c, which)
+            and _objective(c[which[0]], c["xi_star"]) <= tol.IPOPT_OBJECTIVE_RATIO * _reference_objective(c, which)]
     return len(good) / len(solved)
 
 
-def _warm_move_fraction(cases):
+def _warm_move_fraction(cases, which=ADMM):
     """Share of converged JAX answers that Ipopt's warm start moves by <= 1e-2."""
-    conv = [c for c in cases if _converged(c) and c["warm"].success]
-    return np.mean([_rel(c["warm"].xi, c["jax"]) <= tol.IPOPT_WARM_START_MOVE for c in conv]), len(conv)
+    conv = [c for c in cases if _converged(c, which) and c[which[2]].success]
+    return np.mean([_rel(c[which[2]].xi, c[which[0]]) <= tol.IPOPT_WARM_START_MOVE for c in conv]), len(conv)
 
 
 # Measured levels (solver v2, these 20 cases, 1000 iterations, float64); the floors below
@@ -460,11 +488,31 @@ CONVERGED_KKT_MEDIAN_LEVEL = 0.02
 CONVERGED_KKT_MAX_LEVEL = 0.6
 
 
-def _converged_kkt(cases):
-    conv = [c for c in cases if _converged(c)]
+def _converged_kkt(cases, which=ADMM, active_tol=1e-2):
+    conv = [c for c in cases if _converged(c, which)]
     assert conv
-    out = [projection_kkt_residual(c["jax"], c["xi_star"], c["scene"], CFG, active_tol=1e-2) for c in conv]
+    out = [projection_kkt_residual(c[which[0]], c["xi_star"], c["scene"], CFG, active_tol=active_tol) for c in conv]
     return np.array([k["stationarity"] for k in out]), np.array([k["dual"] for k in out])
+
+
+@pytest.mark.verification
+def test_polished_answers_meet_the_nonconvex_criteria(nonconvex_cases):
+    """compare's default solver (1000 ADMM iterations, then the polish) on these cases:
+    every criterion at its goal: converged share and headline >= IPOPT_PASS_FRACTION, the
+    warm start moves <= 1e-2 on >= IPOPT_WARM_START_FRACTION of the converged answers, and
+    every converged answer is a KKT point (stationarity <= CONVERGED_KKT_STATIONARITY with
+    right-signed multipliers, active set taken at 1e-6)."""
+    conv = np.mean([_converged(c, POLISHED) for c in nonconvex_cases])
+    head = _headline_fraction(nonconvex_cases, POLISHED)
+    move, n_conv = _warm_move_fraction(nonconvex_cases, POLISHED)
+    stat, dual = _converged_kkt(nonconvex_cases, POLISHED, active_tol=1e-6)
+    print(f"polished: converged {conv:.2f}, headline {head:.2f}, warm move ok {move:.2f} of {n_conv}, "
+          f"KKT stationarity max {stat.max():.1e}")
+    assert conv >= tol.IPOPT_PASS_FRACTION
+    assert head >= tol.IPOPT_PASS_FRACTION
+    assert n_conv > 0 and move >= tol.IPOPT_WARM_START_FRACTION
+    assert np.max(stat) <= CONVERGED_KKT_STATIONARITY, stat
+    assert np.max(dual) <= CONVERGED_KKT_STATIONARITY, dual
 
 
 @pytest.mark.verification

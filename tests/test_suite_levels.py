@@ -3,8 +3,9 @@
 docs/figures/compare_full.jsonl holds, per built-in suite sample, Ipopt's multi-start
 reference objective and the SOCP optimum, from ``python -m reference.compare`` (its
 command is in docs/convergence.md). Here only the JAX side is re-run, at the defaults
-(1000 iterations, float64). Floors are the levels reached (a regression breaks them);
-the issue's goals stay strict xfails until met.
+(1000 iterations, float64), for the ADMM iterations alone and for compare's default
+solver (the same iterations, then ``ProjectionSolver.polish``). Floors are the levels
+reached (a regression breaks them); goals that are not met stay strict xfails.
 """
 
 import pytest
@@ -14,10 +15,30 @@ from diffproj.tolerances import tolerances_for
 from verify import tolerances_reference as TOL
 from reference.suite_scores import load_stored, project_suite, scores
 
-# Measured with solver v2 at the defaults (docs/convergence.md, "Solver v2").
-HEADLINE_FLOOR = 0.58  # measured 0.604 (84 of 139); v1 reached 0.36
-CONVERGED_FLOOR = 0.74  # measured 0.763
+# Measured with solver v2 at the defaults (docs/convergence.md, "Solver v2"), ADMM alone,
+# against the references of the polished run (138 obstacle samples).
+HEADLINE_FLOOR = 0.58  # measured 0.609; v1 reached 0.36
+CONVERGED_FLOOR = 0.74  # measured 0.768
 OBSTACLE_FREE_FLOOR = 0.875  # measured 0.917 (22 of 24)
+# With the polish: measured headline 0.920, converged 0.957, obstacle-free 24 of 24.
+POLISHED_CONVERGED_FLOOR = 0.93
+
+
+@pytest.fixture(scope="module")
+def polished_scores():
+    suite = load_stored()
+    obj, res, _ = project_suite(suite, ProjectionConfig(iterations=1000), mode="polish")
+    out = scores(suite, obj, res, tolerances_for("float64").projection_residual)
+    print(out)
+    return out
+
+
+def test_polished_suite_meets_the_goals(polished_scores):
+    """compare's default solver: the 90 % headline and every obstacle-free sample."""
+    assert polished_scores["obstacle_samples_with_reference"] >= 100
+    assert polished_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
+    assert polished_scores["converged_fraction"] >= POLISHED_CONVERGED_FLOOR
+    assert polished_scores["obstacle_free_pass_fraction"] == 1.0
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +58,8 @@ def test_suite_levels_reached(suite_scores):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="solver v2 reaches the HEADLINE_FLOOR level, not 90 % (docs/convergence.md)")
+                   reason="the ADMM iterations alone reach the HEADLINE_FLOOR level, not 90 %; "
+                          "with the polish the goal is met (test_polished_suite_meets_the_goals)")
 def test_suite_headline_goal(suite_scores):
     assert suite_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
 

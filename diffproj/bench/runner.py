@@ -48,7 +48,7 @@ def build_planner(name: str, settings: BenchSettings, lanes: int, density: float
         from ..learn.weights import load_planner_model
 
         model = load_planner_model(name)
-    planner = make_planner(name, planner_config(settings, lanes, density), settings.planner_batch,
+    planner = make_planner(name, planner_config(settings, lanes, density, history=False), settings.planner_batch,
                            mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model)
     planner.warm_up()  # compile now, so that planning times are not dominated by it
     return planner

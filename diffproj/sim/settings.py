@@ -50,9 +50,11 @@ class BenchSettings:
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def planner_config(settings: BenchSettings, lanes: int, density: float) -> PlannerConfig:
+def planner_config(settings: BenchSettings, lanes: int, density: float, *, history: bool = True) -> PlannerConfig:
     """The planners' configuration on a road of ``lanes`` lanes at ``density``: the projection
-    sized for that road's vehicles and the settings' iterations, and the road's v_des."""
+    sized for that road's vehicles and the settings' iterations, and the road's v_des.
+    ``history=False`` is planner mode (only the final iterate's violation; driving), True
+    keeps every iterate's (training sums them)."""
     sim = settings.sim(lanes, density)
-    return PlannerConfig(projection=projection_for(sim, iterations=settings.planner_iterations),
+    return PlannerConfig(projection=projection_for(sim, iterations=settings.planner_iterations, history=history),
                          selection=PlannerConfig().selection.replace(v_des=sim.v_des))
