@@ -358,11 +358,14 @@ class ProjectionSolver(eqx.Module):
         r_v, r_a, r_l = s * cfg.rho_velocity, s * cfg.rho_acceleration, s * cfg.rho_lane
         x, yy = pos[0], pos[1]
         # z = F xi + y / rho; the new dual is rho (z - Pi_C(z)) = rho q
-        qox, qoy = obstacle_residual(x + y.obstacle_x / r_ox, yy + y.obstacle_y / r_oy,
+        # scalar reciprocals: a division inside the B x K x N pass makes XLA materialise its
+        # result for each consumer instead of fusing it (benchmarks/README.md)
+        i_ox, i_oy, i_v, i_a, i_l = 1.0 / r_ox, 1.0 / r_oy, 1.0 / r_v, 1.0 / r_a, 1.0 / r_l
+        qox, qoy = obstacle_residual(x + y.obstacle_x * i_ox, yy + y.obstacle_y * i_oy,
                                      prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
-        qvx, qvy = velocity_residual(vel[0] + y.velocity_x / r_v, vel[1] + y.velocity_y / r_v, cfg.v_min, cfg.v_max)
-        qax, qay = acceleration_residual(acc[0] + y.acceleration_x / r_a, acc[1] + y.acceleration_y / r_a, cfg.a_max)
-        zl = yy + y.lane / r_l
+        qvx, qvy = velocity_residual(vel[0] + y.velocity_x * i_v, vel[1] + y.velocity_y * i_v, cfg.v_min, cfg.v_max)
+        qax, qay = acceleration_residual(acc[0] + y.acceleration_x * i_a, acc[1] + y.acceleration_y * i_a, cfg.a_max)
+        zl = yy + y.lane * i_l
         ql = zl - jnp.clip(zl, prob.lanes[0], prob.lanes[1])
         y1 = Duals(r_ox * qox * prob.mask, r_oy * qoy * prob.mask, r_v * qvx, r_v * qvy,
                    r_a * qax, r_a * qay, r_l * ql)
