@@ -605,7 +605,7 @@ class ProjectionSolver(eqx.Module):
         return jnp.concatenate([g for g, _ in blocks]), jnp.concatenate([h for _, h in blocks])
 
     def polish(self, xi_star, scene: Scene, xi, *, steps: int = 16, qp_iterations: int = 40,
-               elastic_penalty: float = 1e6, tol: float | None = None) -> PolishResult:
+               elastic_penalty: float = 1e6, tol: float | None = None, return_multipliers: bool = False):
         """Refine a projection answer xi (2n,) to a KKT point of the projection problem.
 
         Sequential convex programming: each of ``steps`` steps replaces every constraint by
@@ -620,7 +620,9 @@ class ProjectionSolver(eqx.Module):
         c_res (third).
         The strict first tier matters: a point that violates a bound by 1e-4 can have a lower
         objective than the KKT point, and must not win over it. Meant for float64 verification and for
-        users who need an exact answer; the planners do not call it."""
+        users who need an exact answer; the planners do not call it. With
+        ``return_multipliers`` also returns the multipliers (m,) of the convex subproblem that
+        produced xi, one per row of ``constraint_functions`` (zeros when xi is the input)."""
         from .tolerances import tolerances_for
 
         xi_star = self._float(xi_star)
@@ -699,15 +701,63 @@ class ProjectionSolver(eqx.Module):
             res1, obj1 = score(c1)
             take = better(res1, obj1, best[1], best[2])
             best = jax.tree_util.tree_map(lambda new, old: jnp.where(take, new, old),
-                                          (c1, res1, obj1, jnp.asarray(True), k + 1, sol.gap), best)
+                                          (c1, res1, obj1, jnp.asarray(True), k + 1, sol.gap, mult1), best)
             return (z1, mult1, best), None
 
-        best0 = (xi, res0, obj0, jnp.asarray(False), jnp.zeros((), jnp.int32), jnp.zeros((), dtype))
         m_rows = (K + 2 + (1 if self.config.v_min > 0 else 0) + 2) * num_s
+        best0 = (xi, res0, obj0, jnp.asarray(False), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
+                 jnp.zeros(m_rows, dtype))
         (_, _, best), _ = jax.lax.scan(body, (z0, jnp.zeros(m_rows, dtype), best0),
                                        jnp.arange(steps, dtype=jnp.int32))
-        c, res, obj, polished, k, gap = best
-        return PolishResult(xi=c, residual=res, objective=obj, polished=polished, steps=k, qp_gap=gap)
+        c, res, obj, polished, k, gap, mult = best
+        out = PolishResult(xi=c, residual=res, objective=obj, polished=polished, steps=k, qp_gap=gap)
+        return (out, mult) if return_multipliers else out
+
+    def null_space_frame(self, xi_star, scene: Scene):
+        """(N (2n, r), x_p (2n,)): xi = x_p + N z satisfies the boundary equalities A xi = b
+        for every z; N is orthonormal and block-diagonal (x, then y)."""
+        xi_star = self._float(xi_star)
+        dtype = xi_star.dtype
+        mats = self.matrices
+        prob = self._problem(xi_star, scene)
+        N_x, N_y = jnp.asarray(mats.NV_x[0], dtype), jnp.asarray(mats.NV_y[0], dtype)
+        n, rx, ry = N_x.shape[0], N_x.shape[1], N_y.shape[1]
+        N = jnp.zeros((2 * n, rx + ry), dtype).at[:n, :rx].set(N_x).at[n:, rx:].set(N_y)
+        xp = jnp.concatenate([jnp.asarray(mats.pinv_x, dtype) @ prob.b_x, jnp.asarray(mats.pinv_y, dtype) @ prob.b_y])
+        return N, xp
+
+    def constraint_functions(self, xi, scene: Scene, *, at=None):
+        """Constraint values c (m,) <= 0 of coefficients xi (2n,), one per row of the polish
+        (obstacle slot x sample, speed, acceleration, [minimum speed], lane upper, lane
+        lower), each scaled like the polish's row so that its gradient at a boundary point is
+        the row's unit normal: obstacles (1 - r) / ||grad r|| (r the normalised radius; the
+        scale is frozen at ``at``, default xi), speed ||v|| - v_max, acceleration ||a|| - a_max,
+        lanes y - upper and lower - y. Unused obstacle slots give -1. Smooth away from r = 0
+        and zero speed or acceleration, so jax.hessian of a weighted sum is finite."""
+        cfg = self.config
+        xi = jnp.asarray(xi)
+        at = xi if at is None else jnp.asarray(at, xi.dtype)
+        prob = self._problem(xi, scene)
+        tiny = 1e-12
+
+        def parts(c):
+            _, _, pos, vel, acc = self._blocks(c.reshape(2, -1))
+            u = (pos[0][None] - prob.obs_x) / cfg.ellipse_a
+            v = (pos[1][None] - prob.obs_y) / cfg.ellipse_b
+            r = jnp.sqrt(jnp.maximum(u * u + v * v, tiny))
+            grad_norm = jnp.sqrt(jnp.maximum((u / cfg.ellipse_a) ** 2 + (v / cfg.ellipse_b) ** 2, tiny)) / r
+            return pos, vel, acc, r, grad_norm
+
+        pos, vel, acc, r, _ = parts(xi)
+        scale = jax.lax.stop_gradient(parts(at)[4])
+        obstacle = jnp.where(prob.mask > 0, (1.0 - r) / scale, -1.0).reshape(-1)
+        speed = jnp.sqrt(jnp.maximum(vel[0] ** 2 + vel[1] ** 2, tiny))
+        accel = jnp.sqrt(jnp.maximum(acc[0] ** 2 + acc[1] ** 2, tiny))
+        rows = [obstacle, speed - cfg.v_max, accel - cfg.a_max]
+        if cfg.v_min > 0:
+            rows.append(cfg.v_min - speed)
+        rows += [pos[1] - prob.lanes[1], prob.lanes[0] - pos[1]]
+        return jnp.concatenate(rows)
 
 
 def _scan(step, carry, length: int, checkpoint: bool):

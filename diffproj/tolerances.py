@@ -29,6 +29,10 @@ class Tolerances(NamedTuple):
     # ProjectionSolver.solve stops when, besides c_res <= projection_residual, the last step
     # ||xi_k - xi_{k-1}|| / max(1, ||xi_k||) is at most this (the iterate has settled).
     projection_step: float
+    # Implicit gradient of the polished projection (diffproj/implicit.py) against central
+    # finite differences of the re-polished map, relative to max(1, |fd|), on converged
+    # problems. float64: measured <= 2.2e-7 (tests/test_implicit.py).
+    implicit_gradient: float
 
 
 TOLERANCES: dict[str, Tolerances] = {
@@ -39,6 +43,7 @@ TOLERANCES: dict[str, Tolerances] = {
         projection_residual=1e-3,
         gradient=1e-5,
         projection_step=1e-6,
+        implicit_gradient=1e-5,
     ),
     "float32": Tolerances(
         qp_kkt=1e-5,  # ~100 x float32 epsilon: rounding of two small matrix products
@@ -47,6 +52,7 @@ TOLERANCES: dict[str, Tolerances] = {
         projection_residual=1e-2,
         gradient=1e-2,
         projection_step=1e-4,
+        implicit_gradient=1e-2,  # not measured: the polish is meant for float64
     ),
 }
 

@@ -22,7 +22,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("diffproj.scene", "diffproj.scene_json", "diffproj.obstacles", "diffproj.feasibility", "diffproj.behaviour"),
     ("diffproj.basis",),
     ("diffproj.constraints", "diffproj.qp"),
-    ("diffproj.projection", "diffproj.polish", "diffproj.selection", "diffproj.controls"),
+    ("diffproj.projection", "diffproj.polish", "diffproj.implicit", "diffproj.selection", "diffproj.controls"),
     ("diffproj.planner",),
     ("diffproj.planners",),
     ("diffproj.sim",),

@@ -1,0 +1,105 @@
+"""Implicit differentiation of the polished projection (diffproj/implicit.py): against
+central finite differences and against the gradient unrolled through many iterations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffproj.config import ProjectionConfig
+from diffproj.implicit import project_implicit
+from diffproj.projection import ProjectionSolver
+from diffproj.qp import BehaviouralQP
+from diffproj.scene import make_scene
+from diffproj.tolerances import tolerances_for
+
+TOL64 = tolerances_for("float64")
+SOLVER = ProjectionSolver(ProjectionConfig(iterations=300))
+SCENES = [
+    make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)]),
+    make_scene(lanes=(-7.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0),
+               obstacles=[(20.0, 0.0, 9.0, 0.0), (30.0, 3.5, 11.0, 0.0)]),
+]
+FD_STEP = 1e-5  # m-scale coefficients; the re-polished map is smooth at this scale
+
+
+@jax.jit
+def _weighted_grad(x, scene, w):
+    return jax.grad(lambda xx: jnp.dot(w, project_implicit(SOLVER, xx, scene)))(x)
+
+
+@jax.jit
+def _repolished_value(x, scene, base, w):
+    return jnp.dot(w, SOLVER.polish(x, scene, base).xi)
+
+
+def _anchor(scene, rng):
+    p = np.concatenate([rng.uniform(8.0, 22.0, 4), rng.uniform(-4.0, 4.0, 4)])
+    return BehaviouralQP().solve(jnp.asarray(p), jnp.asarray(scene.ego))
+
+
+@pytest.mark.parametrize("scene_index", [0, 1])
+def test_implicit_gradient_matches_finite_differences(x64, scene_index):
+    """Directional derivatives of w . xi(xi*) for random w and directions. The finite
+    differences re-polish from the base solution, so they see the same KKT point."""
+    scene = SCENES[scene_index]
+    rng = np.random.default_rng(scene_index)
+    for _ in range(2):
+        xs = _anchor(scene, rng)
+        w = jnp.asarray(rng.normal(size=xs.shape[0]))
+        grad = _weighted_grad(xs, scene, w)
+        base = project_implicit(SOLVER, xs, scene)
+        assert float(SOLVER.residuals(base, scene).total) <= TOL64.projection_residual  # converged problem
+
+        def value(x):
+            return _repolished_value(x, scene, base, w)
+
+        for _ in range(2):
+            d = rng.normal(size=xs.shape[0])
+            d = jnp.asarray(d / np.linalg.norm(d))
+            fd = float(value(xs + FD_STEP * d) - value(xs - FD_STEP * d)) / (2 * FD_STEP)
+            got = float(grad @ d)
+            assert abs(got - fd) <= TOL64.implicit_gradient * max(1.0, abs(fd)), (got, fd)
+
+
+def test_implicit_gradient_is_a_projection_onto_the_active_tangent_space(x64):
+    """d xi / d xi* is symmetric with eigenvalues in [0, 1] up to the curvature terms, and
+    not the identity when a constraint is active: the obstacle removes a direction."""
+    scene = SCENES[0]
+    xs = _anchor(scene, np.random.default_rng(5))
+    J = jax.jacrev(lambda x: project_implicit(SOLVER, x, scene))(xs)
+    J = np.asarray(J)
+    np.testing.assert_allclose(J, J.T, atol=1e-8)
+    eig = np.linalg.eigvalsh(0.5 * (J + J.T))
+    assert eig.min() >= -1e-8
+    assert np.sum(eig > 1e-6) < xs.shape[0]  # some directions are pinned
+
+
+def test_implicit_gradient_vmaps(x64):
+    scene = SCENES[1]
+    rng = np.random.default_rng(7)
+    xs = jnp.stack([_anchor(scene, rng) for _ in range(3)])
+    grads = jax.jit(jax.vmap(jax.grad(lambda x: jnp.sum(project_implicit(SOLVER, x, scene) ** 2))))(xs)
+    assert grads.shape == xs.shape and bool(jnp.all(jnp.isfinite(grads)))
+    one = jax.grad(lambda x: jnp.sum(project_implicit(SOLVER, x, scene) ** 2))(xs[1])
+    np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(one), rtol=1e-9, atol=1e-9)
+
+
+# Unrolled gradient of run() against the implicit one, one-obstacle scene, float64:
+# measured relative differences 1.1e-3 (1000 iterations), 2.6e-5 (3000), 7.3e-10 (10000),
+# while the ADMM answer approaches the polished one (1.5e-3, 6.7e-6, 2.5e-10 max-norm).
+UNROLLED_ITERATIONS = 3000
+UNROLLED_AGREEMENT = 1e-4
+
+
+@pytest.mark.verification
+def test_unrolled_gradient_converges_to_the_implicit_one():
+    scene = SCENES[0]
+    rng = np.random.default_rng(0)
+    xs = _anchor(scene, rng)
+    w = jnp.asarray(rng.normal(size=xs.shape[0]))
+    implicit = _weighted_grad(xs, scene, w)
+    long_run = ProjectionSolver(ProjectionConfig(iterations=UNROLLED_ITERATIONS))
+    unrolled = jax.jit(jax.grad(lambda x: jnp.dot(w, long_run.run(x, scene).xi)))(xs)
+    rel = float(jnp.linalg.norm(unrolled - implicit) / jnp.linalg.norm(implicit))
+    assert rel <= UNROLLED_AGREEMENT, rel
