@@ -1,4 +1,4 @@
-"""One planning step: behavioural inputs -> QP -> projection -> selection.
+"""One planning step: behavioural inputs -> (clip) -> QP -> projection -> selection.
 
 ``Planner.plan`` is the validated API boundary (clear errors for bad shapes, NaN/inf,
 infeasible scenes); ``plan_step`` is the pure, jit/vmap/grad-able function beneath it.
@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .basis import evaluate_axes, make_basis
+from .behaviour import clip_behaviour
 from .config import PlannerConfig
 from .feasibility import check_feasible
 from .projection import ProjectionSolver, Residuals, project_batch
@@ -60,12 +61,33 @@ class Planner(eqx.Module):
     def solver(self) -> ProjectionSolver:
         return ProjectionSolver(self.config.projection, self.config.basis, self.config.behaviour)
 
-    def plan_step(self, scene: Scene, behaviours, lam0=None, iterations: int | None = None) -> PlanResult:
-        """Pure planning step for behaviours (B, 2m); dtype follows ``behaviours``."""
+    def plan_step(self, scene: Scene, behaviours, lam0=None, iterations: int | None = None, *,
+                  clip: bool = False, last_anchor=None) -> PlanResult:
+        """Pure planning step for behaviours (B, 2m); dtype follows ``behaviours``.
+
+        ``clip`` first clips the inputs to their ranges (``behaviour.clip_behaviour``: speeds
+        to [0, v_max], offsets to the lanes). ``last_anchor`` (2n,), when given, replaces the
+        last QP anchor (a warm start: the previous plan, shifted), and its multipliers in
+        ``lam0`` (B, 2n) start from zero.
+        """
         behaviours = jnp.asarray(behaviours)
         scene = scene.astype(behaviours.dtype)
-        xi_star = self.qp.solve(behaviours, scene.ego)
+        xi_star = self.behaviour_anchors(scene, behaviours, clip=clip)
+        if last_anchor is not None:
+            xi_star = xi_star.at[-1].set(jnp.asarray(last_anchor, xi_star.dtype))
+            if lam0 is not None:
+                lam0 = jnp.asarray(lam0).at[-1].set(0.0)
         return self.plan_anchors(scene, xi_star, lam0, iterations=iterations)
+
+    def behaviour_anchors(self, scene: Scene, behaviours, *, clip: bool = False):
+        """QP anchors xi* (B, 2n) of behaviours (B, 2m), first clipped to their ranges when
+        ``clip``; dtype follows ``behaviours``."""
+        behaviours = jnp.asarray(behaviours)
+        scene = scene.astype(behaviours.dtype)
+        if clip:
+            behaviours = clip_behaviour(behaviours, scene.lanes, self.config.projection.v_max,
+                                        self.config.behaviour.num_segments)
+        return self.qp.solve(behaviours, scene.ego)
 
     def plan_anchors(self, scene: Scene, xi_star, lam0=None, xi0=None,
                      iterations: int | None = None) -> PlanResult:

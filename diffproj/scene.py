@@ -17,10 +17,6 @@ from typing import Any, Iterable, Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-OBS_ROWS = 11
-OBS_COLS = 5
-OBS_SIZE = OBS_ROWS * OBS_COLS  # 55
-
 #: where the format and the reader's rules are documented (named in error messages)
 FORMAT_DOC = "docs/scene-format.md"
 
@@ -118,57 +114,6 @@ def validate_scene(scene: Scene, *, name: str = "scene", max_obstacles: int | No
         raise SceneError(f"scene {name!r}: field 'lanes' needs lower < upper, got lower={lower}, upper={upper}")
     if float(np.asarray(scene.v_des)) < 0:
         raise SceneError(f"scene {name!r}: field 'v_des' must be >= 0")
-
-
-# --------------------------------------------------------------------------------------
-# 55-entry observation vector (paper / reference-facts): 11 rows x 5 columns.
-
-
-def _heading(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
-    return np.where(np.hypot(vx, vy) > 0, np.arctan2(vy, vx), 0.0)
-
-
-def to_observation(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """(observation (55,), neighbour mask (10,)) for a scene with 10 obstacle slots.
-
-    Row 0 is [upper, lower, vx, vy, heading] of the ego; rows 1-10 are [x, y, vx, vy,
-    heading] of the neighbours. Empty slots are zero rows and are flagged by the mask
-    (never filled with a copy of another vehicle). Ego acceleration is not part of it.
-    """
-    obs = np.asarray(scene.obstacles, dtype=np.float64)
-    if obs.shape[0] != OBS_ROWS - 1:
-        raise SceneError(f"to_observation needs {OBS_ROWS - 1} obstacle slots, got {obs.shape[0]}")
-    mask = np.asarray(scene.mask, dtype=np.float64)
-    ego = np.asarray(scene.ego, dtype=np.float64)
-    lower, upper = np.asarray(scene.lanes, dtype=np.float64)
-    table = np.zeros((OBS_ROWS, OBS_COLS))
-    table[0] = [upper, lower, ego[0], ego[1], _heading(ego[0], ego[1])]
-    table[1:, :4] = obs
-    table[1:, 4] = _heading(obs[:, 2], obs[:, 3])
-    table[1:] *= mask[:, None]
-    return table.reshape(-1), mask.copy()
-
-
-def from_observation(observation: Any, mask: Any = None, *, v_des: float = 20.0) -> Scene:
-    """Inverse of ``to_observation`` (headings are derived data and are ignored).
-
-    ``mask`` (10,) marks real neighbours; if omitted every row counts as a neighbour.
-    Acceleration is not observed and is set to zero.
-    """
-    vec = np.asarray(observation, dtype=np.float64)
-    if vec.shape != (OBS_SIZE,):
-        raise SceneError(f"observation must have shape ({OBS_SIZE},), got {vec.shape}")
-    if not np.all(np.isfinite(vec)):
-        raise SceneError("observation contains NaN or inf")
-    table = vec.reshape(OBS_ROWS, OBS_COLS)
-    m = np.ones(OBS_ROWS - 1) if mask is None else np.asarray(mask, dtype=np.float64)
-    if m.shape != (OBS_ROWS - 1,):
-        raise SceneError(f"observation mask must have shape ({OBS_ROWS - 1},), got {m.shape}")
-    upper, lower, vx, vy = table[0, :4]
-    scene = Scene(ego=np.array([vx, vy, 0.0, 0.0]), lanes=np.array([lower, upper]),
-                  obstacles=table[1:, :4] * m[:, None], mask=m, v_des=np.asarray(float(v_des)))
-    validate_scene(scene, name="observation")
-    return scene
 
 
 # --------------------------------------------------------------------------------------

@@ -81,7 +81,7 @@ def test_observation_from_a_hand_built_road(lanes, bounds):
                 [12.0, 0.0, 12.0, 0.0], [30.0, 0.0, 11.0, 0.0]]
     np.testing.assert_allclose(scene.obstacles[:3], expected, atol=1e-12)
     np.testing.assert_array_equal(scene.obstacles[3:], 0.0)  # empty slots are zeros, not copies
-    from diffproj.scene import to_observation
+    from diffproj.learn.observation import to_observation
 
     vec, mask = to_observation(scene)
     assert vec.shape == (55,) and np.all(vec.reshape(11, 5)[4:] == 0) and mask.sum() == 3

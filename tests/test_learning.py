@@ -25,7 +25,7 @@ from diffproj.sim.config import Preset, SimConfig, get_preset
 
 TINY = Preset(name="test", sim=SimConfig(duration=0.6, simulation_frequency=10, policy_frequency=5),
               batch=16, iterations=5, mppi_iterations=3, episodes=2)
-SMALL_MODEL = dict(hidden=16, depth=1, batch_size=4, unroll=3, checkpoint_every=2, validation_fraction=0.25)
+SMALL_MODEL = dict(model=ModelConfig(hidden=16, depth=1), batch_size=4, unroll=3, checkpoint_every=2, validation_fraction=0.25)
 
 
 @pytest.fixture(scope="module")
@@ -182,3 +182,46 @@ def test_missing_weights_for_a_learned_planner_is_a_clear_error(tmp_path):
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(WeightsError, match="not valid JSON"):
         make_planner("self-supervised", _pconf(), 8, model=load_planner_model("self-supervised", bad))
+
+
+# Chosen plans of the learned planners before they ran in one jit (commit 211cd4b: network,
+# clipping and QP eagerly, then Planner.plan_anchors), computed by running that code: built-in
+# scene two-lane-dense, cpu preset (4 lanes, density 1.5) with 10 iterations, batch 16,
+# episode seed 7, step 3, float32.
+PRE_REFACTOR_PLANS = {
+    "supervised": (11, 5.094858646392822, [
+        6.52047989e-22, 16.5, 34.25, 19.2695065, 142.3806, -128.876175, 200.417877, 66.736763, 71.1981888,
+        103.439323, 134.756058, 0, 0, 0, -21.720911, 23.7733555, -15.0593472, 0.749482632, -9.61839581,
+        16.7876644, -3.27302766, -3.27302766]),
+    "self-supervised": (12, 6.711620330810547, [
+        6.52047989e-22, 16.5, 34.25, 32.5971107, -14.6967659, 428.993225, -56.6039124, 317.987244, 244.519958,
+        263.190002, 276.99057, 0, 0, 0, -27.1743584, 116.302612, -177.407288, 131.942062, -27.658102,
+        -1.06833911, -0.651833296, -0.651833296]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PRE_REFACTOR_PLANS))
+def test_learned_planner_in_one_jit_plans_as_before(name, monkeypatch):
+    """Same choice as the pre-refactor path (float32: the network compiled inside the larger
+    function rounds differently, ~1e-7 relative), fetched from the device once."""
+    from diffproj.planners import make_planner
+    from diffproj.planners.base import Proposal, StepContext
+    from diffproj.scene import builtin_scenes
+
+    config = _pconf().replace(projection=_pconf().projection.replace(iterations=10))
+    planner = make_planner(name, config, 16, model=load_planner_model(name))
+    scene = {s.name: s.scene for s in builtin_scenes()}["two-lane-dense"]
+    context = StepContext(step=3, dt=0.2, displacement=np.zeros(2))
+    planner.reset(7)
+    planner.plan(scene, context)  # compile first
+    calls = []
+    real = jax.device_get
+    monkeypatch.setattr(jax, "device_get", lambda x: calls.append(1) or real(x))
+    out = planner.plan(scene, context)
+    assert len(calls) == 1
+    index, residual, xi = PRE_REFACTOR_PLANS[name]
+    assert out.info["index"] == index
+    np.testing.assert_allclose(out.xi, xi, rtol=1e-5, atol=1e-5 * np.max(np.abs(xi)))
+    assert abs(out.residual - residual) <= 1e-5 * residual
+    proposal = planner.anchors(scene, context)
+    assert isinstance(proposal, Proposal) and proposal.xi_star.shape == (16, 22) == proposal.lam0.shape

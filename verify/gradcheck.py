@@ -17,9 +17,10 @@ Errors are *relative*, in a form that stays meaningful when some components are 
   largest directional derivative there is, so that directions nearly orthogonal to g,
   where g.v is small and d_v is mostly rounding, do not dominate).
 
-The losses take behavioural inputs p (2m,) = [v_1..v_m (m/s), y_1..y_m (m)] and projection
-multipliers lam0 (2n,), run the behavioural QP and the unrolled projection, and return a
-scalar; they are what the learned planners differentiate.
+The losses checked are the training losses themselves, imported from
+``diffproj.learn.losses`` (re-exported here): they take behavioural inputs p (2m,) =
+[v_1..v_m (m/s), y_1..y_m (m)] and projection multipliers lam0 (2n,), clip p to its ranges,
+run the behavioural QP and the unrolled projection, and return a scalar.
 """
 
 from __future__ import annotations
@@ -32,9 +33,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffproj.basis import evaluate_axes, make_basis
+from diffproj.learn import losses
+from diffproj.learn.losses import (cvae_loss, mlp_loss, reconstruction_loss, residual_sum, residual_sum_loss,
+                                   trajectory_positions)
 from diffproj.obstacles import predict_obstacles
-from diffproj.projection import ProjectionSolver, ProjectionState
+from diffproj.projection import ProjectionSolver
 from diffproj.scene import Scene
+
+__all__ = ["check_gradient", "compare_gradients", "compiled_value_and_grad", "directional_check",
+           "finite_difference_gradient", "random_directions", "DirectionalCheck", "GradCheckResult",
+           "cvae_loss", "mlp_loss", "reconstruction_loss", "residual_sum", "residual_sum_loss",
+           "trajectory_positions", "project_behaviour", "iterates", "kink_margin"]
 
 # ------------------------------------------------------------------------------------------
 # finite differences
@@ -256,39 +265,14 @@ def check_gradient(f: Callable, x, eps=1e-6, *, args: tuple = (), relative: bool
 
 
 # ------------------------------------------------------------------------------------------
-# training losses through QP + unrolled projection
+# training losses through QP + unrolled projection: the functions diffproj.learn.losses
+# defines and diffproj train vmaps (reconstruction_loss, residual_sum_loss, mlp_loss, ...)
 
 
-def project_behaviour(p, lam0, scene: Scene, solver: ProjectionSolver) -> ProjectionState:
-    """QP xi*(p, ego) then the unrolled projection; p (2m,), lam0 (2n,) or None.
-
-    Works in p's dtype (the scene is cast to it). Returns the ``ProjectionState``.
-    """
-    p = jnp.asarray(p)
-    xi_star = solver.qp.solve(p, jnp.asarray(scene.ego, p.dtype))
-    return solver.run(xi_star, scene, lam0=lam0)
-
-
-def trajectory_positions(xi, solver: ProjectionSolver) -> jax.Array:
-    """Sampled positions (2 num,) = [W c_x, W c_y] (m) of coefficients xi (2n,)."""
-    xi = jnp.asarray(xi)
-    return jnp.concatenate(evaluate_axes(xi, jnp.asarray(make_basis(solver.basis_config).W, xi.dtype)))
-
-
-def reconstruction_loss(p, lam0, scene: Scene, expert_xy, solver: ProjectionSolver) -> jax.Array:
-    """Mean squared error (m^2) between projected positions and an expert trajectory.
-
-    expert_xy: (2 num,) = num x positions then num y positions (the paper's 200-vector).
-    """
-    state = project_behaviour(p, lam0, scene, solver)
-    traj = trajectory_positions(state.xi, solver)
-    return jnp.mean((traj - jnp.asarray(expert_xy, traj.dtype)) ** 2)
-
-
-def residual_sum_loss(p, lam0, scene: Scene, solver: ProjectionSolver) -> jax.Array:
-    """Sum over iterates k = 0..N of c_res_k (``history.total``, the paper's self-supervised loss)."""
-    state = project_behaviour(p, lam0, scene, solver)
-    return jnp.sum(state.history.total)
+def project_behaviour(p, lam0, scene: Scene, solver: ProjectionSolver, iterations: int | None = None):
+    """``learn.losses.project_behaviour`` without the clipping of p: the raw map
+    p -> QP -> projection, for properties that must hold for any input."""
+    return losses.project_behaviour(p, lam0, scene, solver, iterations, clip=False)
 
 
 # ------------------------------------------------------------------------------------------

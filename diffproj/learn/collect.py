@@ -1,9 +1,10 @@
 """``diffproj collect``: expert demonstrations from the CEM planner driving highway-env.
 
-Every planning step of every episode becomes one row: the observation (55), neighbour mask,
-the expert's chosen trajectory (100 x then 100 y, m, ego-relative), its behavioural input and
-multipliers, the scene arrays, the residual, the episode seed and the step. One shard per
-episode (``lanes{L}-d{D}-seed{S}.npz``); finished shards are skipped on a re-run.
+Every planning step of every episode becomes one row: the observation, neighbour mask, the
+expert's chosen trajectory (num x then num y, m, ego-relative), its behavioural input and
+multipliers, the scene arrays, the residual, the episode seed and the step (shapes:
+``data.dataset_fields`` of the planner configuration). One shard per episode
+(``lanes{L}-d{D}-seed{S}.npz``); finished shards are skipped on a re-run.
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ import numpy as np
 from ..jobs import pending, run_jobs
 from ..planner import positions
 from ..planners.cem import CEMConfig, CEMPlanner
-from ..scene import to_observation
 from ..sim.episode import run_episode
 from ..sim.settings import BenchSettings, planner_config
-from .data import finished_shards, write_shard
+from .data import dataset_fields, finished_shards, write_shard
+from .observation import to_observation
 
 
 def shard_name(lanes: int, density: float, seed: int) -> str:
@@ -34,17 +35,16 @@ ROW_FIELDS = ("observation", "mask", "expert", "behaviour", "multipliers", "ego"
 def collect_episode(lanes: int, density: float, seed: int, settings: BenchSettings, cem: CEMConfig,
                     planner: CEMPlanner | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(rows, episode record) of one CEM-driven episode; a pure function of its arguments."""
-    from .data import FIELDS
-
     planner = planner or CEMPlanner(planner_config(settings, lanes, density), settings.planner_batch,
                                     dtype=settings.dtype, cem=cem)
     rows: dict[str, list] = {k: [] for k in ROW_FIELDS}
+    fields = dataset_fields(planner.config)
 
     def record(env, observed, plan, command):
         if plan is None:
             return
         scene = observed.scene
-        obs, mask = to_observation(scene)
+        obs, mask = to_observation(scene, planner.config.projection.max_obstacles)
         xy = np.asarray(positions(plan.xi, planner.config.basis))
         values = {"observation": obs, "mask": mask, "expert": np.concatenate([xy[:, 0], xy[:, 1]]),
                   "behaviour": plan.info["behaviour"], "multipliers": plan.info["multipliers"],
@@ -54,7 +54,7 @@ def collect_episode(lanes: int, density: float, seed: int, settings: BenchSettin
             rows[k].append(v)
 
     episode = run_episode(planner, settings.sim(lanes, density), seed, on_step=record)
-    arrays = {k: (np.asarray(v, dtype=FIELDS[k][1]) if v else np.zeros((0,) + FIELDS[k][0], FIELDS[k][1]))
+    arrays = {k: (np.asarray(v, dtype=fields[k][1]) if v else np.zeros((0,) + fields[k][0], fields[k][1]))
               for k, v in rows.items()}
     return arrays, episode
 
@@ -85,6 +85,7 @@ def collect(out: str | Path, settings: BenchSettings, *, lanes: Sequence[int], d
     for (l, d, s), (rows, episode) in tqdm(source, total=len(todo), desc="collect", unit="episode",
                                            file=sys.stderr, disable=not progress):
         entry = write_shard(out, shard_name(l, d, s), rows, episode_seed=s, recipe=recipe,
+                            fields=dataset_fields(planner_config(settings, l, d)),
                             extra={"lanes": int(l), "density": float(d), "collided": bool(episode["collided"]),
                                    "mean_speed": episode["mean_speed"]})
         entries.append(entry)

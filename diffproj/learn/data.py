@@ -18,22 +18,32 @@ from typing import Any
 
 import numpy as np
 
+from ..config import PlannerConfig
 from ..io import atomic_write_bytes, atomic_write_json
+from .observation import observation_size
 
-FIELDS = {  # name: (per-row shape, dtype)
-    "observation": ((55,), np.float32),
-    "mask": ((10,), np.float32),
-    "expert": ((200,), np.float32),  # 100 x then 100 y, m, relative to the ego
-    "behaviour": ((8,), np.float32),
-    "multipliers": ((22,), np.float32),
-    "ego": ((4,), np.float32),
-    "lanes": ((2,), np.float32),
-    "obstacles": ((10, 4), np.float32),
-    "v_des": ((), np.float32),
-    "residual": ((), np.float32),
-    "seed": ((), np.int64),
-    "step": ((), np.int64),
-}
+
+def dataset_fields(config: PlannerConfig = PlannerConfig()) -> dict[str, tuple[tuple[int, ...], Any]]:
+    """name: (per-row shape, dtype) of the rows collected with planner configuration
+    ``config``: K = projection.max_obstacles slots, m segments, n coefficients, num samples."""
+    k = config.projection.max_obstacles
+    return {
+        "observation": ((observation_size(k),), np.float32),
+        "mask": ((k,), np.float32),
+        "expert": ((2 * config.basis.num_samples,), np.float32),  # num x then num y, m, ego-relative
+        "behaviour": ((config.behaviour.num_inputs,), np.float32),
+        "multipliers": ((2 * config.basis.num_coefficients,), np.float32),
+        "ego": ((4,), np.float32),
+        "lanes": ((2,), np.float32),
+        "obstacles": ((k, 4), np.float32),
+        "v_des": ((), np.float32),
+        "residual": ((), np.float32),
+        "seed": ((), np.int64),
+        "step": ((), np.int64),
+    }
+
+
+FIELDS = dataset_fields()  # the default PlannerConfig's: observation (55,), expert (200,), ...
 
 
 class DatasetError(ValueError):
@@ -62,8 +72,11 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
 
 
 def write_shard(directory: str | Path, name: str, rows: dict[str, np.ndarray], *, episode_seed: int,
-                recipe: dict[str, Any], extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Write one shard and register it in the manifest; returns its manifest entry."""
+                recipe: dict[str, Any], extra: dict[str, Any] | None = None,
+                fields: dict[str, tuple[tuple[int, ...], Any]] = FIELDS) -> dict[str, Any]:
+    """Write one shard and register it in the manifest; returns its manifest entry. Every
+    row must have the shapes of ``fields`` (``dataset_fields`` of the planner configuration
+    the rows were collected with)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(directory)
@@ -71,7 +84,7 @@ def write_shard(directory: str | Path, name: str, rows: dict[str, np.ndarray], *
         raise DatasetError(f"{directory} holds data collected with another recipe: {manifest['recipe']}")
     n = None
     arrays = {}
-    for key, (shape, dtype) in FIELDS.items():
+    for key, (shape, dtype) in fields.items():
         if key not in rows:
             raise DatasetError(f"shard {name}: missing field {key!r}")
         arr = np.asarray(rows[key], dtype=dtype)

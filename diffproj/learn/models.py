@@ -1,8 +1,11 @@
 """Networks (equinox): the CVAE of the supervised planner and the MLP of the self-supervised one.
 
-Both map an observation (the 55-entry vector of ``scene.to_observation``) to 30 outputs:
-8 behavioural inputs p = [v_1..v_4, y_1..y_4] and 22 coefficient-space multipliers (the
-projection's warm start). Speeds are squashed to [0, v_max] with a sigmoid; offsets and
+Both map an observation (``learn.observation.to_observation``; 5 x (K + 1) entries for K
+obstacle slots) to 2m + 2n outputs: the behavioural inputs p = [v_1..v_m, y_1..y_m] and the
+coefficient-space multipliers (the projection's warm start). The sizes are fields of
+``ModelConfig``, set from a ``PlannerConfig`` by ``ModelConfig.for_planner``; their defaults
+(m = 4 segments, n = 11 coefficients, K = 10 slots, 100 samples) are those of the default
+``PlannerConfig``, which is what weight files written before the sizes were stored hold. Speeds are squashed to [0, v_max] with a sigmoid; offsets and
 multipliers are unbounded. Hidden layers are Linear -> LayerNorm -> ReLU: LayerNorm instead
 of the published BatchNorm, so a network has no batch statistics to carry and behaves the
 same at batch 1 and at batch 8000.
@@ -16,31 +19,67 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..config import _ConfigMixin, _f
-from ..scene import OBS_SIZE
+from ..config import PlannerConfig, _ConfigMixin, _f, _require
+from .observation import OBS_COLS, observation_size
 
-NUM_INPUTS = 8
-NUM_MULTIPLIERS = 22
-NUM_OUTPUTS = NUM_INPUTS + NUM_MULTIPLIERS
-TRAJECTORY_SIZE = 200  # 100 x then 100 y
+_DEFAULT = PlannerConfig()
 
 
 @dataclass(frozen=True)
 class ModelConfig(_ConfigMixin):
-    hidden: int = _f(256, "-", "width of each hidden layer")
+    hidden: int = _f(256, "neurons", "width of each hidden layer (Linear -> LayerNorm -> ReLU)")
     depth: int = _f(3, "-", "hidden layers")
     latent: int = _f(2, "-", "CVAE latent dimension")
     v_max: float = _f(30.0, "m/s", "speeds are sigmoid(.) x v_max")
     position_scale: float = _f(50.0, "m", "positions are divided by this before the network")
     velocity_scale: float = _f(20.0, "m/s", "velocities are divided by this before the network")
     multiplier_scale: float = _f(100.0, "-", "the multiplier outputs are multiplied by this")
+    num_inputs: int = _f(_DEFAULT.behaviour.num_inputs, "-",
+                         "behavioural inputs p: 2 x behaviour.num_segments")
+    num_multipliers: int = _f(2 * _DEFAULT.basis.num_coefficients, "-",
+                              "projection multipliers lam: 2 x basis.num_coefficients")
+    observation_size: int = _f(observation_size(_DEFAULT.projection.max_obstacles), "-",
+                               "observation entries: 5 x (projection.max_obstacles + 1)")
+    trajectory_size: int = _f(2 * _DEFAULT.basis.num_samples, "-",
+                              "expert trajectory entries: basis.num_samples x, then as many y (m)")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        for name in ("hidden", "depth", "latent", "num_inputs", "num_multipliers", "observation_size",
+                     "trajectory_size"):
+            v = getattr(self, name)
+            _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
+                     f"must be an integer >= 1, got {v!r}")
+        _require(self.num_inputs % 2 == 0, cls, "num_inputs", "must be even (speeds, then offsets)")
+        _require(self.observation_size % OBS_COLS == 0, cls, "observation_size",
+                 f"must be a multiple of {OBS_COLS} (one row per vehicle)")
+
+    @property
+    def num_outputs(self) -> int:
+        """Network outputs: the inputs p, then the multipliers lam."""
+        return self.num_inputs + self.num_multipliers
+
+    def for_planner(self, planner: PlannerConfig) -> "ModelConfig":
+        """This config with the sizes and v_max of ``planner`` (the shapes a network driving
+        or trained with that planner configuration must have)."""
+        return self.replace(num_inputs=planner.behaviour.num_inputs,
+                            num_multipliers=2 * planner.basis.num_coefficients,
+                            observation_size=observation_size(planner.projection.max_obstacles),
+                            trajectory_size=2 * planner.basis.num_samples, v_max=planner.projection.v_max)
+
+    def shape_mismatch(self, planner: PlannerConfig) -> list[str]:
+        """'field: network N, planner M' for every size that differs from ``planner``'s."""
+        fitted = self.for_planner(planner)
+        return [f"{name}: network {getattr(self, name)}, planner {getattr(fitted, name)}"
+                for name in ("num_inputs", "num_multipliers", "observation_size", "trajectory_size")
+                if getattr(self, name) != getattr(fitted, name)]
 
 
 def observation_features(obs, config: ModelConfig):
-    """Scale the (..., 55) observation: rows [x, y, vx, vy, heading]; row 0 holds the lane
-    bounds in the position columns."""
+    """Scale the (..., 5 (K + 1)) observation: rows [x, y, vx, vy, heading]; row 0 holds the
+    lane bounds in the position columns."""
     obs = jnp.asarray(obs)
-    table = obs.reshape(obs.shape[:-1] + (11, 5))
+    table = obs.reshape(obs.shape[:-1] + (-1, OBS_COLS))
     scale = jnp.asarray([config.position_scale, config.position_scale, config.velocity_scale,
                          config.velocity_scale, 1.0], obs.dtype)
     return (table / scale).reshape(obs.shape)
@@ -76,10 +115,11 @@ class MLP(eqx.Module):
 
 
 def split_outputs(raw, config: ModelConfig):
-    """(p (..., 8), lam (..., 22)) from raw network outputs (..., 30)."""
-    speeds = jax.nn.sigmoid(raw[..., :4]) * config.v_max
-    offsets = raw[..., 4:NUM_INPUTS] * config.position_scale * 0.2
-    lam = raw[..., NUM_INPUTS:] * config.multiplier_scale
+    """(p (..., 2m), lam (..., 2n)) from raw network outputs (..., 2m + 2n)."""
+    m, inputs = config.num_inputs // 2, config.num_inputs
+    speeds = jax.nn.sigmoid(raw[..., :m]) * config.v_max
+    offsets = raw[..., m:inputs] * config.position_scale * 0.2
+    lam = raw[..., inputs:] * config.multiplier_scale
     return jnp.concatenate([speeds, offsets], axis=-1), lam
 
 
@@ -94,8 +134,10 @@ class CVAE(eqx.Module):
     def __init__(self, config: ModelConfig = ModelConfig(), *, key):
         k1, k2 = jax.random.split(key)
         self.config = config
-        self.encoder = MLP(OBS_SIZE + TRAJECTORY_SIZE, 2 * config.latent, config.hidden, config.depth, key=k1)
-        self.decoder = MLP(OBS_SIZE + config.latent, NUM_OUTPUTS, config.hidden, config.depth, key=k2)
+        self.encoder = MLP(config.observation_size + config.trajectory_size, 2 * config.latent, config.hidden,
+                           config.depth, key=k1)
+        self.decoder = MLP(config.observation_size + config.latent, config.num_outputs, config.hidden,
+                           config.depth, key=k2)
 
     def encode(self, obs, traj):
         """(mean (latent,), std (latent,)) of q(z | obs, traj)."""
@@ -105,7 +147,7 @@ class CVAE(eqx.Module):
         return mean, jax.nn.softplus(raw) + 1e-4
 
     def decode(self, z, obs):
-        """(p (8,), lam (22,)) for latent z and observation obs."""
+        """(p (2m,), lam (2n,)) for latent z and observation obs."""
         raw = self.decoder(jnp.concatenate([z, observation_features(obs, self.config)]))
         return split_outputs(raw, self.config)
 
@@ -118,7 +160,7 @@ class BehaviourMLP(eqx.Module):
 
     def __init__(self, config: ModelConfig = ModelConfig(), *, key):
         self.config = config
-        self.net = MLP(OBS_SIZE, NUM_OUTPUTS, config.hidden, config.depth, key=key)
+        self.net = MLP(config.observation_size, config.num_outputs, config.hidden, config.depth, key=key)
 
     def __call__(self, obs):
         return split_outputs(self.net(observation_features(obs, self.config)), self.config)

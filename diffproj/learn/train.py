@@ -1,14 +1,12 @@
 """``diffproj train {cvae,mlp}``: training through the unrolled projection.
 
-CVAE (supervised), per sample with z = mean + std eps from the encoder:
-    ||W xi_K - tau_e||^2 / 200 + beta(t) KL(q || N(0, I)) + s sum_{k=1..K} c_res(xi_k)
-MLP (self-supervised): the meta-cost, with its residual part summed over the unrolled
-iterations and its speed part on the final iterate (the solver keeps residuals per iteration,
-not iterates):
-    sum_{k=1..K} c_res(xi_k) + w_speed ||xd_K - v_des|| / sqrt(100)
-xi_k is the k-th projection iterate, started from the network's multipliers; the projection
-uses the driving configuration (same ellipse and limits as inference). ``projection=False``
-is the ablation: K = 0, the losses see the QP output only.
+The losses (``learn.losses``, per sample, vmapped here): CVAE (supervised)
+reconstruction + beta KL + s residual_sum, MLP (self-supervised) residual_sum + w_speed
+speed_term, where residual_sum adds c_res over the K unrolled projection iterations, started
+from the network's multipliers, and the projection uses the driving configuration (same
+ellipse and limits as inference). ``projection=False`` is the ablation: K = 0, the losses see
+the QP output only. The network's sizes come from the planner configuration
+(``ModelConfig.for_planner``), the rest of its shape from ``TrainConfig.model``.
 
 beta rises linearly from 0 to ``beta`` over the first ``beta_warmup`` of the steps. AdamW with
 a cosine learning-rate decay and gradient clipping. Every ``checkpoint_every`` steps the model,
@@ -21,7 +19,7 @@ from __future__ import annotations
 import io
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,13 +29,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..behaviour import clip_behaviour
 from ..config import PlannerConfig, _ConfigMixin, _f, _require
 from ..io import atomic_write_bytes, atomic_write_json
-from ..planner import Planner, positions
+from ..planner import Planner
 from ..scene import Scene
-from ..selection import speed_deviation
 from .data import load_dataset, read_manifest
+from .losses import cvae_loss, mlp_loss
 from .models import CVAE, BehaviourMLP, ModelConfig
 from .weights import model_bytes, save_weights
 
@@ -46,9 +43,9 @@ from .weights import model_bytes, save_weights
 class TrainConfig(_ConfigMixin):
     kind: str = _f("cvae", "-", "'cvae' (supervised) or 'mlp' (self-supervised)")
     projection: bool = _f(True, "-", "train through the projection (False: the ablation)")
-    hidden: int = _f(256, "-", "hidden layer width")
-    depth: int = _f(3, "-", "hidden layers")
-    latent: int = _f(2, "-", "CVAE latent dimension")
+    model: ModelConfig = field(default_factory=ModelConfig,
+                               metadata={"unit": "-", "doc": "network widths and scales; sizes and v_max "
+                                                             "are set from the planner configuration"})
     batch_size: int = _f(128, "-", "samples per step")
     steps: int = _f(1500, "-", "optimiser steps")
     learning_rate: float = _f(1e-3, "-", "peak AdamW learning rate")
@@ -66,21 +63,32 @@ class TrainConfig(_ConfigMixin):
     def __post_init__(self) -> None:
         cls = type(self)
         _require(self.kind in ("cvae", "mlp"), cls, "kind", f"must be 'cvae' or 'mlp', got {self.kind!r}")
-        for name in ("hidden", "depth", "latent", "batch_size", "steps", "checkpoint_every"):
+        _require(isinstance(self.model, ModelConfig), cls, "model",
+                 f"must be a ModelConfig, got {type(self.model).__name__}")
+        for name in ("batch_size", "steps", "checkpoint_every"):
             v = getattr(self, name)
             _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
                      f"must be an integer >= 1, got {v!r}")
         _require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
         _require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
 
+    @classmethod
+    def from_dict(cls, values):
+        values = dict(values)
+        if isinstance(values.get("model"), dict):
+            values["model"] = ModelConfig.from_dict(values["model"])
+        return super().from_dict(values)
+
     def model_config(self, planner: PlannerConfig) -> ModelConfig:
-        return ModelConfig(hidden=self.hidden, depth=self.depth, latent=self.latent, v_max=planner.projection.v_max)
+        """``model`` with the sizes and v_max of ``planner`` (the network to initialise)."""
+        return self.model.for_planner(planner)
 
 
 TRAIN_PRESETS = {
     "cpu": TrainConfig(),
     # the paper's sizes (4 x 2048, batch 8000); meant for a GPU
-    "gpu": TrainConfig(hidden=2048, depth=4, batch_size=8000, steps=20000, learning_rate=2e-4, unroll=20),
+    "gpu": TrainConfig(model=ModelConfig(hidden=2048, depth=4), batch_size=8000, steps=20000,
+                       learning_rate=2e-4, unroll=20),
 }
 
 
@@ -89,46 +97,25 @@ def _scenes(rows) -> Scene:
                  v_des=rows["v_des"])
 
 
-def _project(planner: Planner, p, lam, scenes: Scene, unroll: int):
-    """Project a batch where every sample has its own scene; returns the ProjectionState.
-    The inputs are first clipped to their ranges (``behaviour.clip_behaviour``), exactly as
-    the learned planners clip them when driving."""
-    v_max, m = planner.config.projection.v_max, planner.config.behaviour.num_segments
-    p = jax.vmap(lambda pp, lanes: clip_behaviour(pp, lanes, v_max, m))(p, scenes.lanes)
-    xi_star = jax.vmap(planner.qp.solve)(p, scenes.ego)
-    return jax.vmap(lambda x, l, s: planner.solver.run(x, s, lam0=l, iterations=unroll))(xi_star, lam, scenes)
-
-
-def _residual_sum(history, unroll: int):
-    total = history.total  # (B, K + 1): entry 0 is the anchor's
-    return jnp.sum(total[:, 1:], axis=1) if unroll > 0 else total[:, 0]
-
-
 def loss_fn(model, rows, key, beta, planner: Planner, cfg: TrainConfig):
-    """(scalar loss, parts) for a batch of dataset rows (dict of arrays)."""
+    """(scalar loss, parts) for a batch of dataset rows (dict of arrays): the per-sample
+    losses of ``learn.losses``, averaged over the batch."""
     unroll = cfg.unroll if cfg.projection else 0
     scenes = _scenes(rows)
     obs = rows["observation"]
+    solver = planner.solver
     if cfg.kind == "cvae":
         mean, std = jax.vmap(model.encode)(obs, rows["expert"])
         z = mean + std * jax.random.normal(key, mean.shape, mean.dtype)
         p, lam = jax.vmap(model.decode)(z, obs)
-        state = _project(planner, p, lam, scenes, unroll)
-        xy = positions(state.xi, planner.config.basis)
-        traj = jnp.concatenate([xy[..., 0], xy[..., 1]], axis=-1)
-        recon = jnp.mean((traj - rows["expert"]) ** 2, axis=-1)
-        kl = 0.5 * jnp.sum(mean**2 + std**2 - 1.0 - 2.0 * jnp.log(std), axis=-1)
-        res = _residual_sum(state.history, unroll)
-        loss = recon + beta * kl + cfg.residual_weight * res
-        parts = {"reconstruction": jnp.mean(recon), "kl": jnp.mean(kl), "residual_sum": jnp.mean(res)}
+        loss, parts = jax.vmap(lambda mu, sd, pp, ll, sc, ex: cvae_loss(
+            mu, sd, pp, ll, sc, ex, solver, beta=beta, residual_weight=cfg.residual_weight, iterations=unroll))(
+            mean, std, p, lam, scenes, rows["expert"])
     else:
         p, lam = jax.vmap(model)(obs)
-        state = _project(planner, p, lam, scenes, unroll)
-        res = _residual_sum(state.history, unroll)
-        speed = jax.vmap(lambda x, v: speed_deviation(x, v, planner.config.basis))(state.xi, rows["v_des"]) / 10.0
-        loss = res + cfg.speed_weight * speed
-        parts = {"residual_sum": jnp.mean(res), "speed_deviation": jnp.mean(speed)}
-    return jnp.mean(loss), parts
+        loss, parts = jax.vmap(lambda pp, ll, sc: mlp_loss(
+            pp, ll, sc, solver, speed_weight=cfg.speed_weight, iterations=unroll))(p, lam, scenes)
+    return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
 
 def make_optimizer(cfg: TrainConfig):

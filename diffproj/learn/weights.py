@@ -15,6 +15,7 @@ import jax
 from ..io import atomic_write_bytes, atomic_write_json
 from ..planners.learned import LearnedModel
 from .models import CVAE, BehaviourMLP, ModelConfig
+from .observation import to_observation
 
 KINDS = {"cvae": CVAE, "mlp": BehaviourMLP}
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "data" / "weights"
@@ -89,4 +90,4 @@ def load_planner_model(name: str, weights: str | Path | None = None) -> LearnedM
     checked to be of the kind that planner uses; ``WeightsError`` on any failure."""
     path = Path(weights) if weights is not None else shipped_weights(name)
     network, meta = load_weights(path, planner_kind(name))
-    return LearnedModel(network, meta, path)
+    return LearnedModel(network, meta, path, to_observation)

@@ -27,6 +27,14 @@ class StepContext(NamedTuple):
     displacement: np.ndarray  # (2,) m the ego moved since the previous step (zeros at step 0)
 
 
+class Proposal(NamedTuple):
+    """What a ``ProjectionPlanner`` proposes for one step: the anchors, and optionally the
+    projection's initial multipliers."""
+
+    xi_star: Any  # (B, 2n) anchors xi* (QP solutions or other trajectories)
+    lam0: Any = None  # (B, 2n) initial coefficient-space multipliers, or None (zeros)
+
+
 class PlanOutput(NamedTuple):
     xi: np.ndarray  # (2n,) chosen trajectory coefficients, float64
     candidates: np.ndarray | None  # (B, 2n) the batch it was chosen from (for pictures)
@@ -98,29 +106,39 @@ class ProjectionPlanner(MotionPlanner):
         self._previous = None
 
     @abc.abstractmethod
-    def anchors(self, scene: Scene, context: StepContext):
-        """(B, 2n) anchors xi* for this step, or (anchors, multipliers (B, 2n)) when the
-        planner also proposes the projection's initial multipliers."""
+    def anchors(self, scene: Scene, context: StepContext) -> Proposal:
+        """The ``Proposal`` (anchors, optional multipliers) for this step."""
+
+    def warm_anchor(self, scene: Scene, context: StepContext, batch: int) -> np.ndarray | None:
+        """(2n,) float64 the previous step's choice shifted to this step, when warm starting
+        a batch of more than one sample (it replaces the batch's last anchor); else None."""
+        if not (self.warm_start and self._previous is not None and batch > 1):
+            return None
+        return shift_plan(self._previous, context.dt, context.displacement, scene.ego,
+                          self.config.basis, self.config.behaviour)
+
+    def device_scene(self, scene: Scene) -> Scene:
+        """The scene's arrays in the planner's dtype."""
+        return Scene(*(np.asarray(a, self.dtype) for a in scene))
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
         validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
-        proposed = self.anchors(scene, context)
-        lam0 = None
-        if isinstance(proposed, tuple):
-            proposed, lam0 = proposed
-            lam0 = np.array(lam0, dtype=np.float64)
-        xi_star = np.array(proposed, dtype=np.float64)
-        if self.warm_start and self._previous is not None and xi_star.shape[0] > 1:
-            xi_star[-1] = shift_plan(self._previous, context.dt, context.displacement, scene.ego,
-                                     self.config.basis, self.config.behaviour)
+        proposal = self.anchors(scene, context)
+        xi_star = np.array(proposal.xi_star, dtype=np.float64)
+        lam0 = None if proposal.lam0 is None else np.array(proposal.lam0, dtype=np.float64)
+        last = self.warm_anchor(scene, context, xi_star.shape[0])
+        if last is not None:
+            xi_star[-1] = last
             if lam0 is not None:
                 lam0[-1] = 0.0
         if not np.all(np.isfinite(xi_star)) or (lam0 is not None and not np.all(np.isfinite(lam0))):
             raise FloatingPointError(f"{self.name}: non-finite anchors or multipliers")
-        result = _plan_anchors_jit(self.planner, Scene(*(np.asarray(a, self.dtype) for a in scene)),
-                                   jnp.asarray(xi_star, self.dtype),
+        result = _plan_anchors_jit(self.planner, self.device_scene(scene), jnp.asarray(xi_star, self.dtype),
                                    None if lam0 is None else jnp.asarray(lam0, self.dtype), None)
-        result = jax.device_get(result)
+        return self.output(jax.device_get(result))
+
+    def output(self, result) -> PlanOutput:
+        """The ``PlanOutput`` of a planning step's ``PlanResult`` (already on the host)."""
         xi = np.asarray(result.xi, dtype=np.float64)
         if not np.all(np.isfinite(xi)):
             raise FloatingPointError(f"{self.name}: the projection produced non-finite values")

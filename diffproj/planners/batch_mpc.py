@@ -22,7 +22,7 @@ from ..basis import make_basis
 from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, _ConfigMixin, _f
 from ..qp import _axis_cost, segment_matrix
 from ..scene import Scene
-from .base import ProjectionPlanner, StepContext
+from .base import ProjectionPlanner, Proposal, StepContext
 
 
 @functools.lru_cache(maxsize=8)
@@ -84,11 +84,11 @@ class BatchMPCPlanner(ProjectionPlanner):
         self.batch_mpc = batch_mpc
         self.speed_span = batch_mpc.speed_span
 
-    def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
+    def anchors(self, scene: Scene, context: StepContext) -> Proposal:
         lower, upper = (float(v) for v in np.asarray(scene.lanes))
         speeds, positions = goal_grid(float(np.asarray(scene.v_des)), lower, upper, self.batch,
                                       speed_span=self.speed_span, projection=self.config.projection)
-        return goal_anchors(speeds, positions, scene.ego, self.config.basis, self.config.behaviour)
+        return Proposal(goal_anchors(speeds, positions, scene.ego, self.config.basis, self.config.behaviour))
 
     def describe(self) -> dict[str, Any]:
         return super().describe() | {"speed_span_mps": self.speed_span}

@@ -14,7 +14,7 @@ import numpy as np
 from ..behaviour import clip_behaviour, default_grid
 from ..config import PlannerConfig, _ConfigMixin, _f
 from ..scene import Scene
-from .base import ProjectionPlanner, StepContext
+from .base import ProjectionPlanner, Proposal, StepContext
 
 
 @dataclass(frozen=True)
@@ -32,10 +32,10 @@ class GridPlanner(ProjectionPlanner):
         self.grid = grid
         self.speed_span = grid.speed_span
 
-    def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
+    def anchors(self, scene: Scene, context: StepContext) -> Proposal:
         p = default_grid(scene, self.batch, speed_span=self.speed_span, config=self.config.behaviour)
         p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
-        return np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64)))
+        return Proposal(np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64))))
 
     def describe(self) -> dict[str, Any]:
         return super().describe() | {"speed_span_mps": self.speed_span}

@@ -6,22 +6,26 @@ Self-supervised: the MLP gives the mean (p, lam); the B samples are p + sigma ep
 constant diagonal sigma (``speed_std``, ``offset_std``), all starting from lam. The
 ``-noproj`` names load the ablation networks, trained without the projection layer; they
 drive with the same projection at inference, so only the training differs.
+
+A planning step is one jitted function, ``_learned_step``: network -> clip -> QP ->
+projection -> selection (``Planner.plan_step``), fed the observation computed on the host
+and fetched with one ``jax.device_get``.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..behaviour import clip_behaviour
 from ..config import PlannerConfig
-from ..scene import Scene, to_observation
-from .base import ProjectionPlanner, StepContext
+from ..planner import Planner
+from ..scene import Scene, validate_scene
+from .base import PlanOutput, ProjectionPlanner, Proposal, StepContext
 
 
 class LearnedModel(NamedTuple):
@@ -31,20 +35,50 @@ class LearnedModel(NamedTuple):
     network: Any  # CVAE (decode(z, obs) -> (p, lam)) or BehaviourMLP (obs -> (p, lam))
     meta: dict  # the weights' .json description (kind, model config, sha256, ...)
     path: Path  # the .eqx file it came from
+    observe: Callable  # (scene, max_obstacles) -> (observation, mask): the network's input
+
+
+def _sample_cvae(network, obs, key, batch: int, std, dtype):
+    """(p (B, 2m), lam (B, 2n)) in ``dtype``: B latent draws decoded with the observation."""
+    z = jax.random.normal(key, (batch, network.config.latent))
+    p, lam = jax.vmap(network.decode, in_axes=(0, None))(z, obs)
+    return p.astype(dtype), lam.astype(dtype)
+
+
+def _sample_mlp(network, obs, key, batch: int, std, dtype):
+    """(p (B, 2m), lam (B, 2n)) in ``dtype``: the mean p and B - 1 draws p + std eps around it,
+    all with the network's multipliers."""
+    p_mean, lam = network(obs)
+    p_mean = p_mean.astype(dtype)
+    eps = jax.random.normal(key, (batch, p_mean.shape[-1])).astype(dtype)
+    p = (p_mean[None, :] + jnp.asarray(std, dtype)[None, :] * eps).at[0].set(p_mean)
+    return p, jnp.broadcast_to(lam.astype(dtype), (batch, lam.shape[-1]))
+
+
+def _key(seed_step):
+    return jax.random.fold_in(jax.random.PRNGKey(seed_step[0]), seed_step[1])
 
 
 @eqx.filter_jit
-def _decode(model, z, obs):
-    return jax.vmap(model.decode, in_axes=(0, None))(z, obs)
+def _learned_step(planner: Planner, sample, network, obs, seed_step, scene: Scene, last_anchor, batch: int, std):
+    """(PlanResult, anchors and multipliers finite) of one step, all on the device: samples
+    (p, lam) from the network, clips p, solves the QP, projects and selects. dtype: the scene's."""
+    dtype = scene.ego.dtype
+    p, lam = sample(network, obs, _key(seed_step), batch, std, dtype)
+    result = planner.plan_step(scene, p, lam, clip=True, last_anchor=last_anchor)
+    return result, jnp.all(jnp.isfinite(result.xi_star)) & jnp.all(jnp.isfinite(lam))
 
 
 @eqx.filter_jit
-def _mean(model, obs):
-    return model(obs)
+def _learned_proposal(planner: Planner, sample, network, obs, seed_step, scene: Scene, batch: int, std):
+    """(clipped QP anchors (B, 2n), multipliers (B, 2n)): ``_learned_step`` up to the QP."""
+    p, lam = sample(network, obs, _key(seed_step), batch, std, scene.ego.dtype)
+    return planner.behaviour_anchors(scene, p, clip=True), lam
 
 
 class _LearnedPlanner(ProjectionPlanner):
     kind = "cvae"
+    _sample = staticmethod(_sample_cvae)
 
     def __init__(self, config: PlannerConfig, batch: int, *, model: LearnedModel, dtype: str = "float32",
                  name: str | None = None) -> None:
@@ -53,10 +87,37 @@ class _LearnedPlanner(ProjectionPlanner):
             self.name = name
         if model.meta.get("kind") != self.kind:
             raise ValueError(f"planner {self.name!r} needs a {self.kind!r} network, got {model.meta.get('kind')!r}")
+        mismatch = model.network.config.shape_mismatch(config)
+        if mismatch:
+            raise ValueError(f"planner {self.name!r}: the network {model.path} does not fit the planner "
+                             f"configuration ({'; '.join(mismatch)})")
         self.model, self.weights_meta, self.weights_path = model.network, model.meta, Path(model.path)
+        self.observe = model.observe
 
-    def _key(self, context: StepContext):
-        return jax.random.fold_in(jax.random.PRNGKey(self.seed), context.step)
+    def _std(self) -> np.ndarray:
+        return np.zeros(self.config.behaviour.num_inputs)
+
+    def _inputs(self, scene: Scene, context: StepContext):
+        obs, _ = self.observe(scene, self.config.projection.max_obstacles)
+        return jnp.asarray(obs, jnp.float32), jnp.asarray([self.seed, context.step], jnp.uint32)
+
+    def anchors(self, scene: Scene, context: StepContext) -> Proposal:
+        """The clipped QP anchors and the network's multipliers, as ``plan`` computes them."""
+        obs, seed_step = self._inputs(scene, context)
+        xi_star, lam = _learned_proposal(self.planner, self._sample, self.model, obs, seed_step,
+                                         self.device_scene(scene), self.batch, self._std())
+        return Proposal(*jax.device_get((xi_star, lam)))
+
+    def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
+        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
+        obs, seed_step = self._inputs(scene, context)
+        last = self.warm_anchor(scene, context, self.batch)
+        result, finite = jax.device_get(_learned_step(
+            self.planner, self._sample, self.model, obs, seed_step, self.device_scene(scene),
+            None if last is None else jnp.asarray(last, self.dtype), self.batch, self._std()))
+        if not finite:
+            raise FloatingPointError(f"{self.name}: non-finite anchors or multipliers")
+        return self.output(result)
 
     def describe(self) -> dict[str, Any]:
         return super().describe() | {"weights": self.weights_path.name,
@@ -67,37 +128,17 @@ class SupervisedPlanner(_LearnedPlanner):
     name = "supervised"
     kind = "cvae"
 
-    def anchors(self, scene: Scene, context: StepContext):
-        obs, _ = to_observation(scene)
-        z = jax.random.normal(self._key(context), (self.batch, self.model.config.latent))
-        p, lam = _decode(self.model, z, jnp.asarray(obs, jnp.float32))
-        return self._anchors_from(np.asarray(p, np.float64), np.asarray(lam, np.float64), scene)
-
-    def _anchors_from(self, p, lam, scene):
-        """QP anchors for inputs p (B, 2m); speeds are clipped to [0, v_max] and offsets to
-        the lane bounds, the ranges every hand-made sampler uses (unclipped MLP samples put
-        the ego on the road edge: 7 of 10 episodes off-road at density 1.5)."""
-        p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
-        xi_star = np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64)))
-        return xi_star, lam
-
 
 class SelfSupervisedPlanner(SupervisedPlanner):
     name = "self-supervised"
     kind = "mlp"
+    _sample = staticmethod(_sample_mlp)
     speed_std = 2.0  # m/s
     offset_std = 1.0  # m
 
-    def anchors(self, scene: Scene, context: StepContext):
-        obs, _ = to_observation(scene)
-        p_mean, lam = _mean(self.model, jnp.asarray(obs, jnp.float32))
+    def _std(self) -> np.ndarray:
         m = self.config.behaviour.num_segments
-        std = np.concatenate([np.full(m, self.speed_std), np.full(m, self.offset_std)])
-        eps = np.asarray(jax.random.normal(self._key(context), (self.batch, 2 * m)), np.float64)
-        p = np.asarray(p_mean, np.float64)[None, :] + std[None, :] * eps
-        p[0] = np.asarray(p_mean, np.float64)  # the mean itself is always a candidate
-        lam = np.repeat(np.asarray(lam, np.float64)[None, :], self.batch, axis=0)
-        return self._anchors_from(p, lam, scene)
+        return np.concatenate([np.full(m, self.speed_std), np.full(m, self.offset_std)])
 
     def describe(self) -> dict[str, Any]:
         return super().describe() | {"speed_std_mps": self.speed_std, "offset_std_m": self.offset_std}

@@ -1,0 +1,111 @@
+"""The training losses: per sample, through the clipped behavioural QP and the unrolled
+projection. ``learn.train`` vmaps them over a batch; ``verify.gradcheck`` checks the
+gradients of these same functions against finite differences.
+
+Notation: p (2m,) = [v_1..v_m (m/s), y_1..y_m (m)] behavioural inputs, lam0 (2n,) the
+projection's initial coefficient-space multipliers, K the unrolled iterations, xi_k the
+k-th iterate (xi_0 = xi*, the QP output), c_res(xi) the residual ``Residuals.total``.
+
+CVAE (supervised), z = mean + std eps from the encoder:
+    ||W xi_K - tau_e||^2 / (2 num) + beta KL(q || N(0, I)) + s residual_sum
+MLP (self-supervised), the meta-cost with its residual part summed over the iterations:
+    residual_sum + w_speed ||xd_K - v_des|| / sqrt(num)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ..basis import evaluate_axes, make_basis
+from ..behaviour import clip_behaviour
+from ..projection import ProjectionSolver, ProjectionState
+from ..scene import Scene
+from ..selection import speed_deviation
+
+
+def residual_sum(total) -> jax.Array:
+    """Sum of c_res over the iterates the projection produced, k = 1..K, from the history
+    ``total`` (..., K + 1); with K = 0 (no projection, the ablation), c_res of xi_0 = xi*.
+
+    Entry 0 (the QP output) is left out when there are iterates: it depends on the network
+    only through p, and the projection's job is to remove it, so the loss rewards the
+    iterates, not the anchor. (Summing k = 0..K is as defensible; k >= 1 is what the shipped
+    weights were trained with, so their training runs reproduce.)
+    """
+    total = jnp.asarray(total)
+    return jnp.sum(total[..., 1:], axis=-1) if total.shape[-1] > 1 else total[..., 0]
+
+
+def project_behaviour(p, lam0, scene: Scene, solver: ProjectionSolver, iterations: int | None = None, *,
+                      clip: bool = True) -> ProjectionState:
+    """Inputs p (2m,) clipped to their ranges (``behaviour.clip_behaviour``, as the learned
+    planners clip them when driving; ``clip=False`` skips it), the QP xi*(p, ego), then
+    ``iterations`` (default: the solver's) projection iterations from lam0 (2n,) or None.
+
+    Works in p's dtype (the scene is cast to it). Returns the ``ProjectionState``.
+    """
+    p = jnp.asarray(p)
+    scene = scene.astype(p.dtype)
+    if clip:
+        p = clip_behaviour(p, scene.lanes, solver.config.v_max, solver.behaviour_config.num_segments)
+    xi_star = solver.qp.solve(p, scene.ego)
+    return solver.run(xi_star, scene, lam0=lam0, iterations=iterations)
+
+
+def trajectory_positions(xi, solver: ProjectionSolver) -> jax.Array:
+    """Sampled positions (2 num,) = [W c_x, W c_y] (m) of coefficients xi (2n,)."""
+    xi = jnp.asarray(xi)
+    return jnp.concatenate(evaluate_axes(xi, jnp.asarray(make_basis(solver.basis_config).W, xi.dtype)))
+
+
+def reconstruction_error(xi, expert_xy, solver: ProjectionSolver) -> jax.Array:
+    """Mean squared error (m^2) of the positions of xi (2n,) against an expert trajectory
+    expert_xy (2 num,): num x positions, then num y positions."""
+    traj = trajectory_positions(xi, solver)
+    return jnp.mean((traj - jnp.asarray(expert_xy, traj.dtype)) ** 2)
+
+
+def speed_term(xi, v_des, solver: ProjectionSolver) -> jax.Array:
+    """||xd - v_des||_2 / sqrt(num) (m/s): the meta-cost's speed part, RMS over the samples."""
+    num = solver.basis_config.num_samples
+    return speed_deviation(xi, v_des, solver.basis_config) / jnp.sqrt(jnp.asarray(num, jnp.asarray(xi).dtype))
+
+
+def kl_divergence(mean, std) -> jax.Array:
+    """KL(N(mean, diag std^2) || N(0, I)) of an encoder output (latent,), in nats."""
+    return 0.5 * jnp.sum(mean**2 + std**2 - 1.0 - 2.0 * jnp.log(std), axis=-1)
+
+
+def reconstruction_loss(p, lam0, scene: Scene, expert_xy, solver: ProjectionSolver,
+                        iterations: int | None = None) -> jax.Array:
+    """The CVAE's data term: ``reconstruction_error`` of the projected xi_K (m^2)."""
+    state = project_behaviour(p, lam0, scene, solver, iterations)
+    return reconstruction_error(state.xi, expert_xy, solver)
+
+
+def residual_sum_loss(p, lam0, scene: Scene, solver: ProjectionSolver, iterations: int | None = None) -> jax.Array:
+    """``residual_sum`` of the projection of p from lam0 (both training losses' residual part)."""
+    return residual_sum(project_behaviour(p, lam0, scene, solver, iterations).history.total)
+
+
+def cvae_loss(mean, std, p, lam0, scene: Scene, expert_xy, solver: ProjectionSolver, *, beta,
+              residual_weight: float, iterations: int | None = None) -> tuple[jax.Array, dict]:
+    """(loss, parts) of one sample: reconstruction + beta KL + residual_weight residual_sum.
+
+    mean, std (latent,): the encoder's q(z | obs, expert); p, lam0: decoded from z.
+    """
+    state = project_behaviour(p, lam0, scene, solver, iterations)
+    recon = reconstruction_error(state.xi, expert_xy, solver)
+    kl = kl_divergence(mean, std)
+    res = residual_sum(state.history.total)
+    return recon + beta * kl + residual_weight * res, {"reconstruction": recon, "kl": kl, "residual_sum": res}
+
+
+def mlp_loss(p, lam0, scene: Scene, solver: ProjectionSolver, *, speed_weight: float,
+             iterations: int | None = None) -> tuple[jax.Array, dict]:
+    """(loss, parts) of one sample: residual_sum + speed_weight speed_term (of xi_K)."""
+    state = project_behaviour(p, lam0, scene, solver, iterations)
+    res = residual_sum(state.history.total)
+    speed = speed_term(state.xi, scene.v_des, solver)
+    return res + speed_weight * speed, {"residual_sum": res, "speed_deviation": speed}
