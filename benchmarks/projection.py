@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     from diffproj.io import atomic_write_json
     from diffproj.projection import ProjectionSolver, project_batch
     from diffproj.qp import BehaviouralQP
-    from diffproj.scene import builtin_scenes
+    from diffproj.scene_json import builtin_scenes
 
     out_path = Path(args.out)
     results = {} if args.fresh or not out_path.exists() else json.loads(out_path.read_text())

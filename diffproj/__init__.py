@@ -11,7 +11,8 @@ from .feasibility import InfeasibleSceneError, check_feasible, infeasibility_rea
 from .planner import Planner, PlanResult, positions
 from .projection import ProjectionSolver, ProjectionState, Residuals, project_batch
 from .qp import BehaviouralQP
-from .scene import Scene, SceneError, SceneSpec, load_scenes, make_scene
+from .scene import Scene, SceneError, make_scene
+from .scene_json import SceneSpec, load_scenes
 
 __all__ = [
     "BasisConfig", "BehaviourConfig", "PlannerConfig", "ProjectionConfig", "SelectionConfig",

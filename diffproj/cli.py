@@ -66,7 +66,8 @@ def _plan_command(args: argparse.Namespace) -> int:
 def _plan(args: argparse.Namespace) -> int:
     from .config import PlannerConfig, ProjectionConfig
     from .io import JsonlWriter, OutputPathError
-    from .scene import SceneError, builtin_scenes, load_scenes
+    from .scene import SceneError
+    from .scene_json import builtin_scenes, load_scenes
 
     proj = ProjectionConfig(iterations=args.iterations) if args.iterations is not None else ProjectionConfig()
     cfg = PlannerConfig(projection=proj)

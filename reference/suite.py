@@ -14,7 +14,8 @@ import numpy as np
 from diffproj.behaviour import constant_behaviour
 from diffproj.config import ProjectionConfig
 from diffproj.feasibility import infeasibility_reasons
-from diffproj.scene import SceneSpec, make_scene
+from diffproj.scene import make_scene
+from diffproj.scene_json import SceneSpec
 
 LANE_WIDTH = 4.0  # m, as in highway-env
 TRAFFIC = {"sparse": 3, "medium": 6, "dense": 10}  # obstacles per scene

@@ -27,7 +27,8 @@ import pytest
 from diffproj.basis import make_basis
 from diffproj.config import ProjectionConfig
 from diffproj.projection import ProjectionSolver
-from diffproj.scene import Scene, builtin_scenes, make_scene
+from diffproj.scene import Scene, make_scene
+from diffproj.scene_json import builtin_scenes
 from diffproj.tolerances import tolerances_for
 from verify.tolerances_reference import FD_SPREAD_LIMIT
 from verify.gradcheck import (

@@ -157,7 +157,7 @@ def test_weights_round_trip_and_clear_errors(tmp_path):
 def test_shipped_weights_load_and_plan_finite_on_builtin_scenes(name):
     from diffproj.planners import make_planner
     from diffproj.planners.base import StepContext
-    from diffproj.scene import builtin_scenes
+    from diffproj.scene_json import builtin_scenes
 
     planner = make_planner(name, _pconf().replace(projection=_pconf().projection.replace(iterations=10)), 32,
                            model=load_planner_model(name))
@@ -206,7 +206,7 @@ def test_learned_planner_in_one_jit_plans_as_before(name, monkeypatch):
     function rounds differently, ~1e-7 relative), fetched from the device once."""
     from diffproj.planners import make_planner
     from diffproj.planners.base import Proposal, StepContext
-    from diffproj.scene import builtin_scenes
+    from diffproj.scene_json import builtin_scenes
 
     config = _pconf().replace(projection=_pconf().projection.replace(iterations=10))
     planner = make_planner(name, config, 16, model=load_planner_model(name))

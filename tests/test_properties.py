@@ -38,7 +38,7 @@ from diffproj.config import ProjectionConfig
 from diffproj.feasibility import infeasibility_reasons
 from diffproj.projection import ProjectionSolver
 from diffproj.qp import BehaviouralQP, qp_matrices
-from diffproj.scene import scene_from_json, scene_to_json
+from diffproj.scene_json import scene_from_json, scene_to_json
 from diffproj.tolerances import tolerances_for
 from verify.gradcheck import compiled_value_and_grad, project_behaviour, trajectory_positions
 from verify.strategies import (

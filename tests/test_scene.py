@@ -5,8 +5,9 @@ import pytest
 
 from diffproj.feasibility import InfeasibleSceneError, check_feasible, infeasibility_reasons
 from diffproj.learn.observation import from_observation, to_observation
-from diffproj.scene import (SceneError, SceneSpec, builtin_scenes, dump_scenes, load_scenes, make_scene,
-                            parse_scene_document, scene_from_json)
+from diffproj.scene import SceneError, make_scene
+from diffproj.scene_json import (SceneSpec, builtin_scenes, dump_scenes, load_scenes, parse_scene_document,
+                                 scene_from_json)
 
 GOOD = {"name": "s", "lanes": {"lower": -7.0, "upper": 7.0}, "ego": {"vx": 10.0, "vy": 0.0},
         "obstacles": [{"x": 18.0, "y": 4.0, "vx": 11.0, "vy": 0.0}], "v_des": 20.0,

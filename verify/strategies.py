@@ -45,7 +45,8 @@ from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, ProjectionConfig
 from diffproj.feasibility import infeasibility_reasons
 from diffproj.obstacles import predict_obstacles
-from diffproj.scene import Scene, SceneSpec, make_scene, scene_to_json
+from diffproj.scene import Scene, make_scene
+from diffproj.scene_json import SceneSpec, scene_to_json
 
 #: half-width (m) of the band the ego centre may occupy, per road kind
 LANE_HALF_WIDTH = {"two": 3.0, "four": 7.0}
