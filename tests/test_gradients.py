@@ -30,7 +30,7 @@ from diffproj.projection import ProjectionSolver
 from diffproj.scene import Scene, make_scene
 from diffproj.scene_json import builtin_scenes
 from diffproj.tolerances import tolerances_for
-from verify.tolerances_reference import FD_SPREAD_LIMIT
+from verify.tolerances_reference import FD_SPREAD_LIMIT, FD_STEP_INPUTS, FD_STEP_MULTIPLIERS
 from verify.gradcheck import (
     DirectionalCheck,
     GradCheckResult,
@@ -49,7 +49,7 @@ NUM_P = 8
 NUM_LAM = 22
 FAST_ITERATIONS = 10
 # per-coordinate central-difference steps for z = [p, lam0] (see module docstring)
-EPS = np.concatenate([np.full(NUM_P, 1e-6), np.full(NUM_LAM, 1e-3)])
+EPS = np.concatenate([np.full(NUM_P, FD_STEP_INPUTS), np.full(NUM_LAM, FD_STEP_MULTIPLIERS)])
 # directions for the directional check: 30 gives 4 x 30 evaluations with Richardson, the
 # same batch as the coordinate differences, so the vmapped loss is compiled once for both
 NUM_DIRECTIONS = 30

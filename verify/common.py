@@ -32,3 +32,10 @@ def obstacle_trajectories(scene, t) -> tuple[np.ndarray, np.ndarray]:
     obs = np.asarray(scene.obstacles, dtype=np.float64).reshape(-1, 4)
     mask = np.asarray(scene.mask, dtype=np.float64).reshape(-1) > 0.5
     return predict_obstacles(obs[mask], np.asarray(t, dtype=np.float64))
+
+
+def relative_max_distance(a, b) -> np.ndarray:
+    """max_i |a_i - b_i| / max(1, max_i |b_i|) over the last axis (b the reference), float64:
+    the relative max-norm distance reference.compare reports between two xi."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.max(np.abs(a - b), axis=-1) / np.maximum(1.0, np.max(np.abs(b), axis=-1))

@@ -47,8 +47,21 @@ IPOPT_MAX_WALL_TIME_S = 10.0
 
 # Central finite differences whose estimates at steps h and h/2 disagree by more than this
 # (relative to the gradient) do not resolve a derivative (kinks or chaos in the stencil);
-# tests/test_gradients.py and docs/make_convergence.py skip or flag them.
+# tests/test_gradients.py and docs/convergence_experiments.py skip or flag them.
 FD_SPREAD_LIMIT = 1e-2
+
+# Central-difference steps of the gradient checks of z = [p, lam0]: relative (times
+# max(1, |z_i|)) for the behavioural inputs p (speeds ~10 m/s, offsets ~1 m); absolute for
+# the multipliers lam0, on which the losses depend weakly and almost linearly, so that a
+# small step mostly measures rounding (tests/test_gradients.py). Figure e of
+# docs/convergence.md was made with the smaller lam0 step FD_STEP_MULTIPLIERS_FIGURE.
+FD_STEP_INPUTS = 1e-6
+FD_STEP_MULTIPLIERS = 1e-3
+FD_STEP_MULTIPLIERS_FIGURE = 1e-4
+
+# Reference objectives 1/2 ||xi - xi*||^2 (m^2) at or below this count as zero (xi* nearly
+# feasible already): objective ratios and relative gaps against them are not formed.
+OBJECTIVE_FLOOR = 1e-6
 
 # Independent behavioural QP (reference.qp_independent) against the JAX QP: relative
 # max-norm distance of xi, float64 (the QP is well conditioned once built in float64;
