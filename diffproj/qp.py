@@ -41,8 +41,11 @@ class QPMatrices(NamedTuple):
     nu_B: np.ndarray  # and on b
 
 
-def _axis_cost(basis: Basis, S: np.ndarray, cfg: BehaviourConfig, axis: str) -> tuple[np.ndarray, np.ndarray]:
-    """(Q_axis, L_axis) for one axis: cost = 1/2 c^T Q c + (L s)^T c + const, s = set-points."""
+def axis_cost(basis: Basis, S: np.ndarray, cfg: BehaviourConfig, axis: str) -> tuple[np.ndarray, np.ndarray]:
+    """(Q (n, n), L (n, m)) float64 of the tracking cost of one axis ("x" or "y") of the
+    behavioural QP: 1/2 c^T Q c + (L s)^T c + const for coefficients c (n,) and set-points
+    s (m,) (speeds in m/s for x, offsets in m for y); S (num, m) is ``segment_matrix``.
+    Public: Batch-MPC builds its goal QPs on the same costs."""
     W, Wd, Wdd = basis.W, basis.Wd, basis.Wdd
     if axis == "x":
         # ||Wdd c||^2 w + ||Wdd c - k (Wd c - v)||^2 = ... ||D c + k S v||^2, D = Wdd - k Wd
@@ -74,7 +77,7 @@ def qp_matrices(basis_config: BasisConfig = BasisConfig(),
     S = segment_matrix(basis.num_samples, m)
     blocks = {}
     for axis in ("x", "y"):
-        Q, L = _axis_cost(basis, S, cfg, axis)
+        Q, L = axis_cost(basis, S, cfg, axis)
         A = _axis_equalities(basis, cfg, axis)
         blocks[axis] = (Q, L, A) + equality_qp_maps(Q, A, -L)  # cost 1/2 c^T Q c + c^T L s
     (Qx, Lx, Ax, Px, Bx, nPx, nBx), (Qy, Ly, Ay, Py, By, nPy, nBy) = blocks["x"], blocks["y"]

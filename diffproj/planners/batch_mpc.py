@@ -20,7 +20,7 @@ import numpy as np
 from .._linalg import equality_qp_maps
 from ..basis import make_basis
 from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, _ConfigMixin, _f
-from ..qp import _axis_cost, segment_matrix
+from ..qp import axis_cost, segment_matrix
 from ..scene import Scene
 from .base import ProjectionPlanner, Proposal, StepContext
 
@@ -32,7 +32,7 @@ def goal_qp_maps(basis_config: BasisConfig, behaviour_config: BehaviourConfig):
     S = segment_matrix(basis.num_samples, behaviour_config.num_segments)
     maps = []
     for axis in ("x", "y"):
-        Q, L = _axis_cost(basis, S, behaviour_config, axis)
+        Q, L = axis_cost(basis, S, behaviour_config, axis)
         if axis == "x":  # x(0), xd(0), xdd(0), xd(T), xdd(T)
             A = np.stack([basis.W[0], basis.Wd[0], basis.Wdd[0], basis.Wd[-1], basis.Wdd[-1]])
         else:  # y(0), yd(0), ydd(0), yd(T), y(T), ydd(T)
