@@ -483,15 +483,20 @@ def run(args: argparse.Namespace, numbers_path: Path) -> Results:
     return Results(numbers, curves)
 
 
-def main(argv=None) -> int:
-    args = build_parser(__doc__.splitlines()[0]).parse_args(argv)
-    numbers_path = output_folder(args) / "convergence_numbers.json"
-    numbers = run(args, numbers_path).numbers
+def main(argv=None, *, description: str | None = None, draw=None) -> int:
+    """Run the experiments, write convergence_numbers.json and print the headline numbers;
+    ``draw(out, curves)``, when given, draws the figures first (docs/make_convergence.py)."""
+    args = build_parser(description or __doc__.splitlines()[0]).parse_args(argv)
+    out = output_folder(args)
+    numbers_path = out / "convergence_numbers.json"
+    numbers, curves = run(args, numbers_path)
+    if draw is not None:
+        draw(out, curves)
     atomic_write_json(numbers_path, numbers)
     headline(numbers)
-    print(f"wrote {numbers_path} ({numbers['timing_s']['total']:.0f} s)")
+    print(f"wrote {numbers_path}{' and 5 figures' if draw is not None else ''} in {out} "
+          f"({numbers['timing_s']['total']:.0f} s)")
     return 0
-
 
 
 if __name__ == "__main__":

@@ -26,9 +26,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from convergence_experiments import (  # noqa: E402  (docs/, this script's folder)
-    OBJECTIVE_FLOOR, RATIO_LIMIT, SPREAD_LIMIT, TYPES, VIOLATION_TARGET, build_parser, headline, output_folder, run)
-from diffproj.io import atomic_write_json  # noqa: E402
+import convergence_experiments  # noqa: E402  (docs/, this script's folder)
+from convergence_experiments import OBJECTIVE_FLOOR, RATIO_LIMIT, SPREAD_LIMIT, TYPES, VIOLATION_TARGET  # noqa: E402
 from diffproj.tolerances import tolerances_for  # noqa: E402
 
 GRADIENT_TOLERANCE = tolerances_for("float64").gradient
@@ -225,15 +224,7 @@ def draw(out, curves) -> None:
 
 
 def main(argv=None) -> int:
-    args = build_parser(__doc__.splitlines()[0]).parse_args(argv)
-    out = output_folder(args)
-    numbers_path = out / "convergence_numbers.json"
-    numbers, curves = run(args, numbers_path)
-    draw(out, curves)
-    atomic_write_json(numbers_path, numbers)
-    headline(numbers)
-    print(f"wrote {numbers_path} and 5 figures in {out} ({numbers['timing_s']['total']:.0f} s)")
-    return 0
+    return convergence_experiments.main(argv, description=__doc__.splitlines()[0], draw=draw)
 
 
 if __name__ == "__main__":

@@ -225,3 +225,61 @@ def test_learned_planner_in_one_jit_plans_as_before(name, monkeypatch):
     assert abs(out.residual - residual) <= 1e-5 * residual
     proposal = planner.anchors(scene, context)
     assert isinstance(proposal, Proposal) and proposal.xi_star.shape == (16, 22) == proposal.lam0.shape
+
+
+def _small_planner_config():
+    """A planner configuration whose every size differs from the default one."""
+    from diffproj.config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig
+
+    return PlannerConfig(basis=BasisConfig(degree=7, num_samples=40), behaviour=BehaviourConfig(num_segments=3),
+                         projection=ProjectionConfig(max_obstacles=4, iterations=3, v_max=25.0))
+
+
+@pytest.mark.parametrize("kind", ["cvae", "mlp"])
+def test_model_and_dataset_shapes_follow_the_planner_config(kind):
+    from diffproj.learn.data import FIELDS, dataset_fields
+    from diffproj.learn.losses import mlp_loss
+    from diffproj.learn.observation import to_observation
+    from diffproj.scene import make_scene
+
+    pconf = _small_planner_config()
+    cfg = TrainConfig(kind=kind, **SMALL_MODEL)
+    model = init_model(cfg, pconf)
+    mc = model.config
+    assert (mc.num_inputs, mc.num_multipliers, mc.observation_size, mc.trajectory_size, mc.v_max) == (
+        6, 16, 25, 80, 25.0)
+    assert mc.shape_mismatch(pconf) == [] and len(ModelConfig(hidden=16).shape_mismatch(pconf)) == 4
+    fields = dataset_fields(pconf)
+    assert {k: fields[k][0] for k in ("observation", "mask", "expert", "behaviour", "multipliers", "obstacles")} == {
+        "observation": (25,), "mask": (4,), "expert": (80,), "behaviour": (6,), "multipliers": (16,),
+        "obstacles": (4, 4)}
+    assert FIELDS["observation"][0] == (55,) and FIELDS["expert"][0] == (200,)  # the default configuration's
+    scene = make_scene(lanes=(-3.0, 5.0), ego=(9.0, 0.0, 0.0, 0.0), obstacles=[(12.0, 4.0, 11.0, 0.0)],
+                       max_obstacles=4)
+    obs = jnp.asarray(to_observation(scene, 4)[0], jnp.float32)
+    if kind == "cvae":
+        mean, _ = model.encode(obs, jnp.zeros(80))
+        p, lam = model.decode(mean, obs)
+    else:
+        p, lam = model(obs)
+    assert p.shape == (6,) and lam.shape == (16,)
+    loss, _ = mlp_loss(p, lam, scene, Planner(pconf).solver, speed_weight=0.5)
+    assert np.isfinite(float(loss))
+
+
+def test_a_learned_planner_refuses_a_network_of_other_sizes():
+    from diffproj.planners import make_planner
+
+    with pytest.raises(ValueError, match="does not fit the planner configuration"):
+        make_planner("self-supervised", _small_planner_config(), 8, model=load_planner_model("self-supervised"))
+
+
+def test_gradcheck_checks_the_training_losses_and_one_residual_sum():
+    from diffproj.learn import losses
+    from verify import gradcheck
+
+    assert gradcheck.reconstruction_loss is losses.reconstruction_loss
+    assert gradcheck.residual_sum_loss is losses.residual_sum_loss
+    total = jnp.asarray([[5.0, 1.0, 0.5], [2.0, 0.0, 0.0]])
+    np.testing.assert_allclose(losses.residual_sum(total), [1.5, 0.0])  # iterates k >= 1 only
+    np.testing.assert_allclose(losses.residual_sum(total[:, :1]), [5.0, 2.0])  # no iterates: the QP output
