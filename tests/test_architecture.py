@@ -115,6 +115,9 @@ def test_every_module_is_in_a_layer():
     ("diffproj.planners.learned", "def f():\n    from ..learn.weights import load_weights\n"),
     ("diffproj.scene", "import reference.compare\n"),
     ("verify.kkt", "from reference import suite\n"),
+    # the observation encoding is learn/'s: the learned planners get it with their network
+    ("diffproj.planners.learned", "from ..learn.observation import to_observation\n"),
+    ("diffproj.scene", "from .learn.observation import OBS_SIZE\n"),
 ])
 def test_the_checker_flags_an_upward_import(module, source):
     assert len(upward_imports(module, source)) == 1
@@ -124,6 +127,8 @@ def test_the_checker_flags_an_upward_import(module, source):
     ("diffproj.planners.learned", "from ..scene import Scene\nfrom .base import ProjectionPlanner\n"),
     ("reference.compare", "from verify.kkt import projection_constraints\nimport numpy\n"),
     ("diffproj.bench.runner", "from ..learn.weights import load_planner_model\n"),
+    ("diffproj.scene_json", "from .scene import Scene, make_scene\n"),
+    ("verify.gradcheck", "from diffproj.learn.losses import residual_sum_loss\n"),
 ])
 def test_the_checker_accepts_downward_imports(module, source):
     assert upward_imports(module, source) == []
