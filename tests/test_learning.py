@@ -25,7 +25,7 @@ from diffproj.sim.config import Preset, SimConfig, get_preset
 
 TINY = Preset(name="test", sim=SimConfig(duration=0.6, simulation_frequency=10, policy_frequency=5),
               batch=16, iterations=5, mppi_iterations=3, episodes=2)
-SMALL_MODEL = dict(hidden=16, depth=1, batch_size=4, unroll=3, checkpoint_every=2, validation_fraction=0.25)
+SMALL_MODEL = dict(model=ModelConfig(hidden=16, depth=1), batch_size=4, unroll=3, checkpoint_every=2, validation_fraction=0.25)
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +157,7 @@ def test_weights_round_trip_and_clear_errors(tmp_path):
 def test_shipped_weights_load_and_plan_finite_on_builtin_scenes(name):
     from diffproj.planners import make_planner
     from diffproj.planners.base import StepContext
-    from diffproj.scene import builtin_scenes
+    from diffproj.scene_json import builtin_scenes
 
     planner = make_planner(name, _pconf().replace(projection=_pconf().projection.replace(iterations=10)), 32,
                            model=load_planner_model(name))
@@ -182,3 +182,104 @@ def test_missing_weights_for_a_learned_planner_is_a_clear_error(tmp_path):
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(WeightsError, match="not valid JSON"):
         make_planner("self-supervised", _pconf(), 8, model=load_planner_model("self-supervised", bad))
+
+
+# Chosen plans of the learned planners before they ran in one jit (commit 211cd4b: network,
+# clipping and QP eagerly, then Planner.plan_anchors), computed by running that code: built-in
+# scene two-lane-dense, cpu preset (4 lanes, density 1.5) with 10 iterations, batch 16,
+# episode seed 7, step 3, float32.
+PRE_REFACTOR_PLANS = {
+    "supervised": (11, 5.094858646392822, [
+        6.52047989e-22, 16.5, 34.25, 19.2695065, 142.3806, -128.876175, 200.417877, 66.736763, 71.1981888,
+        103.439323, 134.756058, 0, 0, 0, -21.720911, 23.7733555, -15.0593472, 0.749482632, -9.61839581,
+        16.7876644, -3.27302766, -3.27302766]),
+    "self-supervised": (12, 6.711620330810547, [
+        6.52047989e-22, 16.5, 34.25, 32.5971107, -14.6967659, 428.993225, -56.6039124, 317.987244, 244.519958,
+        263.190002, 276.99057, 0, 0, 0, -27.1743584, 116.302612, -177.407288, 131.942062, -27.658102,
+        -1.06833911, -0.651833296, -0.651833296]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PRE_REFACTOR_PLANS))
+def test_learned_planner_in_one_jit_plans_as_before(name, monkeypatch):
+    """Same choice as the pre-refactor path (float32: the network compiled inside the larger
+    function rounds differently, ~1e-7 relative), fetched from the device once."""
+    from diffproj.planners import make_planner
+    from diffproj.planners.base import Proposal, StepContext
+    from diffproj.scene_json import builtin_scenes
+
+    config = _pconf().replace(projection=_pconf().projection.replace(iterations=10))
+    planner = make_planner(name, config, 16, model=load_planner_model(name))
+    scene = {s.name: s.scene for s in builtin_scenes()}["two-lane-dense"]
+    context = StepContext(step=3, dt=0.2, displacement=np.zeros(2))
+    planner.reset(7)
+    planner.plan(scene, context)  # compile first
+    calls = []
+    real = jax.device_get
+    monkeypatch.setattr(jax, "device_get", lambda x: calls.append(1) or real(x))
+    out = planner.plan(scene, context)
+    assert len(calls) == 1
+    index, residual, xi = PRE_REFACTOR_PLANS[name]
+    assert out.info["index"] == index
+    np.testing.assert_allclose(out.xi, xi, rtol=1e-5, atol=1e-5 * np.max(np.abs(xi)))
+    assert abs(out.residual - residual) <= 1e-5 * residual
+    proposal = planner.anchors(scene, context)
+    assert isinstance(proposal, Proposal) and proposal.xi_star.shape == (16, 22) == proposal.lam0.shape
+
+
+def _small_planner_config():
+    """A planner configuration whose every size differs from the default one."""
+    from diffproj.config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig
+
+    return PlannerConfig(basis=BasisConfig(degree=7, num_samples=40), behaviour=BehaviourConfig(num_segments=3),
+                         projection=ProjectionConfig(max_obstacles=4, iterations=3, v_max=25.0))
+
+
+@pytest.mark.parametrize("kind", ["cvae", "mlp"])
+def test_model_and_dataset_shapes_follow_the_planner_config(kind):
+    from diffproj.learn.data import FIELDS, dataset_fields
+    from diffproj.learn.losses import mlp_loss
+    from diffproj.learn.observation import to_observation
+    from diffproj.scene import make_scene
+
+    pconf = _small_planner_config()
+    cfg = TrainConfig(kind=kind, **SMALL_MODEL)
+    model = init_model(cfg, pconf)
+    mc = model.config
+    assert (mc.num_inputs, mc.num_multipliers, mc.observation_size, mc.trajectory_size, mc.v_max) == (
+        6, 16, 25, 80, 25.0)
+    assert mc.shape_mismatch(pconf) == [] and len(ModelConfig(hidden=16).shape_mismatch(pconf)) == 4
+    fields = dataset_fields(pconf)
+    assert {k: fields[k][0] for k in ("observation", "mask", "expert", "behaviour", "multipliers", "obstacles")} == {
+        "observation": (25,), "mask": (4,), "expert": (80,), "behaviour": (6,), "multipliers": (16,),
+        "obstacles": (4, 4)}
+    assert FIELDS["observation"][0] == (55,) and FIELDS["expert"][0] == (200,)  # the default configuration's
+    scene = make_scene(lanes=(-3.0, 5.0), ego=(9.0, 0.0, 0.0, 0.0), obstacles=[(12.0, 4.0, 11.0, 0.0)],
+                       max_obstacles=4)
+    obs = jnp.asarray(to_observation(scene, 4)[0], jnp.float32)
+    if kind == "cvae":
+        mean, _ = model.encode(obs, jnp.zeros(80))
+        p, lam = model.decode(mean, obs)
+    else:
+        p, lam = model(obs)
+    assert p.shape == (6,) and lam.shape == (16,)
+    loss, _ = mlp_loss(p, lam, scene, Planner(pconf).solver, speed_weight=0.5)
+    assert np.isfinite(float(loss))
+
+
+def test_a_learned_planner_refuses_a_network_of_other_sizes():
+    from diffproj.planners import make_planner
+
+    with pytest.raises(ValueError, match="does not fit the planner configuration"):
+        make_planner("self-supervised", _small_planner_config(), 8, model=load_planner_model("self-supervised"))
+
+
+def test_gradcheck_checks_the_training_losses_and_one_residual_sum():
+    from diffproj.learn import losses
+    from verify import gradcheck
+
+    assert gradcheck.reconstruction_loss is losses.reconstruction_loss
+    assert gradcheck.residual_sum_loss is losses.residual_sum_loss
+    total = jnp.asarray([[5.0, 1.0, 0.5], [2.0, 0.0, 0.0]])
+    np.testing.assert_allclose(losses.residual_sum(total), [1.5, 0.0])  # iterates k >= 1 only
+    np.testing.assert_allclose(losses.residual_sum(total[:, :1]), [5.0, 2.0])  # no iterates: the QP output

@@ -20,9 +20,9 @@ import numpy as np
 from .._linalg import equality_qp_maps
 from ..basis import make_basis
 from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, _ConfigMixin, _f
-from ..qp import _axis_cost, segment_matrix
+from ..qp import axis_cost, segment_matrix
 from ..scene import Scene
-from .base import ProjectionPlanner, StepContext
+from .base import ProjectionPlanner, Proposal, StepContext
 
 
 @functools.lru_cache(maxsize=8)
@@ -32,7 +32,7 @@ def goal_qp_maps(basis_config: BasisConfig, behaviour_config: BehaviourConfig):
     S = segment_matrix(basis.num_samples, behaviour_config.num_segments)
     maps = []
     for axis in ("x", "y"):
-        Q, L = _axis_cost(basis, S, behaviour_config, axis)
+        Q, L = axis_cost(basis, S, behaviour_config, axis)
         if axis == "x":  # x(0), xd(0), xdd(0), xd(T), xdd(T)
             A = np.stack([basis.W[0], basis.Wd[0], basis.Wdd[0], basis.Wd[-1], basis.Wdd[-1]])
         else:  # y(0), yd(0), ydd(0), yd(T), y(T), ydd(T)
@@ -84,11 +84,11 @@ class BatchMPCPlanner(ProjectionPlanner):
         self.batch_mpc = batch_mpc
         self.speed_span = batch_mpc.speed_span
 
-    def anchors(self, scene: Scene, context: StepContext) -> np.ndarray:
+    def anchors(self, scene: Scene, context: StepContext) -> Proposal:
         lower, upper = (float(v) for v in np.asarray(scene.lanes))
         speeds, positions = goal_grid(float(np.asarray(scene.v_des)), lower, upper, self.batch,
                                       speed_span=self.speed_span, projection=self.config.projection)
-        return goal_anchors(speeds, positions, scene.ego, self.config.basis, self.config.behaviour)
+        return Proposal(goal_anchors(speeds, positions, scene.ego, self.config.basis, self.config.behaviour))
 
     def describe(self) -> dict[str, Any]:
         return super().describe() | {"speed_span_mps": self.speed_span}
