@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     from diffproj.io import atomic_write_json
     from diffproj.projection import ProjectionSolver, project_batch
     from diffproj.qp import BehaviouralQP
-    from diffproj.scene import builtin_scenes
+    from diffproj.scene_json import builtin_scenes
 
     spec = next(s for s in builtin_scenes() if s.name == args.scene)
     scene = spec.scene.astype(jnp.float32)

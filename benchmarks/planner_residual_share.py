@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     from diffproj.config import PlannerConfig, ProjectionConfig
     from diffproj.io import atomic_write_json
     from diffproj.planner import Planner
-    from diffproj.scene import builtin_scenes
+    from diffproj.scene_json import builtin_scenes
 
     spec = next(s for s in builtin_scenes() if s.name == args.scene)
     p = default_grid(spec.scene, args.batch).astype(np.float32)

@@ -99,12 +99,3 @@ def validate_scene(scene: Scene, *, name: str = "scene", max_obstacles: int | No
     if float(np.asarray(scene.v_des)) < 0:
         raise SceneError(f"scene {name!r}: field 'v_des' must be >= 0")
 
-
-def __getattr__(name: str) -> Any:
-    """``load_scenes`` read from here still works (reference/compare.py imports it so); the
-    JSON format lives in ``diffproj.scene_json``."""
-    if name == "load_scenes":
-        from .scene_json import load_scenes
-
-        return load_scenes
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

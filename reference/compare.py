@@ -406,7 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _run(args: argparse.Namespace) -> int:
     from diffproj.io import JsonlWriter, OutputPathError
-    from diffproj.scene import SceneError, load_scenes
+    from diffproj.scene import SceneError
+    from diffproj.scene_json import load_scenes
 
     from .solvers import SolverSpecError, resolve_solver
     from .suite import builtin_suite
