@@ -15,17 +15,20 @@ from typing import Any, Mapping, TypeVar
 T = TypeVar("T")
 
 
-def _f(default: Any, unit: str, doc: str) -> Any:
+def unit_field(default: Any, unit: str, doc: str) -> Any:
+    """A dataclass field with its unit and a one-line meaning (shown by ``describe``)."""
     return field(default=default, metadata={"unit": unit, "doc": doc})
 
 
-def _require(cond: bool, cls: type, name: str, msg: str) -> None:
+def require(cond: bool, cls: type, name: str, msg: str) -> None:
+    """Raise ValueError("Class.field: msg") unless ``cond``: config checks name their field."""
     if not cond:
         raise ValueError(f"{cls.__name__}.{name}: {msg}")
 
 
-def _finite_number(cls: type, name: str, value: Any) -> None:
-    _require(
+def require_finite(cls: type, name: str, value: Any) -> None:
+    """Require ``value`` to be a finite int or float (not a bool)."""
+    require(
         isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value),
         cls,
         name,
@@ -33,7 +36,7 @@ def _finite_number(cls: type, name: str, value: Any) -> None:
     )
 
 
-class _ConfigMixin:
+class ConfigMixin:
     """Shared helpers: strict construction from dicts, and units for documentation."""
 
     @classmethod
@@ -64,20 +67,20 @@ class _ConfigMixin:
 
 
 @dataclass(frozen=True)
-class BasisConfig(_ConfigMixin):
+class BasisConfig(ConfigMixin):
     """Bernstein trajectory basis sampled on ``linspace(0, horizon, num_samples)``."""
 
-    degree: int = _f(10, "-", "polynomial degree n (n + 1 coefficients per axis)")
-    horizon: float = _f(15.0, "s", "planning horizon t_fin")
-    num_samples: int = _f(100, "-", "time samples on which constraints are enforced")
+    degree: int = unit_field(10, "-", "polynomial degree n (n + 1 coefficients per axis)")
+    horizon: float = unit_field(15.0, "s", "planning horizon t_fin")
+    num_samples: int = unit_field(100, "-", "time samples on which constraints are enforced")
 
     def __post_init__(self) -> None:
         cls = type(self)
-        _require(isinstance(self.degree, int) and 3 <= self.degree <= 30, cls, "degree",
+        require(isinstance(self.degree, int) and 3 <= self.degree <= 30, cls, "degree",
                  f"must be an integer in [3, 30], got {self.degree!r}")
-        _finite_number(cls, "horizon", self.horizon)
-        _require(self.horizon > 0, cls, "horizon", f"must be > 0 s, got {self.horizon!r}")
-        _require(isinstance(self.num_samples, int) and self.num_samples >= 8, cls,
+        require_finite(cls, "horizon", self.horizon)
+        require(self.horizon > 0, cls, "horizon", f"must be > 0 s, got {self.horizon!r}")
+        require(isinstance(self.num_samples, int) and self.num_samples >= 8, cls,
                  "num_samples", f"must be an integer >= 8, got {self.num_samples!r}")
 
     @property
@@ -86,26 +89,26 @@ class BasisConfig(_ConfigMixin):
 
 
 @dataclass(frozen=True)
-class BehaviourConfig(_ConfigMixin):
+class BehaviourConfig(ConfigMixin):
     """Behavioural QP (paper eq. 3-4): set-point tracking per horizon segment."""
 
-    num_segments: int = _f(4, "-", "horizon segments, one (speed, offset) pair each")
-    speed_gain: float = _f(20.0, "1/s", "kappa of the speed tracking term (P only)")
-    lateral_position_gain: float = _f(20.0, "1/s^2", "kappa_p of the lateral PD term")
-    lateral_velocity_gain: float = _f(2.0 * math.sqrt(20.0), "1/s", "kappa_v of the lateral PD term")
-    smoothness_weight: float = _f(1.0, "-", "weight of sum of squared accelerations")
-    terminal_lateral_velocity: bool = _f(True, "-", "enforce yd(t_fin) = 0")
+    num_segments: int = unit_field(4, "-", "horizon segments, one (speed, offset) pair each")
+    speed_gain: float = unit_field(20.0, "1/s", "kappa of the speed tracking term (P only)")
+    lateral_position_gain: float = unit_field(20.0, "1/s^2", "kappa_p of the lateral PD term")
+    lateral_velocity_gain: float = unit_field(2.0 * math.sqrt(20.0), "1/s", "kappa_v of the lateral PD term")
+    smoothness_weight: float = unit_field(1.0, "-", "weight of sum of squared accelerations")
+    terminal_lateral_velocity: bool = unit_field(True, "-", "enforce yd(t_fin) = 0")
 
     def __post_init__(self) -> None:
         cls = type(self)
-        _require(isinstance(self.num_segments, int) and self.num_segments >= 1, cls,
+        require(isinstance(self.num_segments, int) and self.num_segments >= 1, cls,
                  "num_segments", f"must be an integer >= 1, got {self.num_segments!r}")
         for name in ("speed_gain", "lateral_position_gain", "lateral_velocity_gain",
                      "smoothness_weight"):
             value = getattr(self, name)
-            _finite_number(cls, name, value)
-            _require(value >= 0, cls, name, f"must be >= 0, got {value!r}")
-        _require(self.smoothness_weight > 0 or self.speed_gain > 0, cls, "smoothness_weight",
+            require_finite(cls, name, value)
+            require(value >= 0, cls, name, f"must be >= 0, got {value!r}")
+        require(self.smoothness_weight > 0 or self.speed_gain > 0, cls, "smoothness_weight",
                  "smoothness_weight and speed_gain cannot both be 0 (the QP would be singular)")
 
     @property
@@ -115,102 +118,102 @@ class BehaviourConfig(_ConfigMixin):
 
 
 @dataclass(frozen=True)
-class ProjectionConfig(_ConfigMixin):
+class ProjectionConfig(ConfigMixin):
     """Projection optimizer (paper eq. 9-11 and appendix): limits, penalties, iterations."""
 
-    max_obstacles: int = _f(10, "-", "obstacle slots K (unused slots are masked)")
-    ellipse_a: float = _f(6.0, "m", "longitudinal semi-axis of the collision ellipse")
-    ellipse_b: float = _f(3.2, "m", "lateral semi-axis of the collision ellipse")
-    v_min: float = _f(0.0, "m/s", "lower speed bound (>0 makes a standing start infeasible)")
-    v_max: float = _f(30.0, "m/s", "upper speed bound")
-    a_max: float = _f(8.0, "m/s^2", "acceleration norm bound")
-    rho_anchor: float = _f(1.0, "-", "weight of 1/2 ||xi - xi*||^2")
-    rho_obstacle: float = _f(100.0, "-", "penalty on the collision residual")
-    rho_velocity: float = _f(100.0, "-", "penalty on the velocity residual")
-    rho_acceleration: float = _f(100.0, "-", "penalty on the acceleration residual")
-    rho_lane: float = _f(100.0, "-", "penalty on the lane-bound residual")
-    iterations: int = _f(100, "-", "fixed-point iterations (unrolled with lax.scan)")
-    checkpoint: bool = _f(False, "-", "rematerialise each iteration in reverse mode (memory)")
-    chunk_size: int = _f(0, "-", "project_batch works through larger batches this many at a time "
+    max_obstacles: int = unit_field(10, "-", "obstacle slots K (unused slots are masked)")
+    ellipse_a: float = unit_field(6.0, "m", "longitudinal semi-axis of the collision ellipse")
+    ellipse_b: float = unit_field(3.2, "m", "lateral semi-axis of the collision ellipse")
+    v_min: float = unit_field(0.0, "m/s", "lower speed bound (>0 makes a standing start infeasible)")
+    v_max: float = unit_field(30.0, "m/s", "upper speed bound")
+    a_max: float = unit_field(8.0, "m/s^2", "acceleration norm bound")
+    rho_anchor: float = unit_field(1.0, "-", "weight of 1/2 ||xi - xi*||^2")
+    rho_obstacle: float = unit_field(100.0, "-", "penalty on the collision residual")
+    rho_velocity: float = unit_field(100.0, "-", "penalty on the velocity residual")
+    rho_acceleration: float = unit_field(100.0, "-", "penalty on the acceleration residual")
+    rho_lane: float = unit_field(100.0, "-", "penalty on the lane-bound residual")
+    iterations: int = unit_field(100, "-", "fixed-point iterations (unrolled with lax.scan)")
+    checkpoint: bool = unit_field(False, "-", "rematerialise each iteration in reverse mode (memory)")
+    chunk_size: int = unit_field(0, "-", "project_batch works through larger batches this many at a time "
                                  "(0 = all at once)")
-    rho_growth: tuple = _f((0.01, 100.0), "-", "(start, end) factor on all four penalties: grows "
+    rho_growth: tuple = unit_field((0.01, 100.0), "-", "(start, end) factor on all four penalties: grows "
                            "geometrically from start to end over the run's iterations, then stays; "
                            "equal values keep rho fixed")
-    history: bool = _f(True, "-", "record the violation of every iterate (False: of the final "
+    history: bool = unit_field(True, "-", "record the violation of every iterate (False: of the final "
                        "iterate only, which saves a full constraint pass per iteration: planner mode)")
 
     def __post_init__(self) -> None:
         cls = type(self)
-        _require(isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 64, cls,
+        require(isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 64, cls,
                  "max_obstacles", f"must be an integer in [0, 64], got {self.max_obstacles!r}")
         for name in ("ellipse_a", "ellipse_b", "v_max", "a_max", "rho_anchor", "rho_obstacle",
                      "rho_velocity", "rho_acceleration", "rho_lane"):
             value = getattr(self, name)
-            _finite_number(cls, name, value)
-            _require(value > 0, cls, name, f"must be > 0, got {value!r}")
-        _finite_number(cls, "v_min", self.v_min)
-        _require(0 <= self.v_min < self.v_max, cls, "v_min",
+            require_finite(cls, name, value)
+            require(value > 0, cls, name, f"must be > 0, got {value!r}")
+        require_finite(cls, "v_min", self.v_min)
+        require(0 <= self.v_min < self.v_max, cls, "v_min",
                  f"must satisfy 0 <= v_min < v_max ({self.v_max}), got {self.v_min!r}")
-        _require(isinstance(self.iterations, int) and not isinstance(self.iterations, bool)
+        require(isinstance(self.iterations, int) and not isinstance(self.iterations, bool)
                  and self.iterations >= 0, cls, "iterations",
                  f"must be an integer >= 0, got {self.iterations!r}")
-        _require(isinstance(self.checkpoint, bool), cls, "checkpoint",
+        require(isinstance(self.checkpoint, bool), cls, "checkpoint",
                  f"must be a bool, got {self.checkpoint!r}")
-        _require(isinstance(self.history, bool), cls, "history", f"must be a bool, got {self.history!r}")
+        require(isinstance(self.history, bool), cls, "history", f"must be a bool, got {self.history!r}")
         if isinstance(self.rho_growth, list):
             object.__setattr__(self, "rho_growth", tuple(self.rho_growth))
-        _require(isinstance(self.rho_growth, tuple) and len(self.rho_growth) == 2 and all(
+        require(isinstance(self.rho_growth, tuple) and len(self.rho_growth) == 2 and all(
             isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
             for v in self.rho_growth), cls, "rho_growth",
             f"must be a pair (start, end) of positive numbers, got {self.rho_growth!r}")
-        _require(isinstance(self.chunk_size, int) and not isinstance(self.chunk_size, bool)
+        require(isinstance(self.chunk_size, int) and not isinstance(self.chunk_size, bool)
                  and self.chunk_size >= 0, cls, "chunk_size",
                  f"must be an integer >= 0, got {self.chunk_size!r}")
 
     def scaled(self, factor: float) -> "ProjectionConfig":
         """The same problem with all four constraint penalties multiplied by ``factor``."""
-        _finite_number(type(self), "factor", factor)
-        _require(factor > 0, type(self), "factor", f"must be > 0, got {factor!r}")
+        require_finite(type(self), "factor", factor)
+        require(factor > 0, type(self), "factor", f"must be > 0, got {factor!r}")
         return self.replace(rho_obstacle=self.rho_obstacle * factor, rho_velocity=self.rho_velocity * factor,
                             rho_acceleration=self.rho_acceleration * factor, rho_lane=self.rho_lane * factor)
 
 
 @dataclass(frozen=True)
-class SelectionConfig(_ConfigMixin):
+class SelectionConfig(ConfigMixin):
     """Meta-cost and top-k selection among projected samples."""
 
-    top_k: int = _f(10, "-", "keep this many lowest-residual samples")
-    speed_weight: float = _f(0.001, "s/m", "weight of ||xd - v_des|| in the meta-cost")
-    v_des: float = _f(20.0, "m/s", "default desired speed when a scene gives none")
-    feasible_residual: float = _f(0.01, "m", "samples with c_res at most this also compete on the "
+    top_k: int = unit_field(10, "-", "keep this many lowest-residual samples")
+    speed_weight: float = unit_field(0.001, "s/m", "weight of ||xd - v_des|| in the meta-cost")
+    v_des: float = unit_field(20.0, "m/s", "default desired speed when a scene gives none")
+    feasible_residual: float = unit_field(0.01, "m", "samples with c_res at most this also compete on the "
                                               "meta-cost (0 keeps only the top-k)")
 
     def __post_init__(self) -> None:
         cls = type(self)
-        _require(isinstance(self.top_k, int) and self.top_k >= 1, cls, "top_k",
+        require(isinstance(self.top_k, int) and self.top_k >= 1, cls, "top_k",
                  f"must be an integer >= 1, got {self.top_k!r}")
         for name in ("speed_weight", "v_des", "feasible_residual"):
-            _finite_number(cls, name, getattr(self, name))
-            _require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
+            require_finite(cls, name, getattr(self, name))
+            require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
-class VehicleConfig(_ConfigMixin):
+class VehicleConfig(ConfigMixin):
     """Ego vehicle parameters used to turn a trajectory into controls."""
 
-    wheelbase: float = _f(5.0, "m", "length used in the kinematic bicycle model")
-    steer_max: float = _f(0.6, "rad", "steering angle limit")
-    min_speed_for_curvature: float = _f(0.1, "m/s", "below this, curvature is taken as 0")
+    wheelbase: float = unit_field(5.0, "m", "length used in the kinematic bicycle model")
+    steer_max: float = unit_field(0.6, "rad", "steering angle limit")
+    min_speed_for_curvature: float = unit_field(0.1, "m/s", "below this, curvature is taken as 0")
 
     def __post_init__(self) -> None:
         cls = type(self)
         for name in ("wheelbase", "steer_max", "min_speed_for_curvature"):
-            _finite_number(cls, name, getattr(self, name))
-            _require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
+            require_finite(cls, name, getattr(self, name))
+            require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
-class PlannerConfig(_ConfigMixin):
+class PlannerConfig(ConfigMixin):
     """Everything one planning step needs; nested configs are validated on their own."""
 
     basis: BasisConfig = field(default_factory=BasisConfig)
@@ -223,9 +226,9 @@ class PlannerConfig(_ConfigMixin):
         for name, kind in (("basis", BasisConfig), ("behaviour", BehaviourConfig),
                            ("projection", ProjectionConfig), ("selection", SelectionConfig),
                            ("vehicle", VehicleConfig)):
-            _require(isinstance(getattr(self, name), kind), type(self), name,
+            require(isinstance(getattr(self, name), kind), type(self), name,
                      f"must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
-        _require(self.basis.num_samples >= self.behaviour.num_segments, type(self), "behaviour",
+        require(self.basis.num_samples >= self.behaviour.num_segments, type(self), "behaviour",
                  "num_segments cannot exceed basis.num_samples")
 
     @classmethod

@@ -49,8 +49,10 @@ IPOPT_WALL_TIME_S = 5.0
 # The criteria are kept as specified; strict xfail, so an XPASS fails and the marker must go.
 NOT_CONVERGED = pytest.mark.xfail(
     strict=True, raises=AssertionError,
-    reason="solver v2 has not met this criterion at the documented iterations "
-           "(levels reached are asserted by the *_levels_reached / near_kkt tests)")
+    reason="the ADMM iterations alone have not met this criterion at the documented iterations "
+           "(levels reached: the *_levels_reached / near_kkt tests; with the polish the criteria "
+           "are met: test_polished_answers_meet_the_nonconvex_criteria, "
+           "test_obstacle_free_polished_answers_match_socp)")
 
 
 @pytest.fixture(scope="module")

@@ -19,28 +19,28 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..config import PlannerConfig, _ConfigMixin, _f, _require
+from ..config import PlannerConfig, ConfigMixin, unit_field, require
 from .observation import OBS_COLS, observation_size
 
 _DEFAULT = PlannerConfig()
 
 
 @dataclass(frozen=True)
-class ModelConfig(_ConfigMixin):
-    hidden: int = _f(256, "neurons", "width of each hidden layer (Linear -> LayerNorm -> ReLU)")
-    depth: int = _f(3, "-", "hidden layers")
-    latent: int = _f(2, "-", "CVAE latent dimension")
-    v_max: float = _f(30.0, "m/s", "speeds are sigmoid(.) x v_max")
-    position_scale: float = _f(50.0, "m", "positions are divided by this before the network")
-    velocity_scale: float = _f(20.0, "m/s", "velocities are divided by this before the network")
-    multiplier_scale: float = _f(100.0, "-", "the multiplier outputs are multiplied by this")
-    num_inputs: int = _f(_DEFAULT.behaviour.num_inputs, "-",
+class ModelConfig(ConfigMixin):
+    hidden: int = unit_field(256, "neurons", "width of each hidden layer (Linear -> LayerNorm -> ReLU)")
+    depth: int = unit_field(3, "-", "hidden layers")
+    latent: int = unit_field(2, "-", "CVAE latent dimension")
+    v_max: float = unit_field(30.0, "m/s", "speeds are sigmoid(.) x v_max")
+    position_scale: float = unit_field(50.0, "m", "positions are divided by this before the network")
+    velocity_scale: float = unit_field(20.0, "m/s", "velocities are divided by this before the network")
+    multiplier_scale: float = unit_field(100.0, "-", "the multiplier outputs are multiplied by this")
+    num_inputs: int = unit_field(_DEFAULT.behaviour.num_inputs, "-",
                          "behavioural inputs p: 2 x behaviour.num_segments")
-    num_multipliers: int = _f(2 * _DEFAULT.basis.num_coefficients, "-",
+    num_multipliers: int = unit_field(2 * _DEFAULT.basis.num_coefficients, "-",
                               "projection multipliers lam: 2 x basis.num_coefficients")
-    observation_size: int = _f(observation_size(_DEFAULT.projection.max_obstacles), "-",
+    observation_size: int = unit_field(observation_size(_DEFAULT.projection.max_obstacles), "-",
                                "observation entries: 5 x (projection.max_obstacles + 1)")
-    trajectory_size: int = _f(2 * _DEFAULT.basis.num_samples, "-",
+    trajectory_size: int = unit_field(2 * _DEFAULT.basis.num_samples, "-",
                               "expert trajectory entries: basis.num_samples x, then as many y (m)")
 
     def __post_init__(self) -> None:
@@ -48,10 +48,10 @@ class ModelConfig(_ConfigMixin):
         for name in ("hidden", "depth", "latent", "num_inputs", "num_multipliers", "observation_size",
                      "trajectory_size"):
             v = getattr(self, name)
-            _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
                      f"must be an integer >= 1, got {v!r}")
-        _require(self.num_inputs % 2 == 0, cls, "num_inputs", "must be even (speeds, then offsets)")
-        _require(self.observation_size % OBS_COLS == 0, cls, "observation_size",
+        require(self.num_inputs % 2 == 0, cls, "num_inputs", "must be even (speeds, then offsets)")
+        require(self.observation_size % OBS_COLS == 0, cls, "observation_size",
                  f"must be a multiple of {OBS_COLS} (one row per vehicle)")
 
     @property

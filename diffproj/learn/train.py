@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..config import PlannerConfig, _ConfigMixin, _f, _require
+from ..config import PlannerConfig, ConfigMixin, unit_field, require
 from ..io import atomic_write_bytes, atomic_write_json
 from ..planner import Planner
 from ..scene import Scene
@@ -40,37 +40,37 @@ from .weights import model_bytes, save_weights
 
 
 @dataclass(frozen=True)
-class TrainConfig(_ConfigMixin):
-    kind: str = _f("cvae", "-", "'cvae' (supervised) or 'mlp' (self-supervised)")
-    projection: bool = _f(True, "-", "train through the projection (False: the ablation)")
+class TrainConfig(ConfigMixin):
+    kind: str = unit_field("cvae", "-", "'cvae' (supervised) or 'mlp' (self-supervised)")
+    projection: bool = unit_field(True, "-", "train through the projection (False: the ablation)")
     model: ModelConfig = field(default_factory=ModelConfig,
                                metadata={"unit": "-", "doc": "network widths and scales; sizes and v_max "
                                                              "are set from the planner configuration"})
-    batch_size: int = _f(128, "-", "samples per step")
-    steps: int = _f(1500, "-", "optimiser steps")
-    learning_rate: float = _f(1e-3, "-", "peak AdamW learning rate")
-    weight_decay: float = _f(6e-5, "-", "AdamW weight decay")
-    clip_norm: float = _f(1.0, "-", "global gradient-norm clip")
-    unroll: int = _f(10, "-", "projection iterations unrolled in the loss (paper: 20 CVAE, 10 MLP)")
-    beta: float = _f(1.0, "-", "final KL weight")
-    beta_warmup: float = _f(0.3, "-", "fraction of the steps over which beta rises from 0")
-    residual_weight: float = _f(0.05, "1/m", "s: weight of the summed residuals (CVAE)")
-    speed_weight: float = _f(0.5, "s/m", "weight of the speed term (MLP)")
-    seed: int = _f(0, "-", "initialisation, batches and noise")
-    checkpoint_every: int = _f(100, "-", "steps between checkpoints")
-    validation_fraction: float = _f(0.1, "-", "rows held out (the last episodes)")
+    batch_size: int = unit_field(128, "-", "samples per step")
+    steps: int = unit_field(1500, "-", "optimiser steps")
+    learning_rate: float = unit_field(1e-3, "-", "peak AdamW learning rate")
+    weight_decay: float = unit_field(6e-5, "-", "AdamW weight decay")
+    clip_norm: float = unit_field(1.0, "-", "global gradient-norm clip")
+    unroll: int = unit_field(10, "-", "projection iterations unrolled in the loss (paper: 20 CVAE, 10 MLP)")
+    beta: float = unit_field(1.0, "-", "final KL weight")
+    beta_warmup: float = unit_field(0.3, "-", "fraction of the steps over which beta rises from 0")
+    residual_weight: float = unit_field(0.05, "1/m", "s: weight of the summed residuals (CVAE)")
+    speed_weight: float = unit_field(0.5, "s/m", "weight of the speed term (MLP)")
+    seed: int = unit_field(0, "-", "initialisation, batches and noise")
+    checkpoint_every: int = unit_field(100, "-", "steps between checkpoints")
+    validation_fraction: float = unit_field(0.1, "-", "rows held out (the last episodes)")
 
     def __post_init__(self) -> None:
         cls = type(self)
-        _require(self.kind in ("cvae", "mlp"), cls, "kind", f"must be 'cvae' or 'mlp', got {self.kind!r}")
-        _require(isinstance(self.model, ModelConfig), cls, "model",
+        require(self.kind in ("cvae", "mlp"), cls, "kind", f"must be 'cvae' or 'mlp', got {self.kind!r}")
+        require(isinstance(self.model, ModelConfig), cls, "model",
                  f"must be a ModelConfig, got {type(self.model).__name__}")
         for name in ("batch_size", "steps", "checkpoint_every"):
             v = getattr(self, name)
-            _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
                      f"must be an integer >= 1, got {v!r}")
-        _require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
-        _require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
+        require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
+        require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
 
     @classmethod
     def from_dict(cls, values):

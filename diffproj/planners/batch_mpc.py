@@ -19,7 +19,7 @@ import numpy as np
 
 from .._linalg import equality_qp_maps
 from ..basis import make_basis
-from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, _ConfigMixin, _f
+from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, ConfigMixin, unit_field
 from ..qp import axis_cost, segment_matrix
 from ..scene import Scene
 from .base import ProjectionPlanner, Proposal, StepContext
@@ -70,9 +70,9 @@ def goal_grid(v_des: float, lower: float, upper: float, batch: int, *, speed_spa
 
 
 @dataclass(frozen=True)
-class BatchMPCConfig(_ConfigMixin):
-    speed_span: float = _f(12.0, "m/s", "terminal speeds span v_des +- this")
-    warm_start: bool = _f(True, "-", "replace one sample by the shifted previous plan")
+class BatchMPCConfig(ConfigMixin):
+    speed_span: float = unit_field(12.0, "m/s", "terminal speeds span v_des +- this")
+    warm_start: bool = unit_field(True, "-", "replace one sample by the shifted previous plan")
 
 
 class BatchMPCPlanner(ProjectionPlanner):

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..behaviour import clip_behaviour, default_grid
-from ..config import PlannerConfig, _ConfigMixin, _f
+from ..config import PlannerConfig, ConfigMixin, unit_field
 from ..planner import Planner
 from ..scene import Scene, validate_scene
 from ..selection import meta_cost
@@ -26,11 +26,11 @@ from .base import MotionPlanner, PlanOutput, StepContext
 
 
 @dataclass(frozen=True)
-class CEMConfig(_ConfigMixin):
-    rounds: int = _f(3, "-", "sampling rounds (round 0 is the grid)")
-    elites: int = _f(25, "-", "samples the distribution is refitted to")
-    min_std_speed: float = _f(0.5, "m/s", "floor on the speed std")
-    min_std_offset: float = _f(0.2, "m", "floor on the offset std")
+class CEMConfig(ConfigMixin):
+    rounds: int = unit_field(3, "-", "sampling rounds (round 0 is the grid)")
+    elites: int = unit_field(25, "-", "samples the distribution is refitted to")
+    min_std_speed: float = unit_field(0.5, "m/s", "floor on the speed std")
+    min_std_offset: float = unit_field(0.2, "m", "floor on the offset std")
 
 
 @eqx.filter_jit

@@ -12,15 +12,15 @@ from typing import Any
 import numpy as np
 
 from ..behaviour import clip_behaviour, default_grid
-from ..config import PlannerConfig, _ConfigMixin, _f
+from ..config import PlannerConfig, ConfigMixin, unit_field
 from ..scene import Scene
 from .base import ProjectionPlanner, Proposal, StepContext
 
 
 @dataclass(frozen=True)
-class GridConfig(_ConfigMixin):
-    speed_span: float = _f(16.0, "m/s", "grid speeds span v_des +- this")
-    warm_start: bool = _f(False, "-", "replace one sample by the shifted previous plan")
+class GridConfig(ConfigMixin):
+    speed_span: float = unit_field(16.0, "m/s", "grid speeds span v_des +- this")
+    warm_start: bool = unit_field(False, "-", "replace one sample by the shifted previous plan")
 
 
 class GridPlanner(ProjectionPlanner):

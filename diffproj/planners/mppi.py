@@ -36,7 +36,7 @@ import scipy.linalg
 
 from ..basis import evaluate_axes, make_basis
 from ..obstacles import predict_obstacles
-from ..config import PlannerConfig, _ConfigMixin, _f
+from ..config import PlannerConfig, ConfigMixin, unit_field
 from ..projection import ProjectionSolver
 from ..qp import qp_matrices
 from ..scene import Scene
@@ -46,19 +46,19 @@ from .warm_start import shift_plan
 
 
 @dataclass(frozen=True)
-class MPPIConfig(_ConfigMixin):
-    iterations: int = _f(10, "-", "distribution updates per planning step")
-    elites: int = _f(50, "-", "lowest-cost samples used in each update")
-    temperature: float = _f(0.3, "-", "eta as a fraction of the elites' cost spread")
-    smoothing: float = _f(0.6, "-", "weight of the new estimate in the mean/covariance update")
-    covariance_floor: float = _f(0.01, "m^2", "added to the covariance diagonal after each update")
-    init_std_x: float = _f(6.0, "m", "initial std of the longitudinal null-space coordinates")
-    init_std_y: float = _f(2.0, "m", "initial std of the lateral null-space coordinates")
-    w_speed: float = _f(1.0, "s^2/m^2", "weight of the squared speed error")
-    w_accel: float = _f(0.1, "s^4/m^2", "weight of the squared acceleration")
-    w_collision: float = _f(100000.0, "-", "weight of the ellipse penetration depth (1 - r)")
-    w_bounds: float = _f(1000.0, "s/m", "weight of speed, acceleration and lane-bound violations")
-    discount_time: float = _f(3.0, "s", "time constant of the exponential weight on future samples")
+class MPPIConfig(ConfigMixin):
+    iterations: int = unit_field(10, "-", "distribution updates per planning step")
+    elites: int = unit_field(50, "-", "lowest-cost samples used in each update")
+    temperature: float = unit_field(0.3, "-", "eta as a fraction of the elites' cost spread")
+    smoothing: float = unit_field(0.6, "-", "weight of the new estimate in the mean/covariance update")
+    covariance_floor: float = unit_field(0.01, "m^2", "added to the covariance diagonal after each update")
+    init_std_x: float = unit_field(6.0, "m", "initial std of the longitudinal null-space coordinates")
+    init_std_y: float = unit_field(2.0, "m", "initial std of the lateral null-space coordinates")
+    w_speed: float = unit_field(1.0, "s^2/m^2", "weight of the squared speed error")
+    w_accel: float = unit_field(0.1, "s^4/m^2", "weight of the squared acceleration")
+    w_collision: float = unit_field(100000.0, "-", "weight of the ellipse penetration depth (1 - r)")
+    w_bounds: float = unit_field(1000.0, "s/m", "weight of speed, acceleration and lane-bound violations")
+    discount_time: float = unit_field(3.0, "s", "time constant of the exponential weight on future samples")
 
 
 @functools.lru_cache(maxsize=8)

@@ -10,60 +10,60 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ..config import ProjectionConfig, _ConfigMixin, _f, _finite_number, _require
+from ..config import ProjectionConfig, ConfigMixin, unit_field, require_finite, require
 
 TRAFFIC_KINDS = ("protocol", "upstream")
 
 
 @dataclass(frozen=True)
-class SimConfig(_ConfigMixin):
+class SimConfig(ConfigMixin):
     """highway-env traffic, clock and safety margins (straight multi-lane highway)."""
 
-    traffic: str = _f("protocol", "-", "'protocol': the paper's slow traffic (project env id); "
+    traffic: str = unit_field("protocol", "-", "'protocol': the paper's slow traffic (project env id); "
                                        "'upstream': plain highway-v0 traffic")
-    lanes: int = _f(4, "-", "number of lanes (2 and 4 are the benchmarked ones)")
-    vehicles_count: int = _f(30, "-", "other vehicles spawned ahead of the ego")
-    vehicles_density: float = _f(1.0, "-", "highway-env spawn density (1.0-3.0: higher is closer)")
-    duration: float = _f(15.0, "s", "episode time limit")
-    simulation_frequency: int = _f(10, "Hz", "physics steps per second")
-    policy_frequency: int = _f(5, "Hz", "planning steps per second (each action is held 1/f s)")
-    speed_limit: float = _f(15.0, "m/s", "lane speed limit; others spawn at 0.7-0.8 of it "
+    lanes: int = unit_field(4, "-", "number of lanes (2 and 4 are the benchmarked ones)")
+    vehicles_count: int = unit_field(30, "-", "other vehicles spawned ahead of the ego")
+    vehicles_density: float = unit_field(1.0, "-", "highway-env spawn density (1.0-3.0: higher is closer)")
+    duration: float = unit_field(15.0, "s", "episode time limit")
+    simulation_frequency: int = unit_field(10, "Hz", "physics steps per second")
+    policy_frequency: int = unit_field(5, "Hz", "planning steps per second (each action is held 1/f s)")
+    speed_limit: float = unit_field(15.0, "m/s", "lane speed limit; others spawn at 0.7-0.8 of it "
                                          "(protocol traffic only)")
-    ego_initial_speed: float = _f(8.0, "m/s", "ego speed at reset (protocol traffic only)")
-    ego_spacing: float = _f(2.0, "-", "highway-env spacing factor in front of the ego")
-    min_spawn_gap: float = _f(5.0, "m", "after reset, vehicles (the ego included) are moved forward until "
+    ego_initial_speed: float = unit_field(8.0, "m/s", "ego speed at reset (protocol traffic only)")
+    ego_spacing: float = unit_field(2.0, "-", "highway-env spacing factor in front of the ego")
+    min_spawn_gap: float = unit_field(5.0, "m", "after reset, vehicles (the ego included) are moved forward until "
                                         "every same-lane bumper-to-bumper gap is at least this; 0 keeps "
                                         "highway-env's spawn, which overlaps cars at density 3 (protocol "
                                         "traffic only)")
-    brake_when_safer: bool = _f(True, "-", "at a step whose start violates a constraint, brake straight "
+    brake_when_safer: bool = unit_field(True, "-", "at a step whose start violates a constraint, brake straight "
                                            "instead of the plan when braking has the lower meta-cost")
-    v_des: float = _f(20.0, "m/s", "desired speed given to every planner")
-    collision_margin: float = _f(0.3, "m", "added to each half-size of the two-vehicle box "
+    v_des: float = unit_field(20.0, "m/s", "desired speed given to every planner")
+    collision_margin: float = unit_field(0.3, "m", "added to each half-size of the two-vehicle box "
                                             "before fitting the collision ellipse")
-    lane_margin: float = _f(0.0, "m", "extra distance kept from the road edges")
-    off_road_tolerance: float = _f(0.1, "m", "a centre this far beyond the lane bounds is off-road")
+    lane_margin: float = unit_field(0.0, "m", "extra distance kept from the road edges")
+    off_road_tolerance: float = unit_field(0.1, "m", "a centre this far beyond the lane bounds is off-road")
 
     def __post_init__(self) -> None:
         cls = type(self)
-        _require(self.traffic in TRAFFIC_KINDS, cls, "traffic",
+        require(self.traffic in TRAFFIC_KINDS, cls, "traffic",
                  f"must be one of {TRAFFIC_KINDS}, got {self.traffic!r}")
         for name, lo in (("lanes", 1), ("vehicles_count", 0), ("simulation_frequency", 1),
                          ("policy_frequency", 1)):
             value = getattr(self, name)
-            _require(isinstance(value, int) and not isinstance(value, bool) and value >= lo, cls, name,
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= lo, cls, name,
                      f"must be an integer >= {lo}, got {value!r}")
-        _require(self.simulation_frequency % self.policy_frequency == 0, cls, "simulation_frequency",
+        require(self.simulation_frequency % self.policy_frequency == 0, cls, "simulation_frequency",
                  f"must be a multiple of policy_frequency ({self.policy_frequency} Hz), "
                  f"got {self.simulation_frequency} Hz")
         for name in ("vehicles_density", "duration", "speed_limit", "ego_spacing"):
-            _finite_number(cls, name, getattr(self, name))
-            _require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
-        _require(isinstance(self.brake_when_safer, bool), cls, "brake_when_safer",
+            require_finite(cls, name, getattr(self, name))
+            require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
+        require(isinstance(self.brake_when_safer, bool), cls, "brake_when_safer",
                  f"must be true or false, got {self.brake_when_safer!r}")
         for name in ("ego_initial_speed", "v_des", "collision_margin", "lane_margin", "off_road_tolerance",
                      "min_spawn_gap"):
-            _finite_number(cls, name, getattr(self, name))
-            _require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
+            require_finite(cls, name, getattr(self, name))
+            require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
 
     @property
     def steps(self) -> int:
@@ -103,21 +103,21 @@ def projection_for(sim: SimConfig, base: ProjectionConfig = ProjectionConfig(), 
 
 
 @dataclass(frozen=True)
-class Preset(_ConfigMixin):
+class Preset(ConfigMixin):
     """A simulation config plus the sizes every planner uses with it."""
 
-    name: str = _f("cpu", "-", "preset name")
+    name: str = unit_field("cpu", "-", "preset name")
     sim: SimConfig = field(default_factory=SimConfig)
-    batch: int = _f(250, "-", "samples per planning step, for every planner")
-    iterations: int = _f(50, "-", "projection iterations per planning step")
-    mppi_iterations: int = _f(10, "-", "MPPI distribution updates per planning step")
-    episodes: int = _f(10, "-", "default episodes per planner and density")
+    batch: int = unit_field(250, "-", "samples per planning step, for every planner")
+    iterations: int = unit_field(50, "-", "projection iterations per planning step")
+    mppi_iterations: int = unit_field(10, "-", "MPPI distribution updates per planning step")
+    episodes: int = unit_field(10, "-", "default episodes per planner and density")
 
     def __post_init__(self) -> None:
         cls = type(self)
         for name in ("batch", "iterations", "mppi_iterations", "episodes"):
             value = getattr(self, name)
-            _require(isinstance(value, int) and not isinstance(value, bool) and value >= 1, cls, name,
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= 1, cls, name,
                      f"must be an integer >= 1, got {value!r}")
 
 
