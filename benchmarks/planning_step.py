@@ -64,7 +64,7 @@ def main(argv=None) -> int:
         if key in results["runs"]:
             continue
         batch, iterations = (int(v) for v in size.split("x"))
-        config = PlannerConfig(projection=projection_for(sim, iterations=iterations))
+        config = PlannerConfig(projection=projection_for(sim, iterations=iterations, history=False))  # as driving
         model = load_planner_model(name) if name in LEARNED_NAMES else None
         planner = make_planner(name, config, batch, mppi_iterations=30, model=model)
         planner.reset(0)

@@ -1,6 +1,6 @@
 """Projection benchmark: batch x iterations, float32 and float64, compile time apart.
 
-    python benchmarks/projection.py [--batches 100 1000 5000] [--iterations 100]
+    python benchmarks/projection.py [--batches 100 1000 5000] [--iterations 100] [--no-history]
                                     [--repeats 10] [--out benchmarks/results/projection.json]
 
 Each configuration is compiled once (timed separately), then run ``--repeats`` times with
@@ -30,6 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scene", default="four-lane-dense")
     ap.add_argument("--out", default="benchmarks/results/projection.json")
     ap.add_argument("--fresh", action="store_true", help="ignore results already in --out")
+    ap.add_argument("--no-history", action="store_true",
+                    help="planner mode: ProjectionConfig(history=False), as the driving planners run it")
     args = ap.parse_args(argv)
 
     import jax
@@ -53,11 +55,11 @@ def main(argv=None) -> int:
                           "cpu_count": os.cpu_count(), "jax": jax.__version__,
                           "device": str(jax.devices()[0]), "python": sys.version.split()[0]}
     spec = next(s for s in builtin_scenes() if s.name == args.scene)
-    solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations))
+    solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations, history=not args.no_history))
     qp = BehaviouralQP()
     todo = [(b, d) for d in args.dtypes for b in args.batches]
     for batch, dtype in tqdm(todo, desc="projection benchmark", file=sys.stderr):
-        key = f"{dtype}/batch{batch}/iter{args.iterations}"
+        key = f"{dtype}/batch{batch}/iter{args.iterations}" + ("/planner-mode" if args.no_history else "")
         if key in results["runs"]:
             continue
         grid = default_grid(spec.scene, batch)
