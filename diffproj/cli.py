@@ -111,6 +111,25 @@ def _plan(args: argparse.Namespace) -> int:
             writer.close()
 
 
+def _polish_choice(planner, scene, out, idx: int, dtype) -> dict[str, Any]:
+    """``ProjectionSolver.polish`` of the chosen sample: its residual, objective and
+    coefficients, for ``diffproj plan --polish``."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    xi_star = jnp.asarray(np.asarray(out.xi_star)[idx], dtype)
+    xi = jnp.asarray(np.asarray(out.xi)[idx], dtype)
+    from .tolerances import tolerances_for
+
+    res = planner.solver.polish(xi_star, scene.astype(dtype), xi)
+    before = 0.5 * float(np.sum((np.asarray(xi, np.float64) - np.asarray(xi_star, np.float64)) ** 2))
+    feasible = float(res.residual.total) <= tolerances_for(dtype).projection_residual
+    return {"refined": bool(res.polished), "feasible": feasible, "objective": float(res.objective),
+            "objective_before": before,
+            "residual": {k: float(v) for k, v in res.residual._asdict().items()} | {"total": float(res.residual.total)},
+            "xi": [float(v) for v in np.asarray(res.xi)], "convex_steps": int(res.steps)}
+
+
 def _plan_scenes(args, cfg, specs, skipped, source, writer) -> int:
     _set_dtype(args.dtype)
     import jax
@@ -188,12 +207,20 @@ def _plan_scenes(args, cfg, specs, skipped, source, writer) -> int:
                 "trajectory": {"t": [float(v) for v in np.asarray(planner.solver.matrices.t)],
                                "x": [float(v) for v in xy[:, 0]], "y": [float(v) for v in xy[:, 1]]},
             })
+            if args.polish:
+                record["polished"] = _polish_choice(planner, spec.scene, out, idx, dtype)
             print(f"{spec.name:28s} {record['batch']:5d} {idx:5d} {chosen['obstacle']:9.2e} "
                   f"{chosen['velocity']:9.2e} {chosen['acceleration']:9.2e} {chosen['lane']:9.2e} "
                   f"{record['residual_batch']['median']:9.2e} {record['residual_batch']['p90']:9.2e} "
                   f"{1000 * solve:9.1f}  {status}")
         else:
             print(f"{spec.name:28s} {record['batch']:5d} {'-':>5s} {'':57s}  {status}")
+        if out is not None and args.polish:
+            pol = record["polished"]
+            verdict = ("kept (no better point found)" if not pol["refined"] else
+                       "a KKT point" if pol["feasible"] else "less violating, still infeasible")
+            print(f"  {spec.name}: polished choice: c_res {pol['residual']['total']:.2e}, objective "
+                  f"{pol['objective']:.4g} (was {pol['objective_before']:.4g}): {verdict}")
         if status == "infeasible_start":
             print(f"  {spec.name}: infeasible at t = 0 (least-violating plan returned): "
                   + "; ".join(c["message"] for c in conflicts))
@@ -389,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--json", help="append one JSON Lines record per scene here; summary in FILE.summary.json")
     plan.add_argument("--strict", action="store_true",
                       help="exit 1 when a scene is infeasible at t = 0 (default: plan it, report it, exit 0)")
+    plan.add_argument("--polish", action="store_true",
+                      help="refine the chosen trajectory to a KKT point of the projection "
+                           "(ProjectionSolver.polish; most accurate with --dtype float64)")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.set_defaults(func=_plan_command)
 

@@ -190,6 +190,20 @@ def test_plan_streams_strict_json_lines_and_a_summary(tmp_path, capsys):
     assert summary["counts"]["ok"] == 3 and summary["exit_status"] == 0
 
 
+def test_plan_polish_records_a_kkt_refinement(tmp_path, capsys):
+    """--polish refines the chosen trajectory; on a feasible scene in float64 it ends at a
+    feasible point whose objective is no higher than the ADMM choice's."""
+    out_path = tmp_path / "plan.jsonl"
+    rc, out, err = _plan(["--scenes", _write(tmp_path, [_with(name="s0")]), "--json", str(out_path),
+                          "--polish", "--dtype", "float64", "--iterations", "200", "--batch", "20"], capsys)
+    assert rc == 0, err
+    rec = json.loads(out_path.read_text().splitlines()[0])
+    pol = rec["polished"]
+    assert pol["feasible"] and pol["residual"]["total"] <= 1e-3
+    assert pol["objective"] <= pol["objective_before"] * (1 + 1e-9)
+    assert len(pol["xi"]) == 22 and "polished choice" in out
+
+
 def test_infeasible_start_is_planned_and_reported(tmp_path, capsys):
     path = _write(tmp_path, [ON_EGO])
     out_path = tmp_path / "p.jsonl"
