@@ -17,10 +17,10 @@ from reference.suite_scores import load_stored, project_suite, scores
 
 # Measured with solver v2 at the defaults (docs/convergence.md, "Solver v2"), ADMM alone,
 # against the references of the polished run (138 obstacle samples).
-HEADLINE_FLOOR = 0.58  # measured 0.609; v1 reached 0.36
-CONVERGED_FLOOR = 0.74  # measured 0.768
+HEADLINE_FLOOR = 0.58  # measured 0.604; v1 reached 0.36
+CONVERGED_FLOOR = 0.74  # measured 0.770
 OBSTACLE_FREE_FLOOR = 0.875  # measured 0.917 (22 of 24)
-# With the polish: measured headline 0.920, converged 0.957, obstacle-free 24 of 24.
+# With the polish: measured headline 0.906 (126 of 139), converged 0.950, obstacle-free 24 of 24.
 POLISHED_CONVERGED_FLOOR = 0.93
 
 
