@@ -632,14 +632,15 @@ class ProjectionSolver(eqx.Module):
         mats = self.matrices
         prob = self._problem(xi_star, scene)
         cast = functools.partial(jnp.asarray, dtype=dtype)
-        N_x, N_y = cast(mats.NV_x[0]), cast(mats.NV_y[0])  # orthonormal bases of null(A)
-        xp_x, xp_y = cast(mats.pinv_x) @ prob.b_x, cast(mats.pinv_y) @ prob.b_y
+        N, xp = self.null_space_frame(xi_star, scene)
+        rx = mats.NV_x.shape[2]
+        N_x, N_y = N[:n, :rx], N[n:, rx:]  # orthonormal bases of null(A) per axis
+        xp_x, xp_y = xp[:n], xp[n:]
         F = cast(mats.F)
         num = F.shape[0] // 3
         W, Wd, Wdd = F[:num], F[num:2 * num], F[2 * num:]
         frame = ((W @ N_x, W @ N_y), (Wd @ N_x, Wd @ N_y), (Wdd @ N_x, Wdd @ N_y),
                  (W @ xp_x, W @ xp_y, Wd @ xp_x, Wd @ xp_y, Wdd @ xp_x, Wdd @ xp_y))
-        rx = N_x.shape[1]
         z_star = jnp.concatenate([N_x.T @ prob.anchor[0], N_y.T @ prob.anchor[1]])
 
         def lift(z):
@@ -678,10 +679,10 @@ class ProjectionSolver(eqx.Module):
             Lagrangian's curvature from the (convex) norm bounds; obstacles add none here
             (their curvature is concave and the tangent half-planes already keep the step safe)."""
             C = jnp.zeros((r, r), dtype)
-            for jac, first in ((jac_v, K * num_s), (jac_a, (K + 1) * num_s)):
+            offsets = frame[3]
+            for jac, first, base in ((jac_v, K * num_s, offsets[2:4]), (jac_a, (K + 1) * num_s, offsets[4:6])):
                 lam_j = mult[first:first + num_s]
-                vec = jac @ z + jnp.stack([frame[3][2], frame[3][3]] if jac is jac_v else
-                                          [frame[3][4], frame[3][5]], 1)  # (num, 2)
+                vec = jac @ z + jnp.stack(base, 1)  # (num, 2) speed or acceleration samples
                 ok, inv = safe_inverse_norm(vec[:, 0], vec[:, 1])
                 u = vec * inv[:, None]
                 P = jnp.eye(2, dtype=dtype)[None] - u[:, :, None] * u[:, None, :]
