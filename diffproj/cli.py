@@ -343,8 +343,13 @@ def _train_command(args: argparse.Namespace) -> int:
 
     cfg = TRAIN_PRESETS[args.preset].replace(kind=args.model, projection=not args.no_projection, seed=args.seed)
     changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("batch_size", args.batch_size),
-                                 ("learning_rate", args.learning_rate)) if v is not None}
-    cfg = cfg.replace(**changes)
+                                 ("learning_rate", args.learning_rate), ("gradient", args.gradient))
+               if v is not None}
+    try:
+        cfg = cfg.replace(**changes)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     pconf = planner_config(BenchSettings(preset=get_preset(args.sim_preset)), args.lanes, args.density)
     try:
         result = train(args.data, args.out, cfg, pconf, progress=not args.quiet)
@@ -355,8 +360,11 @@ def _train_command(args: argparse.Namespace) -> int:
     command = "diffproj train " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "diffproj train"
     path = export_weights(args.out, name, result, cfg, {"data": str(args.data), "command": command})
     last = result["history"][-1]
+    best = result.get("best")
     print(f"{path}: {result['steps']} steps, final loss {last['loss']:.4g}"
-          + (f", validation loss {last['val_loss']:.4g}" if "val_loss" in last else ""))
+          + (f", validation loss {last['val_loss']:.4g}" if "val_loss" in last else "")
+          + (f"; exported the step-{best['step']} model (lowest validation loss, {best['val_loss']:.4g})"
+             if best else ""))
     return 0
 
 
@@ -467,6 +475,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--unroll", type=_positive_int, default=None, help="projection iterations in the loss")
     tr.add_argument("--batch-size", type=_positive_int, default=None)
     tr.add_argument("--learning-rate", type=_positive_float, default=None)
+    tr.add_argument("--gradient", choices=("unrolled", "implicit"), default=None,
+                    help="unrolled (default): differentiate through the unrolled iterations; implicit: the "
+                         "data term at the polished fixed point, by implicit differentiation (slower)")
     tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train_command)

@@ -18,10 +18,14 @@ theorem:
 The curvature terms need each row's constraint function with the same scaling as its
 multiplier: obstacles (1 - r) / ||grad r|| with r the normalised ellipse radius (the
 polish's unit-normal rows), speed and acceleration ||v|| - v_max and ||a|| - a_max, lanes
-linear. Multipliers are those of the polish's last convex subproblem at the solution; a
-row is active when its multiplier exceeds ``ACTIVE_MULTIPLIER`` (relative). This
-assumes strict complementarity and linear independence of the active gradients (rank
-is taken numerically; degenerate rows then drop out).
+linear. Multipliers are those of the polish's last convex subproblem at the solution. A
+row is active when its multiplier exceeds its slack -c_i (the interior-point method's
+indicator mu_i / (mu_i + s_i) > 1/2) and ``ACTIVE_MULTIPLIER`` (relative). The slack test
+matters in float32: there the sub-QP leaves multipliers of about 1e-3 on inactive rows,
+which a threshold on the multiplier alone counts as active (all rows, hence a zero
+gradient). This assumes strict complementarity and linear independence of the active
+gradients (rank is taken numerically, at ``rank_tolerance(dtype)``; degenerate rows then
+drop out).
 
 The scene (obstacles, ego state, lanes) is treated as a constant: its cotangent is zero.
 Cost: one 1400 x 16 SVD and a 16 x 16 solve per sample, independent of the iterations,
@@ -41,8 +45,14 @@ from .scene import Scene
 
 #: a row is active when its multiplier exceeds this times max(1, max multiplier)
 ACTIVE_MULTIPLIER = 1e-7
-#: singular values of the active Jacobian below this times the largest count as zero
+#: float64: singular values of the active Jacobian below this times the largest count as zero
 RANK_TOLERANCE = 1e-9
+
+
+def rank_tolerance(dtype) -> float:
+    """Relative singular-value cut for the active Jacobian: ``RANK_TOLERANCE`` in float64,
+    about 30 x machine epsilon above it in lower precision (float32: 3.6e-6)."""
+    return max(RANK_TOLERANCE, 30.0 * float(jnp.finfo(dtype).eps))
 
 
 def _solution(solver: ProjectionSolver, xi_star, scene: Scene, iterations: int | None):
@@ -81,12 +91,14 @@ def solution_jacobian(solver: ProjectionSolver, xi, xi_star, scene: Scene, multi
     def constraint_values(zz):
         return solver.constraint_functions(xp + N @ zz, scene, at=xi)
 
-    lam = jnp.where(multipliers > ACTIVE_MULTIPLIER * jnp.maximum(1.0, jnp.max(multipliers)), multipliers, 0.0)
+    slack = jnp.maximum(-constraint_values(z), 0.0)
+    large = multipliers > ACTIVE_MULTIPLIER * jnp.maximum(1.0, jnp.max(multipliers))
+    lam = jnp.where(large & (multipliers > slack), multipliers, 0.0)
     H = jnp.eye(z.shape[0], dtype=dtype) + jax.hessian(lambda zz: jnp.dot(lam, constraint_values(zz)))(z)
     C = jax.jacfwd(constraint_values)(z) * (lam > 0)[:, None]  # active rows only
     _, s, Vt = jnp.linalg.svd(C, full_matrices=True)
     s_full = jnp.zeros(z.shape[0], dtype).at[: s.shape[0]].set(s[: z.shape[0]])
-    free = (s_full <= RANK_TOLERANCE * jnp.maximum(s_full[0], 1.0)).astype(dtype)  # null(C) directions
+    free = (s_full <= rank_tolerance(dtype) * jnp.maximum(s_full[0], 1.0)).astype(dtype)  # null(C) directions
     V = Vt.T
     Hv = V.T @ H @ V
     Hf = free[:, None] * Hv * free[None, :] + jnp.diag(1.0 - free)

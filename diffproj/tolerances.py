@@ -52,7 +52,7 @@ TOLERANCES: dict[str, Tolerances] = {
         projection_residual=1e-2,
         gradient=1e-2,
         projection_step=1e-4,
-        implicit_gradient=1e-2,  # not measured: the polish is meant for float64
+        implicit_gradient=1e-2,  # the goal; reached on 3 of 6 anchors (tests/test_implicit.py)
     ),
 }
 

@@ -103,3 +103,39 @@ def test_unrolled_gradient_converges_to_the_implicit_one():
     unrolled = jax.jit(jax.grad(lambda x: jnp.dot(w, long_run.run(x, scene).xi)))(xs)
     rel = float(jnp.linalg.norm(unrolled - implicit) / jnp.linalg.norm(implicit))
     assert rel <= UNROLLED_AGREEMENT, rel
+
+
+# float32 against float64, the six anchors of test_implicit_gradient_matches_finite_differences
+# plus one more each (seeds 0 and 1, three anchors per scene). Measured relative differences:
+# scene 0: 0.42, 1.3e-4, 2.4e-5; scene 1: 0.14, 9.5e-8, 0.21. Where they differ, the float32
+# polish ends with another active set: its sub-QPs stop with multipliers of about 1e-3 on
+# inactive rows and slacks of 1e-5 to 1e-3 on active ones (before the slack test in
+# implicit.solution_jacobian every row counted as active and the gradient was exactly zero).
+def _float32_agreement():
+    out = []
+    for si, scene in enumerate(SCENES):
+        rng = np.random.default_rng(si)
+        s32 = scene.astype(jnp.float32)
+        for _ in range(3):
+            xs = _anchor(scene, rng)
+            w = jnp.asarray(rng.normal(size=xs.shape[0]))
+            g64 = _weighted_grad(xs, scene, w)
+            g32 = _weighted_grad(xs.astype(jnp.float32), s32, w.astype(jnp.float32))
+            assert g32.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(g32)))
+            assert float(jnp.linalg.norm(g32)) > 0.0
+            out.append(float(jnp.linalg.norm(g32 - g64) / jnp.linalg.norm(g64)))
+    return out
+
+
+@pytest.mark.verification
+def test_float32_implicit_gradient_is_nonzero_and_mostly_agrees_with_float64(x64):
+    errors = _float32_agreement()
+    assert sum(e <= 1e-3 for e in errors) >= 3, errors  # the level reached: 3 of 6
+    assert max(errors) <= 0.5, errors
+
+
+@pytest.mark.verification
+@pytest.mark.xfail(strict=True, reason="float32 polish picks another active set on 3 of 6 anchors (0.14-0.42)")
+def test_float32_implicit_gradient_agrees_with_float64_everywhere(x64):
+    errors = _float32_agreement()
+    assert max(errors) <= tolerances_for("float32").implicit_gradient, errors

@@ -17,7 +17,7 @@ from diffproj.sim.settings import BenchSettings, planner_config
 from diffproj.learn.collect import collect
 from diffproj.learn.data import DatasetError, load_dataset, read_manifest
 from diffproj.learn.models import CVAE, BehaviourMLP, ModelConfig
-from diffproj.learn.train import TrainConfig, init_model, loss_fn, make_optimizer, train
+from diffproj.learn.train import TrainConfig, init_model, loss_fn, make_optimizer, split_rows, train
 from diffproj.learn.weights import WeightsError, load_planner_model, load_weights, save_weights
 from diffproj.planner import Planner
 from diffproj.planners.cem import CEMConfig
@@ -283,3 +283,54 @@ def test_gradcheck_checks_the_training_losses_and_one_residual_sum():
     total = jnp.asarray([[5.0, 1.0, 0.5], [2.0, 0.0, 0.0]])
     np.testing.assert_allclose(losses.residual_sum(total), [1.5, 0.0])  # iterates k >= 1 only
     np.testing.assert_allclose(losses.residual_sum(total[:, :1]), [5.0, 2.0])  # no iterates: the QP output
+
+
+def test_validation_holds_out_whole_episodes_of_every_road_and_density():
+    seeds = np.repeat(np.array([10, 11, 12, 13, 10, 11, 12, 13]), 3)  # two roads x four episodes x 3 rows
+    road = np.repeat(np.array([2, 2, 2, 2, 4, 4, 4, 4]), 3)
+    data = {"seed": seeds, "observation": np.arange(seeds.size), "road": road}
+    train_rows, val_rows = split_rows(data, 0.25)
+    assert set(val_rows["seed"]) == {13} and 13 not in set(train_rows["seed"])
+    assert set(val_rows["road"]) == {2, 4}  # both roads lose the same episode
+    assert train_rows["observation"].size + val_rows["observation"].size == seeds.size
+    _, none = split_rows(data, 0.0)
+    assert none["observation"].size == 0
+
+
+def test_training_exports_the_model_with_the_lowest_validation_loss(dataset, tmp_path):
+    cfg = TrainConfig(kind="mlp", steps=6, learning_rate=3e-2, **SMALL_MODEL)
+    result = train(dataset, tmp_path / "run", cfg, _pconf(), progress=False)
+    checked = [(h["step"], h["val_loss"]) for h in result["history"] if "val_loss" in h]
+    assert len(checked) == 3
+    best_step, best_loss = min(checked, key=lambda sl: sl[1])
+    assert result["best"] == {"step": best_step, "val_loss": best_loss}
+    on_disk = eqx.tree_deserialise_leaves(tmp_path / "run" / "best.eqx", init_model(cfg, _pconf()))
+    a = jax.tree_util.tree_leaves(eqx.filter(on_disk, eqx.is_array))
+    b = jax.tree_util.tree_leaves(eqx.filter(result["model"], eqx.is_array))
+    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
+    resumed = train(dataset, tmp_path / "run", cfg, _pconf(), progress=False)  # nothing left: same selection
+    assert resumed["best"] == result["best"]
+
+
+def test_implicit_gradient_option_is_checked_at_the_config():
+    with pytest.raises(ValueError, match="TrainConfig.gradient"):
+        TrainConfig(gradient="adjoint")
+    with pytest.raises(ValueError, match="needs the projection"):
+        TrainConfig(gradient="implicit", projection=False)
+
+
+@pytest.mark.verification
+@pytest.mark.parametrize("kind", ["cvae", "mlp"])
+def test_one_implicit_step_has_finite_gradients_that_lower_the_loss(dataset, kind):
+    cfg = TrainConfig(kind=kind, gradient="implicit", learning_rate=3e-3, **SMALL_MODEL)
+    planner = Planner(_pconf())
+    model = init_model(cfg, planner.config)
+    rows = _batch(dataset)
+    key = jax.random.PRNGKey(0)
+    (loss0, _), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, rows, key, 0.1, planner, cfg)
+    leaves = jax.tree_util.tree_leaves(eqx.filter(grads, eqx.is_array))
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves) and sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
+    opt = make_optimizer(cfg)
+    updates, _ = opt.update(grads, opt.init(eqx.filter(model, eqx.is_array)), eqx.filter(model, eqx.is_array))
+    loss1, _ = loss_fn(eqx.apply_updates(model, updates), rows, key, 0.1, planner, cfg)
+    assert float(loss1) < float(loss0)

@@ -9,6 +9,8 @@ against the manifest; a truncated or altered shard is reported by name, never lo
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import io
 import json
@@ -71,6 +73,18 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
     return manifest
 
 
+@contextlib.contextmanager
+def _manifest_lock(directory: Path):
+    """Hold an exclusive lock on the dataset directory, so that collections running side by side
+    (one process per road, say) never lose each other's manifest entries."""
+    with open(directory / ".manifest.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def write_shard(directory: str | Path, name: str, rows: dict[str, np.ndarray], *, episode_seed: int,
                 recipe: dict[str, Any], extra: dict[str, Any] | None = None,
                 fields: dict[str, tuple[tuple[int, ...], Any]] = FIELDS) -> dict[str, Any]:
@@ -79,6 +93,14 @@ def write_shard(directory: str | Path, name: str, rows: dict[str, np.ndarray], *
     the rows were collected with)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    with _manifest_lock(directory):
+        return _write_shard_locked(directory, name, rows, episode_seed=episode_seed, recipe=recipe, extra=extra,
+                                   fields=fields)
+
+
+def _write_shard_locked(directory: Path, name: str, rows: dict[str, np.ndarray], *, episode_seed: int,
+                        recipe: dict[str, Any], extra: dict[str, Any] | None,
+                        fields: dict[str, tuple[tuple[int, ...], Any]]) -> dict[str, Any]:
     manifest = read_manifest(directory)
     if manifest["recipe"] is not None and manifest["recipe"] != recipe:
         raise DatasetError(f"{directory} holds data collected with another recipe: {manifest['recipe']}")

@@ -10,6 +10,11 @@ CVAE (supervised), z = mean + std eps from the encoder:
     ||W xi_K - tau_e||^2 / (2 num) + beta KL(q || N(0, I)) + s residual_sum
 MLP (self-supervised), the meta-cost with its residual part summed over the iterations:
     residual_sum + w_speed ||xd_K - v_des|| / sqrt(num)
+
+``gradient="implicit"`` (both losses): the data term (reconstruction, speed) is taken at
+the polished fixed point instead of xi_K, and differentiated by the implicit function
+theorem (``diffproj.implicit.project_implicit``), not through the iterations; the residual
+sum stays unrolled over K iterations (a fixed point has no iterates to sum over).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import jax.numpy as jnp
 
 from ..basis import evaluate_axes, make_basis
 from ..behaviour import clip_behaviour
+from ..implicit import project_implicit
 from ..projection import ProjectionSolver, ProjectionState
 from ..scene import Scene
 from ..selection import speed_deviation
@@ -51,6 +57,26 @@ def project_behaviour(p, lam0, scene: Scene, solver: ProjectionSolver, iteration
         p = clip_behaviour(p, scene.lanes, solver.config.v_max, solver.behaviour_config.num_segments)
     xi_star = solver.qp.solve(p, scene.ego)
     return solver.run(xi_star, scene, lam0=lam0, iterations=iterations)
+
+
+GRADIENTS = ("unrolled", "implicit")
+
+
+def implicit_fixed_point(p, scene: Scene, solver: ProjectionSolver, iterations: int | None = None, *,
+                         clip: bool = True) -> jax.Array:
+    """The polished projection xi (2n,) of the clipped inputs p (2m,) after ``iterations``
+    (default: the solver's) ADMM iterations; reverse mode by implicit differentiation."""
+    p = jnp.asarray(p)
+    scene = scene.astype(p.dtype)
+    if clip:
+        p = clip_behaviour(p, scene.lanes, solver.config.v_max, solver.behaviour_config.num_segments)
+    return project_implicit(solver, solver.qp.solve(p, scene.ego), scene, iterations)
+
+
+def _data_point(state: ProjectionState, p, scene: Scene, solver: ProjectionSolver, gradient: str):
+    if gradient not in GRADIENTS:
+        raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
+    return state.xi if gradient == "unrolled" else implicit_fixed_point(p, scene, solver)
 
 
 def trajectory_positions(xi, solver: ProjectionSolver) -> jax.Array:
@@ -90,22 +116,23 @@ def residual_sum_loss(p, lam0, scene: Scene, solver: ProjectionSolver, iteration
 
 
 def cvae_loss(mean, std, p, lam0, scene: Scene, expert_xy, solver: ProjectionSolver, *, beta,
-              residual_weight: float, iterations: int | None = None) -> tuple[jax.Array, dict]:
+              residual_weight: float, iterations: int | None = None,
+              gradient: str = "unrolled") -> tuple[jax.Array, dict]:
     """(loss, parts) of one sample: reconstruction + beta KL + residual_weight residual_sum.
 
     mean, std (latent,): the encoder's q(z | obs, expert); p, lam0: decoded from z.
     """
     state = project_behaviour(p, lam0, scene, solver, iterations)
-    recon = reconstruction_error(state.xi, expert_xy, solver)
+    recon = reconstruction_error(_data_point(state, p, scene, solver, gradient), expert_xy, solver)
     kl = kl_divergence(mean, std)
     res = residual_sum(state.history.total)
     return recon + beta * kl + residual_weight * res, {"reconstruction": recon, "kl": kl, "residual_sum": res}
 
 
 def mlp_loss(p, lam0, scene: Scene, solver: ProjectionSolver, *, speed_weight: float,
-             iterations: int | None = None) -> tuple[jax.Array, dict]:
+             iterations: int | None = None, gradient: str = "unrolled") -> tuple[jax.Array, dict]:
     """(loss, parts) of one sample: residual_sum + speed_weight speed_term (of xi_K)."""
     state = project_behaviour(p, lam0, scene, solver, iterations)
     res = residual_sum(state.history.total)
-    speed = speed_term(state.xi, scene.v_des, solver)
+    speed = speed_term(_data_point(state, p, scene, solver, gradient), scene.v_des, solver)
     return res + speed_weight * speed, {"residual_sum": res, "speed_deviation": speed}

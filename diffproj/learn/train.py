@@ -34,7 +34,7 @@ from ..io import atomic_write_bytes, atomic_write_json
 from ..planner import Planner
 from ..scene import Scene
 from .data import load_dataset, read_manifest
-from .losses import cvae_loss, mlp_loss
+from .losses import GRADIENTS, cvae_loss, mlp_loss
 from .models import CVAE, BehaviourMLP, ModelConfig
 from .weights import model_bytes, save_weights
 
@@ -52,13 +52,17 @@ class TrainConfig(ConfigMixin):
     weight_decay: float = unit_field(6e-5, "-", "AdamW weight decay")
     clip_norm: float = unit_field(1.0, "-", "global gradient-norm clip")
     unroll: int = unit_field(10, "-", "projection iterations unrolled in the loss (paper: 20 CVAE, 10 MLP)")
+    gradient: str = unit_field("unrolled", "-", "'unrolled': the data term at the K-th iterate, differentiated "
+                               "through the iterations; 'implicit': at the polished fixed point, by the "
+                               "implicit function theorem (learn.losses)")
     beta: float = unit_field(1.0, "-", "final KL weight")
     beta_warmup: float = unit_field(0.3, "-", "fraction of the steps over which beta rises from 0")
     residual_weight: float = unit_field(0.05, "1/m", "s: weight of the summed residuals (CVAE)")
     speed_weight: float = unit_field(0.5, "s/m", "weight of the speed term (MLP)")
     seed: int = unit_field(0, "-", "initialisation, batches and noise")
     checkpoint_every: int = unit_field(100, "-", "steps between checkpoints")
-    validation_fraction: float = unit_field(0.1, "-", "rows held out (the last episodes)")
+    validation_fraction: float = unit_field(0.1, "-", "share of the episodes held out whole for validation "
+                                                      "and model selection (the highest seeds)")
 
     def __post_init__(self) -> None:
         cls = type(self)
@@ -71,6 +75,9 @@ class TrainConfig(ConfigMixin):
                      f"must be an integer >= 1, got {v!r}")
         require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
         require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
+        require(self.gradient in GRADIENTS, cls, "gradient", f"must be one of {GRADIENTS}, got {self.gradient!r}")
+        require(self.gradient == "unrolled" or self.projection, cls, "gradient",
+                "'implicit' needs the projection (projection=True)")
 
     @classmethod
     def from_dict(cls, values):
@@ -109,12 +116,14 @@ def loss_fn(model, rows, key, beta, planner: Planner, cfg: TrainConfig):
         z = mean + std * jax.random.normal(key, mean.shape, mean.dtype)
         p, lam = jax.vmap(model.decode)(z, obs)
         loss, parts = jax.vmap(lambda mu, sd, pp, ll, sc, ex: cvae_loss(
-            mu, sd, pp, ll, sc, ex, solver, beta=beta, residual_weight=cfg.residual_weight, iterations=unroll))(
+            mu, sd, pp, ll, sc, ex, solver, beta=beta, residual_weight=cfg.residual_weight, iterations=unroll,
+            gradient=cfg.gradient))(
             mean, std, p, lam, scenes, rows["expert"])
     else:
         p, lam = jax.vmap(model)(obs)
         loss, parts = jax.vmap(lambda pp, ll, sc: mlp_loss(
-            pp, ll, sc, solver, speed_weight=cfg.speed_weight, iterations=unroll))(p, lam, scenes)
+            pp, ll, sc, solver, speed_weight=cfg.speed_weight, iterations=unroll,
+            gradient=cfg.gradient))(p, lam, scenes)
     return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
 
@@ -139,11 +148,16 @@ def _batch_indices(n: int, batch: int, step: int, seed: int) -> np.ndarray:
 
 
 def split_rows(data: dict[str, np.ndarray], fraction: float):
-    """(train, validation): the last episodes (by seed order of the shards) are held out."""
-    n = data["observation"].shape[0]
-    n_val = int(round(n * fraction))
-    cut = n - n_val
-    return ({k: v[:cut] for k, v in data.items()}, {k: v[cut:] for k, v in data.items()})
+    """(train, validation) by whole episodes: the rows of the highest ``round(fraction x S)``
+    of the S distinct episode seeds are held out. A collection numbers the episodes of every
+    road and density alike (seed, seed + 1, ...), so each road and density loses the same
+    episodes and validation never shares an episode with training."""
+    seeds = np.unique(data["seed"])
+    n_val = int(round(len(seeds) * fraction))
+    if fraction > 0 and n_val == 0 and len(seeds) > 1:
+        n_val = 1
+    held = np.isin(data["seed"], seeds[len(seeds) - n_val:]) if n_val else np.zeros(len(data["seed"]), bool)
+    return ({k: v[~held] for k, v in data.items()}, {k: v[held] for k, v in data.items()})
 
 
 def _beta(cfg: TrainConfig, step: int) -> float:
@@ -151,9 +165,17 @@ def _beta(cfg: TrainConfig, step: int) -> float:
     return cfg.beta * min(1.0, step / warm)
 
 
+#: validation rows evaluated per call (the whole validation set is used, chunk by chunk)
+VALIDATION_CHUNK = 512
+
+
 def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_config: PlannerConfig, *,
           progress: bool = True, steps: int | None = None) -> dict[str, Any]:
-    """Train (or resume) into ``out``; ``steps`` stops early (for tests) without changing cfg."""
+    """Train (or resume) into ``out``; ``steps`` stops early (for tests) without changing cfg.
+
+    Returns {"model", "history", "steps", "best"}: with validation rows, "model" is the one
+    with the lowest validation loss at a checkpoint (also in ``out/best.eqx``; "best" gives
+    its step and loss), else the last one."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -168,9 +190,11 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
     model = init_model(cfg, planner_config)
     opt = make_optimizer(cfg)
     opt_state = opt.init(eqx.filter(model, eqx.is_array))
-    state_path, meta_path = out / "checkpoint.eqx", out / "checkpoint.json"
+    state_path, meta_path, best_path = out / "checkpoint.eqx", out / "checkpoint.json", out / "best.eqx"
     history: list[dict[str, float]] = []
     start = 0
+    best: dict[str, float] | None = None  # {"step", "val_loss"} of the model in best.eqx
+    best_model = None
     run_id = {"train": cfg.to_dict(), "planner": json.loads(json.dumps(planner_config.to_dict())),
               "dataset": dataset_id}
     if meta_path.exists() and state_path.exists():
@@ -180,6 +204,9 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
                              "use another --out directory")
         model, opt_state = eqx.tree_deserialise_leaves(io.BytesIO(state_path.read_bytes()), (model, opt_state))
         start, history = int(meta["step"]), list(meta["history"])
+        best = meta.get("best")
+        if best is not None:
+            best_model = eqx.tree_deserialise_leaves(io.BytesIO(best_path.read_bytes()), model)
         print(f"resuming {out} at step {start}", file=sys.stderr)
 
     @eqx.filter_jit
@@ -199,11 +226,23 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
                 if k not in ("seed", "step")}
 
     val_n = val_rows["observation"].shape[0]
-    val_batch = as_jax(val_rows, np.arange(min(val_n, 512))) if val_n else None
+    val_chunks = [as_jax(val_rows, np.arange(i, min(i + VALIDATION_CHUNK, val_n)))
+                  for i in range(0, val_n, VALIDATION_CHUNK)]
+
+    def validation(model):
+        """(loss, parts) over every validation row, in chunks, at the final beta."""
+        totals: dict[str, float] = {}
+        for chunk in val_chunks:
+            weight = chunk["observation"].shape[0] / val_n
+            loss, parts = eval_loss(model, chunk, jax.random.PRNGKey(0), cfg.beta)
+            values = {"val_loss": loss} | {f"val_{name}": part for name, part in parts.items()}
+            for k, v in values.items():
+                totals[k] = totals.get(k, 0.0) + weight * float(v)
+        return totals
 
     def save_checkpoint(step):
         atomic_write_bytes(state_path, model_bytes((model, opt_state)))
-        atomic_write_json(meta_path, {"run": run_id, "step": step, "history": history})
+        atomic_write_json(meta_path, {"run": run_id, "step": step, "history": history, "best": best})
         write_loss_curve(out / "loss_curve.png", history, cfg)
 
     stop = cfg.steps if steps is None else min(cfg.steps, steps)
@@ -222,15 +261,19 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
         entry = {"step": step + 1, "loss": loss, "grad_norm": float(gnorm), "beta": beta} | {
             k: float(v) for k, v in parts.items()}
         last = (step + 1) % cfg.checkpoint_every == 0 or step + 1 == stop
-        if last and val_batch is not None:
-            vloss, vparts = eval_loss(model, val_batch, jax.random.PRNGKey(0), cfg.beta)
-            entry |= {"val_loss": float(vloss)} | {f"val_{k}": float(v) for k, v in vparts.items()}
+        if last and val_chunks:
+            entry |= validation(model)
+            if best is None or entry["val_loss"] < best["val_loss"]:
+                best, best_model = {"step": step + 1, "val_loss": entry["val_loss"]}, model
+                atomic_write_bytes(best_path, model_bytes(model))
         history.append(entry)
         bar.set_postfix_str(f"loss {loss:.4g}")
         if last:
             save_checkpoint(step + 1)
     bar.close()
-    return {"model": model, "history": history, "steps": stop}
+    if best_model is None:
+        return {"model": model, "history": history, "steps": stop, "best": None}
+    return {"model": best_model, "history": history, "steps": stop, "best": best}
 
 
 def write_loss_curve(path: Path, history: list[dict[str, float]], cfg: TrainConfig) -> None:
@@ -262,5 +305,5 @@ def write_loss_curve(path: Path, history: list[dict[str, float]], cfg: TrainConf
 def export_weights(out: str | Path, name: str, result: dict[str, Any], cfg: TrainConfig,
                    metadata: dict[str, Any]) -> Path:
     return save_weights(Path(out) / name, cfg.kind, result["model"],
-                        {"train": cfg.to_dict(), "steps": result["steps"],
+                        {"train": cfg.to_dict(), "steps": result["steps"], "selected": result.get("best"),
                          "final_loss": result["history"][-1]["loss"] if result["history"] else None} | metadata)
