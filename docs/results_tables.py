@@ -1,45 +1,73 @@
-"""Print the markdown tables of docs/results.md from the benchmark summaries.
+"""Print the markdown tables of docs/results.md from the benchmark records.
 
     python docs/results_tables.py
 
-Reads docs/driving/cpu-four-lane, cpu-iter25 and cpu-iter75 (written by the `diffproj bench`
-commands listed in docs/results.md) and prints the comparison table and the iterations table.
+Reads the episodes that the `diffproj bench` commands in docs/results.md write:
+docs/driving/cpu-four-lane-50 (every planner, 50 iterations), cpu-iter25-50 and
+cpu-iter75-50 (Table I, density 3.0). Cells that are missing or still running are printed
+with the episodes they have. Intervals are 95 % Wilson intervals for rates and t intervals
+for mean speeds (``diffproj.bench.summary``); the paired comparison with Grid uses the same
+seeds and the exact McNemar test of ``diffproj report A B``.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
+from diffproj.bench.records import read_records
+from diffproj.bench.report import paired_rows
+from diffproj.bench.summary import summarise
+
 ROOT = Path(__file__).resolve().parent / "driving"
-ORDER = ["supervised", "self-supervised", "grid", "batch", "mppi", "supervised-noproj", "self-supervised-noproj"]
+ORDER = ["supervised", "self-supervised", "supervised-noproj", "self-supervised-noproj", "grid", "batch", "mppi"]
+LEARNED = ["supervised", "self-supervised", "supervised-noproj", "self-supervised-noproj"]
 
 
-def load(name: str) -> list[dict]:
-    path = ROOT / name / "summary.json"
-    return json.loads(path.read_text()) if path.exists() else []
+def records(name: str) -> list[dict]:
+    path = ROOT / name / "episodes.jsonl"
+    return [r for r in read_records(path) if r["lanes"] == 4] if path.exists() else []
+
+
+def _rate(k: int, n: int, low: float, high: float) -> str:
+    return f"{k}/{n} ({100 * k / n:.0f} %) [{100 * low:.0f}, {100 * high:.0f}]"
 
 
 def cell(r: dict) -> str:
-    speed = "-" if r["mean_speed"] is None else f"{r['mean_speed']:.2f} ± {r['speed_std']:.2f}"
-    return f"{r['collisions']}/{r['episodes']} ({100 * r['collision_rate']:.0f} %) | {speed} | {100 * r['off_road_rate']:.0f} %"
+    speed = "-" if r["mean_speed"] is None else f"{r['mean_speed']:.2f} [{r['speed_ci_low']:.2f}, {r['speed_ci_high']:.2f}]"
+    return (f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | {speed} | "
+            f"{_rate(r['off_road_episodes'], r['episodes'], r['off_road_ci_low'], r['off_road_ci_high'])}")
 
 
 def main() -> None:
-    rows = load("cpu-four-lane")
-    print("| planner | density | collisions | speed, collision-free (m/s) | off-road | plan ms median |")
+    main_records = records("cpu-four-lane-50")
+    rows = summarise(main_records)
+    print("| planner | density | collisions [95 % CI] | speed, collision-free (m/s) [95 % CI] | off-road [95 % CI] "
+          "| plan ms median |")
     print("|---|---|---|---|---|---|")
     for name in ORDER:
         for r in sorted((r for r in rows if r["planner"] == name), key=lambda r: r["density"]):
             print(f"| {name} | {r['density']} | {cell(r)} | {r['plan_ms_median']:.0f} |")
     print()
-    print("| planner | iterations | collisions | speed, collision-free (m/s) | off-road |")
+    print("Paired with Grid on the same seeds (exact McNemar p of the discordant episodes):")
+    print()
+    print("| planner | density | episodes | collided: planner / grid | only planner | only grid | McNemar p |")
+    print("|---|---|---|---|---|---|---|")
+    grid = [r for r in main_records if r["planner"] == "grid"]
+    for name in LEARNED + ["batch", "mppi"]:
+        mine = [r for r in main_records if r["planner"] == name]
+        if not mine:
+            continue
+        for p in paired_rows(mine, grid):
+            print(f"| {name} | {p['density']} | {p['paired_episodes']} | {p['collided_a']} / {p['collided_b']} | "
+                  f"{p['only_a']} | {p['only_b']} | {p['mcnemar_exact_p']:.3g} |")
+    print()
+    print("| planner | iterations | collisions [95 % CI] | speed, collision-free (m/s) [95 % CI] | off-road [95 % CI] |")
     print("|---|---|---|---|---|")
-    sources = {25: load("cpu-iter25"), 50: [r for r in rows if r["density"] == 2.5], 75: load("cpu-iter75")}
+    sources = {25: summarise(records("cpu-iter25-50")), 50: rows, 75: summarise(records("cpu-iter75-50"))}
     for name in ("supervised", "self-supervised", "grid"):
         for it, rs in sources.items():
             for r in rs:
-                if r["planner"] == name and r["density"] == 2.5:
+                if r["planner"] == name and r["density"] == 3.0:
                     print(f"| {name} | {it} | {cell(r)} |")
 
 
