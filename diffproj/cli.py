@@ -343,7 +343,8 @@ def _train_command(args: argparse.Namespace) -> int:
 
     cfg = TRAIN_PRESETS[args.preset].replace(kind=args.model, projection=not args.no_projection, seed=args.seed)
     changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("batch_size", args.batch_size),
-                                 ("learning_rate", args.learning_rate), ("gradient", args.gradient))
+                                 ("learning_rate", args.learning_rate), ("gradient", args.gradient),
+                                 ("lane_weight", args.lane_weight))
                if v is not None}
     try:
         cfg = cfg.replace(**changes)
@@ -475,6 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--unroll", type=_positive_int, default=None, help="projection iterations in the loss")
     tr.add_argument("--batch-size", type=_positive_int, default=None)
     tr.add_argument("--learning-rate", type=_positive_float, default=None)
+    tr.add_argument("--lane-weight", type=float, default=None,
+                    help="MLP only: weight (1/m^2) of the lane-keeping term, which penalises planned "
+                         "positions within 1 m of a road edge (default 0: none)")
     tr.add_argument("--gradient", choices=("unrolled", "implicit"), default=None,
                     help="unrolled (default): differentiate through the unrolled iterations; implicit: the "
                          "data term at the polished fixed point, by implicit differentiation (slower)")

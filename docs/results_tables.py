@@ -33,7 +33,12 @@ def _rate(k: int, n: int, low: float, high: float) -> str:
 
 
 def cell(r: dict) -> str:
-    speed = "-" if r["mean_speed"] is None else f"{r['mean_speed']:.2f} [{r['speed_ci_low']:.2f}, {r['speed_ci_high']:.2f}]"
+    if r["mean_speed"] is None:
+        speed = "-"
+    elif r["speed_ci_low"] is None:  # one collision-free episode: no interval
+        speed = f"{r['mean_speed']:.2f}"
+    else:
+        speed = f"{r['mean_speed']:.2f} [{r['speed_ci_low']:.2f}, {r['speed_ci_high']:.2f}]"
     return (f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | {speed} | "
             f"{_rate(r['off_road_episodes'], r['episodes'], r['off_road_ci_low'], r['off_road_ci_high'])}")
 

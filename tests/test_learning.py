@@ -334,3 +334,36 @@ def test_one_implicit_step_has_finite_gradients_that_lower_the_loss(dataset, kin
     updates, _ = opt.update(grads, opt.init(eqx.filter(model, eqx.is_array)), eqx.filter(model, eqx.is_array))
     loss1, _ = loss_fn(eqx.apply_updates(model, updates), rows, key, 0.1, planner, cfg)
     assert float(loss1) < float(loss0)
+
+
+def test_lane_keeping_term_is_zero_in_the_middle_and_grows_towards_an_edge():
+    from diffproj.learn.losses import edge_term
+
+    solver = Planner(_pconf()).solver
+    lanes = jnp.asarray([-2.0, 10.0])
+    n = solver.basis_config.num_coefficients
+
+    def straight_at(y):  # constant lateral position y: Bernstein coefficients all equal to y
+        return jnp.concatenate([jnp.linspace(0.0, 50.0, n), jnp.full(n, y)])
+
+    assert float(edge_term(straight_at(4.0), lanes, solver, 1.0)) == 0.0
+    near, on = (float(edge_term(straight_at(y), lanes, solver, 1.0)) for y in (9.5, 10.0))
+    np.testing.assert_allclose([near, on], [0.25, 1.0], rtol=1e-5)  # depth into the 1 m band, squared
+    assert float(edge_term(straight_at(-2.0), lanes, solver, 1.0)) == pytest.approx(1.0, rel=1e-5)
+    g = jax.grad(lambda y: edge_term(straight_at(y), lanes, solver, 1.0))(9.5)
+    assert float(g) == pytest.approx(1.0, rel=1e-4)  # d/dy (y - 9)^2 at 9.5
+
+
+def test_lane_keeping_weight_is_checked_and_adds_a_loss_part(dataset):
+    with pytest.raises(ValueError, match="lane_weight"):
+        TrainConfig(kind="cvae", lane_weight=1.0)
+    with pytest.raises(ValueError, match="lane_weight"):
+        TrainConfig(kind="mlp", lane_weight=-1.0)
+    planner = Planner(_pconf())
+    rows = _batch(dataset)
+    cfg = TrainConfig(kind="mlp", lane_weight=10.0, **SMALL_MODEL)
+    model = init_model(cfg, planner.config)
+    loss, parts = loss_fn(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
+    plain, plain_parts = loss_fn(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg.replace(lane_weight=0.0))
+    assert "edge" in parts and "edge" not in plain_parts
+    np.testing.assert_allclose(float(loss), float(plain) + 10.0 * float(parts["edge"]), rtol=1e-5)

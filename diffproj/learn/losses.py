@@ -9,7 +9,9 @@ k-th iterate (xi_0 = xi*, the QP output), c_res(xi) the residual ``Residuals.tot
 CVAE (supervised), z = mean + std eps from the encoder:
     ||W xi_K - tau_e||^2 / (2 num) + beta KL(q || N(0, I)) + s residual_sum
 MLP (self-supervised), the meta-cost with its residual part summed over the iterations:
-    residual_sum + w_speed ||xd_K - v_des|| / sqrt(num)
+    residual_sum + w_speed ||xd_K - v_des|| / sqrt(num) [+ w_lane edge_term(xi_K)]
+where the optional lane-keeping term edge_term (m^2) is the mean squared depth by which the
+lateral positions of xi_K enter a band of width ``band`` inside either lane bound.
 
 ``gradient="implicit"`` (both losses): the data term (reconstruction, speed) is taken at
 the polished fixed point instead of xi_K, and differentiated by the implicit function
@@ -98,6 +100,17 @@ def speed_term(xi, v_des, solver: ProjectionSolver) -> jax.Array:
     return speed_deviation(xi, v_des, solver.basis_config) / jnp.sqrt(jnp.asarray(num, jnp.asarray(xi).dtype))
 
 
+def edge_term(xi, lanes, solver: ProjectionSolver, band: float) -> jax.Array:
+    """Mean over the samples of relu(y - (upper - band))^2 + relu((lower + band) - y)^2 (m^2):
+    how far the lateral positions y of xi (2n,) reach into the ``band`` (m) inside the lane
+    bounds lanes = (lower, upper) (m, ego-relative). Zero for a trajectory that keeps
+    ``band`` away from both road edges."""
+    num = solver.basis_config.num_samples
+    y = trajectory_positions(xi, solver)[num:]
+    lanes = jnp.asarray(lanes, y.dtype)
+    return jnp.mean(jax.nn.relu(y - (lanes[1] - band)) ** 2 + jax.nn.relu((lanes[0] + band) - y) ** 2)
+
+
 def kl_divergence(mean, std) -> jax.Array:
     """KL(N(mean, diag std^2) || N(0, I)) of an encoder output (latent,), in nats."""
     return 0.5 * jnp.sum(mean**2 + std**2 - 1.0 - 2.0 * jnp.log(std), axis=-1)
@@ -130,9 +143,16 @@ def cvae_loss(mean, std, p, lam0, scene: Scene, expert_xy, solver: ProjectionSol
 
 
 def mlp_loss(p, lam0, scene: Scene, solver: ProjectionSolver, *, speed_weight: float,
-             iterations: int | None = None, gradient: str = "unrolled") -> tuple[jax.Array, dict]:
-    """(loss, parts) of one sample: residual_sum + speed_weight speed_term (of xi_K)."""
+             iterations: int | None = None, gradient: str = "unrolled", lane_weight: float = 0.0,
+             lane_band: float = 1.0) -> tuple[jax.Array, dict]:
+    """(loss, parts) of one sample: residual_sum + speed_weight speed_term (of xi_K), plus
+    lane_weight edge_term (of xi_K, band lane_band m) when lane_weight > 0."""
     state = project_behaviour(p, lam0, scene, solver, iterations)
     res = residual_sum(state.history.total)
-    speed = speed_term(_data_point(state, p, scene, solver, gradient), scene.v_des, solver)
-    return res + speed_weight * speed, {"residual_sum": res, "speed_deviation": speed}
+    point = _data_point(state, p, scene, solver, gradient)
+    speed = speed_term(point, scene.v_des, solver)
+    loss, parts = res + speed_weight * speed, {"residual_sum": res, "speed_deviation": speed}
+    if lane_weight > 0:
+        edge = edge_term(point, scene.lanes, solver, lane_band)
+        loss, parts = loss + lane_weight * edge, parts | {"edge": edge}
+    return loss, parts

@@ -59,6 +59,9 @@ class TrainConfig(ConfigMixin):
     beta_warmup: float = unit_field(0.3, "-", "fraction of the steps over which beta rises from 0")
     residual_weight: float = unit_field(0.05, "1/m", "s: weight of the summed residuals (CVAE)")
     speed_weight: float = unit_field(0.5, "s/m", "weight of the speed term (MLP)")
+    lane_weight: float = unit_field(0.0, "1/m^2", "weight of the lane-keeping term (MLP; 0: none)")
+    lane_band: float = unit_field(1.0, "m", "the lane-keeping term penalises positions this close to a "
+                                            "road edge")
     seed: int = unit_field(0, "-", "initialisation, batches and noise")
     checkpoint_every: int = unit_field(100, "-", "steps between checkpoints")
     validation_fraction: float = unit_field(0.1, "-", "share of the episodes held out whole for validation "
@@ -76,6 +79,10 @@ class TrainConfig(ConfigMixin):
         require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
         require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
         require(self.gradient in GRADIENTS, cls, "gradient", f"must be one of {GRADIENTS}, got {self.gradient!r}")
+        require(self.lane_weight >= 0.0, cls, "lane_weight", f"must be >= 0, got {self.lane_weight}")
+        require(self.lane_band > 0.0, cls, "lane_band", f"must be > 0 m, got {self.lane_band}")
+        require(self.lane_weight == 0.0 or self.kind == "mlp", cls, "lane_weight",
+                "the lane-keeping term belongs to the MLP (self-supervised) loss")
         require(self.gradient == "unrolled" or self.projection, cls, "gradient",
                 "'implicit' needs the projection (projection=True)")
 
@@ -123,7 +130,7 @@ def loss_fn(model, rows, key, beta, planner: Planner, cfg: TrainConfig):
         p, lam = jax.vmap(model)(obs)
         loss, parts = jax.vmap(lambda pp, ll, sc: mlp_loss(
             pp, ll, sc, solver, speed_weight=cfg.speed_weight, iterations=unroll,
-            gradient=cfg.gradient))(p, lam, scenes)
+            gradient=cfg.gradient, lane_weight=cfg.lane_weight, lane_band=cfg.lane_band))(p, lam, scenes)
     return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
 
