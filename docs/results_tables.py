@@ -43,6 +43,10 @@ def cell(r: dict) -> str:
             f"{_rate(r['off_road_episodes'], r['episodes'], r['off_road_ci_low'], r['off_road_ci_high'])}")
 
 
+def _find(rows: list[dict], planner: str, density: float) -> dict | None:
+    return next((r for r in rows if r["planner"] == planner and r["density"] == density), None)
+
+
 def main() -> None:
     main_records = records("cpu-four-lane-50")
     rows = summarise(main_records)
@@ -63,8 +67,28 @@ def main() -> None:
         if not mine:
             continue
         for p in paired_rows(mine, grid):
+            if not p["paired_episodes"]:
+                continue
             print(f"| {name} | {p['density']} | {p['paired_episodes']} | {p['collided_a']} / {p['collided_b']} | "
                   f"{p['only_a']} | {p['only_b']} | {p['mcnemar_exact_p']:.3g} |")
+    print()
+    print("The MLP with and without the lane-keeping term (self-supervised; Grid for reference):")
+    print()
+    print("| planner | density | collisions [95 % CI] | speed, collision-free (m/s) [95 % CI] | off-road [95 % CI] "
+          "| brake-fallback steps per episode |")
+    print("|---|---|---|---|---|---|")
+    lane_records = records("cpu-four-lane-50-mlp-lane")
+    lane = {r["density"]: r for r in summarise(lane_records)}
+    for density in sorted(lane):
+        for label, r in (("self-supervised, no lane term", _find(rows, "self-supervised", density)),
+                         ("self-supervised, lane term", lane[density]), ("grid", _find(rows, "grid", density))):
+            if r is not None:
+                print(f"| {label} | {density} | {cell(r)} | {r['brake_fallback_steps_mean']:.1f} |")
+    for p in paired_rows(lane_records, grid):
+        if not p["paired_episodes"]:
+            continue
+        print(f"\nlane-term MLP against Grid, density {p['density']}: collided {p['collided_a']} / {p['collided_b']} "
+              f"of {p['paired_episodes']}, McNemar p = {p['mcnemar_exact_p']:.3g}")
     print()
     print("| planner | iterations | collisions [95 % CI] | speed, collision-free (m/s) [95 % CI] | off-road [95 % CI] |")
     print("|---|---|---|---|---|")

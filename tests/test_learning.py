@@ -185,18 +185,22 @@ def test_missing_weights_for_a_learned_planner_is_a_clear_error(tmp_path):
 
 
 # Chosen plans of the learned planners before they ran in one jit (commit 211cd4b: network,
-# clipping and QP eagerly, then Planner.plan_anchors), computed by running that code: built-in
-# scene two-lane-dense, cpu preset (4 lanes, density 1.5) with 10 iterations, batch 16,
-# episode seed 7, step 3, float32.
+# clipping and QP eagerly, then Planner.plan_anchors), computed by running that code with the
+# shipped weights of issue 15 (cvae-cpu sha256 2a148947..., mlp-cpu ea7ee89f...; their .json
+# stripped of the model keys that 211cd4b does not know): built-in scene two-lane-dense, cpu
+# preset (4 lanes, density 1.5) with 10 iterations, batch 16, episode seed 7, step 3, float32.
+# New weights need these recomputed the same way.
 PRE_REFACTOR_PLANS = {
-    "supervised": (11, 5.094858646392822, [
-        6.52047989e-22, 16.5, 34.25, 19.2695065, 142.3806, -128.876175, 200.417877, 66.736763, 71.1981888,
-        103.439323, 134.756058, 0, 0, 0, -21.720911, 23.7733555, -15.0593472, 0.749482632, -9.61839581,
-        16.7876644, -3.27302766, -3.27302766]),
-    "self-supervised": (12, 6.711620330810547, [
-        6.52047989e-22, 16.5, 34.25, 32.5971107, -14.6967659, 428.993225, -56.6039124, 317.987244, 244.519958,
-        263.190002, 276.99057, 0, 0, 0, -27.1743584, 116.302612, -177.407288, 131.942062, -27.658102,
-        -1.06833911, -0.651833296, -0.651833296]),
+    "supervised": (14, 6.656821250915527, [
+        6.5204799e-22, 1.6500000e+01, 3.4250000e+01, 1.3171471e+02, -4.0181744e+01, 2.8812360e+02, 1.8542130e+01,
+        2.2157790e+02, 1.8319548e+02, 2.1697754e+02, 2.4283136e+02, 0, 0, 0,
+        2.7378153e+01, -4.3690113e+01, -1.0073061e+00, 3.7772957e+01, -3.2920181e+01, 1.1170335e+01, 1.7184372e-01,
+        1.7184372e-01]),
+    "self-supervised": (5, 5.024949073791504, [
+        6.5204799e-22, 1.6500000e+01, 3.4250000e+01, 4.7259995e+01, -1.2234597e+01, 2.1936504e+02, 1.6828542e+02,
+        1.3930418e+02, 2.3149954e+02, 2.4180594e+02, 2.7095145e+02, 0, 0, 0,
+        3.3567085e+01, -7.4209930e+01, 4.7939575e+01, -7.8879499e+00, 9.3040037e+00, -5.4768310e+00, 7.5998819e-01,
+        7.5998819e-01]),
 }
 
 
