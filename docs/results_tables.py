@@ -43,6 +43,11 @@ def cell(r: dict) -> str:
             f"{_rate(r['off_road_episodes'], r['episodes'], r['off_road_ci_low'], r['off_road_ci_high'])}")
 
 
+def _paired(a: list[dict], grid: list[dict]) -> list[dict]:
+    """``paired_rows`` of a against Grid, without the cells that share no seed."""
+    return [p for p in paired_rows(a, grid) if p["paired_episodes"]]
+
+
 def _find(rows: list[dict], planner: str, density: float) -> dict | None:
     return next((r for r in rows if r["planner"] == planner and r["density"] == density), None)
 
@@ -66,9 +71,7 @@ def main() -> None:
         mine = [r for r in main_records if r["planner"] == name]
         if not mine:
             continue
-        for p in paired_rows(mine, grid):
-            if not p["paired_episodes"]:
-                continue
+        for p in _paired(mine, grid):
             print(f"| {name} | {p['density']} | {p['paired_episodes']} | {p['collided_a']} / {p['collided_b']} | "
                   f"{p['only_a']} | {p['only_b']} | {p['mcnemar_exact_p']:.3g} |")
     print()
@@ -84,9 +87,7 @@ def main() -> None:
                          ("self-supervised, lane term", lane[density]), ("grid", _find(rows, "grid", density))):
             if r is not None:
                 print(f"| {label} | {density} | {cell(r)} | {r['brake_fallback_steps_mean']:.1f} |")
-    for p in paired_rows(lane_records, grid):
-        if not p["paired_episodes"]:
-            continue
+    for p in _paired(lane_records, grid):
         print(f"\nlane-term MLP against Grid, density {p['density']}: collided {p['collided_a']} / {p['collided_b']} "
               f"of {p['paired_episodes']}, McNemar p = {p['mcnemar_exact_p']:.3g}")
     print()

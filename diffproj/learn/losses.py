@@ -53,12 +53,18 @@ def project_behaviour(p, lam0, scene: Scene, solver: ProjectionSolver, iteration
 
     Works in p's dtype (the scene is cast to it). Returns the ``ProjectionState``.
     """
+    xi_star, scene = behaviour_anchor(p, scene, solver, clip=clip)
+    return solver.run(xi_star, scene, lam0=lam0, iterations=iterations)
+
+
+def behaviour_anchor(p, scene: Scene, solver: ProjectionSolver, *, clip: bool = True):
+    """(xi* (2n,), scene in p's dtype): the QP solution of the inputs p (2m,), clipped to
+    their ranges unless ``clip=False``; the anchor every projection of p starts from."""
     p = jnp.asarray(p)
     scene = scene.astype(p.dtype)
     if clip:
         p = clip_behaviour(p, scene.lanes, solver.config.v_max, solver.behaviour_config.num_segments)
-    xi_star = solver.qp.solve(p, scene.ego)
-    return solver.run(xi_star, scene, lam0=lam0, iterations=iterations)
+    return solver.qp.solve(p, scene.ego), scene
 
 
 GRADIENTS = ("unrolled", "implicit")
@@ -68,17 +74,18 @@ def implicit_fixed_point(p, scene: Scene, solver: ProjectionSolver, iterations: 
                          clip: bool = True) -> jax.Array:
     """The polished projection xi (2n,) of the clipped inputs p (2m,) after ``iterations``
     (default: the solver's) ADMM iterations; reverse mode by implicit differentiation."""
-    p = jnp.asarray(p)
-    scene = scene.astype(p.dtype)
-    if clip:
-        p = clip_behaviour(p, scene.lanes, solver.config.v_max, solver.behaviour_config.num_segments)
-    return project_implicit(solver, solver.qp.solve(p, scene.ego), scene, iterations)
+    xi_star, scene = behaviour_anchor(p, scene, solver, clip=clip)
+    return project_implicit(solver, xi_star, scene, iterations)
 
 
-def _data_point(state: ProjectionState, p, scene: Scene, solver: ProjectionSolver, gradient: str):
+def _projections(p, lam0, scene: Scene, solver: ProjectionSolver, iterations: int | None, gradient: str):
+    """(the unrolled ProjectionState, the point the data term is taken at): its xi_K, or
+    with ``gradient="implicit"`` the polished fixed point; the QP is solved once."""
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
-    return state.xi if gradient == "unrolled" else implicit_fixed_point(p, scene, solver)
+    xi_star, scene = behaviour_anchor(p, scene, solver)
+    state = solver.run(xi_star, scene, lam0=lam0, iterations=iterations)
+    return state, state.xi if gradient == "unrolled" else project_implicit(solver, xi_star, scene)
 
 
 def trajectory_positions(xi, solver: ProjectionSolver) -> jax.Array:
@@ -135,8 +142,8 @@ def cvae_loss(mean, std, p, lam0, scene: Scene, expert_xy, solver: ProjectionSol
 
     mean, std (latent,): the encoder's q(z | obs, expert); p, lam0: decoded from z.
     """
-    state = project_behaviour(p, lam0, scene, solver, iterations)
-    recon = reconstruction_error(_data_point(state, p, scene, solver, gradient), expert_xy, solver)
+    state, point = _projections(p, lam0, scene, solver, iterations, gradient)
+    recon = reconstruction_error(point, expert_xy, solver)
     kl = kl_divergence(mean, std)
     res = residual_sum(state.history.total)
     return recon + beta * kl + residual_weight * res, {"reconstruction": recon, "kl": kl, "residual_sum": res}
@@ -147,9 +154,8 @@ def mlp_loss(p, lam0, scene: Scene, solver: ProjectionSolver, *, speed_weight: f
              lane_band: float = 1.0) -> tuple[jax.Array, dict]:
     """(loss, parts) of one sample: residual_sum + speed_weight speed_term (of xi_K), plus
     lane_weight edge_term (of xi_K, band lane_band m) when lane_weight > 0."""
-    state = project_behaviour(p, lam0, scene, solver, iterations)
+    state, point = _projections(p, lam0, scene, solver, iterations, gradient)
     res = residual_sum(state.history.total)
-    point = _data_point(state, p, scene, solver, gradient)
     speed = speed_term(point, scene.v_des, solver)
     loss, parts = res + speed_weight * speed, {"residual_sum": res, "speed_deviation": speed}
     if lane_weight > 0:
