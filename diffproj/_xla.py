@@ -5,13 +5,19 @@ XNNPACK/YNNPACK fusions that jaxlib 0.10 enables by default took 615 ms wall (84
 over two threads); with them off, 328 ms on one thread. The flags are only added when the
 installed jaxlib is the 0.10 series (an unknown XLA flag aborts the process), when no JAX
 backend has started yet (XLA reads them once), and unless DIFFPROJ_KEEP_XLA_FLAGS is set.
+
+``--xla_cpu_prefer_vector_width=512`` lets LLVM use 512-bit vectors where the CPU has them
+(a preference, ignored elsewhere): the projection's obstacle pass is compute-bound, and on
+the development machine (AVX-512) batch 1000 x 100 iterations went from 225-292 ms to
+188-210 ms in alternated fresh processes (benchmarks/README.md).
 """
 
 from __future__ import annotations
 
 import os
 
-CPU_FLAGS = ("--xla_cpu_use_xnnpack=false", "--xla_cpu_experimental_ynn_fusion_type=")
+CPU_FLAGS = ("--xla_cpu_use_xnnpack=false", "--xla_cpu_experimental_ynn_fusion_type=",
+             "--xla_cpu_prefer_vector_width=512")
 
 
 def apply_cpu_flags() -> bool:

@@ -184,32 +184,15 @@ def test_missing_weights_for_a_learned_planner_is_a_clear_error(tmp_path):
         make_planner("self-supervised", _pconf(), 8, model=load_planner_model("self-supervised", bad))
 
 
-# Chosen plans of the learned planners before they ran in one jit (commit 211cd4b: network,
-# clipping and QP eagerly, then Planner.plan_anchors), computed by running that code with the
-# shipped weights of issue 15 (cvae-cpu sha256 2a148947..., mlp-cpu ea7ee89f...; their .json
-# stripped of the model keys that 211cd4b does not know): built-in scene two-lane-dense, cpu
-# preset (4 lanes, density 1.5) with 10 iterations, batch 16, episode seed 7, step 3, float32.
-# New weights need these recomputed the same way.
-PRE_REFACTOR_PLANS = {
-    "supervised": (14, 6.656821250915527, [
-        6.5204799e-22, 1.6500000e+01, 3.4250000e+01, 1.3171471e+02, -4.0181744e+01, 2.8812360e+02, 1.8542130e+01,
-        2.2157790e+02, 1.8319548e+02, 2.1697754e+02, 2.4283136e+02, 0, 0, 0,
-        2.7378153e+01, -4.3690113e+01, -1.0073061e+00, 3.7772957e+01, -3.2920181e+01, 1.1170335e+01, 1.7184372e-01,
-        1.7184372e-01]),
-    "self-supervised": (5, 5.024949073791504, [
-        6.5204799e-22, 1.6500000e+01, 3.4250000e+01, 4.7259995e+01, -1.2234597e+01, 2.1936504e+02, 1.6828542e+02,
-        1.3930418e+02, 2.3149954e+02, 2.4180594e+02, 2.7095145e+02, 0, 0, 0,
-        3.3567085e+01, -7.4209930e+01, 4.7939575e+01, -7.8879499e+00, 9.3040037e+00, -5.4768310e+00, 7.5998819e-01,
-        7.5998819e-01]),
-}
-
-
-@pytest.mark.parametrize("name", sorted(PRE_REFACTOR_PLANS))
-def test_learned_planner_in_one_jit_plans_as_before(name, monkeypatch):
-    """Same choice as the pre-refactor path (float32: the network compiled inside the larger
-    function rounds differently, ~1e-7 relative), fetched from the device once."""
+@pytest.mark.parametrize("name", ["self-supervised", "supervised"])
+def test_learned_planner_in_one_jit_plans_as_the_composed_path(name, monkeypatch):
+    """The one-jit step chooses what the composed path chooses (network, clipping and QP in
+    one jit, fetched to the host, then ``Planner.plan_anchors``: ``ProjectionPlanner.plan``),
+    with one transfer from the device. float32: the network compiled inside the larger
+    function rounds differently (~1e-7 relative). Built-in scene two-lane-dense, 10
+    iterations, batch 16, seed 7, step 3, the shipped weights."""
     from diffproj.planners import make_planner
-    from diffproj.planners.base import Proposal, StepContext
+    from diffproj.planners.base import ProjectionPlanner, Proposal, StepContext
     from diffproj.scene_json import builtin_scenes
 
     config = _pconf().replace(projection=_pconf().projection.replace(iterations=10))
@@ -217,16 +200,18 @@ def test_learned_planner_in_one_jit_plans_as_before(name, monkeypatch):
     scene = {s.name: s.scene for s in builtin_scenes()}["two-lane-dense"]
     context = StepContext(step=3, dt=0.2, displacement=np.zeros(2))
     planner.reset(7)
+    composed = ProjectionPlanner.plan(planner, scene, context)
+    planner.reset(7)
     planner.plan(scene, context)  # compile first
     calls = []
     real = jax.device_get
     monkeypatch.setattr(jax, "device_get", lambda x: calls.append(1) or real(x))
     out = planner.plan(scene, context)
     assert len(calls) == 1
-    index, residual, xi = PRE_REFACTOR_PLANS[name]
-    assert out.info["index"] == index
-    np.testing.assert_allclose(out.xi, xi, rtol=1e-5, atol=1e-5 * np.max(np.abs(xi)))
-    assert abs(out.residual - residual) <= 1e-5 * residual
+    assert out.info["index"] == composed.info["index"]
+    np.testing.assert_allclose(out.xi, composed.xi, rtol=1e-5, atol=1e-5 * np.max(np.abs(composed.xi)))
+    assert abs(out.residual - composed.residual) <= 1e-5 * composed.residual
+    assert composed.residual > 0  # the comparison is not between two empty plans
     proposal = planner.anchors(scene, context)
     assert isinstance(proposal, Proposal) and proposal.xi_star.shape == (16, 22) == proposal.lam0.shape
 
