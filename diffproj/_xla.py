@@ -8,8 +8,9 @@ backend has started yet (XLA reads them once), and unless DIFFPROJ_KEEP_XLA_FLAG
 
 ``--xla_cpu_prefer_vector_width=512`` lets LLVM use 512-bit vectors where the CPU has them
 (a preference, ignored elsewhere): the projection's obstacle pass is compute-bound, and on
-the development machine (AVX-512) batch 1000 x 100 iterations went from 225-292 ms to
-188-210 ms in alternated fresh processes (benchmarks/README.md).
+the development machine (AVX-512) the projection at batch 1000 x 100 iterations, float32,
+went from 347-358 ms to 300-331 ms in three alternated fresh-process pairs
+(benchmarks/README.md).
 """
 
 from __future__ import annotations
