@@ -154,6 +154,19 @@ class ProjectionState(NamedTuple):
         return Residuals(*(h[..., -1] for h in self.history))
 
 
+#: Fractions of the penalty ramp at which the ADMM iterate is taken as a start for ``polish``
+#: (``run_polished``, ``solve(..., polish=True)``). The early iterates, at low penalty, lie
+#: in other basins than the final one; polishing from all three and keeping the best raised
+#: the suite headline from 126 to 132 of 139 (docs/convergence.md, "Polish starts").
+POLISH_STARTS = (0.1, 0.25, 1.0)
+
+
+def _start_iterations(ramp: int, starts) -> tuple[int, ...]:
+    """Iteration counts (sorted, unique, >= 1 where ramp >= 1) for ramp fractions ``starts``."""
+    its = sorted({max(min(int(round(float(f) * ramp)), ramp), min(1, ramp)) for f in starts})
+    return tuple(its)
+
+
 class SolveStatus(enum.IntEnum):
     """Per-sample outcome of ``ProjectionSolver.solve``."""
 
@@ -190,6 +203,24 @@ class PolishResult(NamedTuple):
     polished: jax.Array
     steps: jax.Array
     qp_gap: jax.Array
+    start: jax.Array | int = 0
+
+
+def polish_tier(residual_total, tol):
+    """0: feasible to 1e-3 tol (the level polished iterates reach), 1: within tol, 2: not."""
+    return jnp.where(residual_total <= 1e-3 * tol, 0, jnp.where(residual_total <= tol, 1, 2))
+
+
+def best_start(results: PolishResult, tol: float):
+    """Index of the best of m polished answers (PolishResult with a leading axis m): the
+    lowest feasibility tier (``polish_tier``), then within tiers 0 and 1 the lowest
+    objective (different starts end at different local minima; the lower one is the better
+    answer to the projection), in tier 2 the lowest c_res. Ties go to the later start."""
+    t = polish_tier(results.residual.total, tol)
+    value = jnp.where(t < 2, results.objective, results.residual.total)
+    value = jnp.where(t == jnp.min(t), value, jnp.inf)
+    m = value.shape[0]
+    return (m - 1 - jnp.argmin(value[::-1])).astype(jnp.int32)
 
 
 class ProjectionMatrices(NamedTuple):
@@ -525,14 +556,19 @@ class ProjectionSolver(eqx.Module):
         c0 = init.xi.reshape(2, -1)
         big = jnp.asarray(jnp.inf, dtype)
 
+        # ADMM iterates kept as extra polish starts (POLISH_STARTS before the ramp's end)
+        cuts = jnp.asarray([i for i in _start_iterations(self.config.iterations, POLISH_STARTS)
+                            if i < self.config.iterations] if polish else [], jnp.int32)
+
         def cond(carry):
-            _, _, k, _, status = carry
+            _, _, k, _, status, _ = carry
             return (status < 0) & (k < max_iterations)
 
         def body(carry):
-            c, y, k, _, _ = carry
+            c, y, k, _, _, snaps = carry
             s = self.penalty_factor(k, init.ramp, dtype)
             c1, y1, _ = self._iterate(prob, c, y, s)
+            snaps = jnp.where((k + 1 == cuts)[:, None, None], c1[None], snaps)
             _, _, pos, vel, acc = self._blocks(c1)
             viol = self._violation(pos, vel, acc, prob).total
             step = jnp.linalg.norm(c1 - c) / jnp.maximum(1.0, jnp.linalg.norm(c1))
@@ -540,21 +576,44 @@ class ProjectionSolver(eqx.Module):
             stalled = (k + 1 >= init.ramp) & (step <= 1e-3 * step_tol) & (viol > tol)
             status = jnp.where(done, int(SolveStatus.CONVERGED),
                                jnp.where(stalled, int(SolveStatus.STALLED), -1)).astype(jnp.int32)
-            return c1, y1, k + 1, step, status
+            return c1, y1, k + 1, step, status, snaps
 
-        carry0 = (c0, init.dual, init.iteration, big, jnp.full((), -1, jnp.int32) + init.iteration * 0)
-        c, y, k, step, status = jax.lax.while_loop(cond, body, carry0)
+        snaps0 = jnp.zeros((cuts.shape[0],) + c0.shape, dtype) + c0[None]
+        carry0 = (c0, init.dual, init.iteration, big, jnp.full((), -1, jnp.int32) + init.iteration * 0, snaps0)
+        c, y, k, step, status, snaps = jax.lax.while_loop(cond, body, carry0)
         status = jnp.where(status < 0, int(SolveStatus.ITERATION_LIMIT), status).astype(jnp.int32)
         _, _, pos, vel, acc = self._blocks(c)
         lam_out = self._coefficient_multiplier(y, prob, dtype)
         residual = self._violation(pos, vel, acc, prob)
         xi_out, polished = c.reshape(-1), jnp.asarray(False)
         if polish:
-            refined = self.polish(xi_star, scene, xi_out, tol=tol)
+            # starts taken at the earlier checkpoints, or the final iterate where the loop
+            # ended before one
+            taken = (k >= cuts)[:, None]
+            starts = jnp.concatenate([jnp.where(taken, snaps.reshape(len(cuts), -1), xi_out[None]), xi_out[None]])
+            refined = self.polish(xi_star, scene, starts, tol=tol)
             xi_out, residual, polished = refined.xi, refined.residual, refined.polished
             status = jnp.where(residual.total <= tol, int(SolveStatus.CONVERGED), status).astype(jnp.int32)
         return SolveResult(xi=xi_out, lam=lam_out.reshape(-1), dual=y, residual=residual, iterations=k,
                            status=status, step=step, polished=polished)
+
+    def run_polished(self, xi_star, scene: Scene, *, starts=POLISH_STARTS, iterations: int | None = None,
+                     tol: float | None = None, **polish_kwargs) -> tuple[PolishResult, ProjectionState]:
+        """``run`` (the fixed iterations, one penalty ramp), then ``polish`` from the ADMM
+        iterates at the ramp fractions ``starts`` (default ``POLISH_STARTS``; 1.0 is the
+        final iterate), keeping the best answer. Returns (the polished result, the ADMM
+        run's final state). compare's default solver; float64 recommended."""
+        xi_star = self._float(xi_star)
+        num_iter = self.config.iterations if iterations is None else int(iterations)
+        state = self.init(xi_star, scene, ramp=num_iter)
+        done, points, out = 0, [], None
+        for k in _start_iterations(num_iter, starts) or (0,):
+            out = self.run(xi_star, scene, iterations=k - done, state=state)
+            state, done = out.state, k
+            points.append(out.xi)
+        if done < num_iter:
+            out = self.run(xi_star, scene, iterations=num_iter - done, state=state)
+        return self.polish(xi_star, scene, jnp.stack(points), tol=tol, **polish_kwargs), out
 
     # ---------------------------------------------------------------- polish
     def _half_planes(self, z, prob: _Problem, frame):
@@ -606,7 +665,11 @@ class ProjectionSolver(eqx.Module):
 
     def polish(self, xi_star, scene: Scene, xi, *, steps: int = 16, qp_iterations: int = 40,
                elastic_penalty: float = 1e6, tol: float | None = None, return_multipliers: bool = False):
-        """Refine a projection answer xi (2n,) to a KKT point of the projection problem.
+        """Refine a projection answer xi (2n,) to a KKT point of the projection problem;
+        xi (m, 2n) polishes each of m starts and returns the best answer (``best_start``):
+        ``start`` in the result says which row it came from.
+
+        One start, ``_polish_start``:
 
         Sequential convex programming: each of ``steps`` steps replaces every constraint by
         a half-plane at the current point (``_half_planes``) and solves the resulting QP in
@@ -623,11 +686,30 @@ class ProjectionSolver(eqx.Module):
         users who need an exact answer; the planners do not call it. With
         ``return_multipliers`` also returns the multipliers (m,) of the convex subproblem that
         produced xi, one per row of ``constraint_functions`` (zeros when xi is the input)."""
+        kwargs = dict(steps=steps, qp_iterations=qp_iterations, elastic_penalty=elastic_penalty, tol=tol)
+        xi = jnp.asarray(xi)
+        if xi.ndim == 1:
+            out, mult = self._polish_start(xi_star, scene, xi, **kwargs)
+        elif xi.ndim == 2:
+            outs, mults = jax.vmap(lambda c: self._polish_start(xi_star, scene, c, **kwargs))(xi)
+            pick = best_start(outs, self._polish_tol(xi_star, tol))
+            out = jax.tree_util.tree_map(lambda a: a[pick], outs)._replace(start=pick)
+            mult = mults[pick]
+        else:
+            raise ValueError(f"polish: xi must have shape (2n,) or (m, 2n), got {xi.shape}")
+        return (out, mult) if return_multipliers else out
+
+    def _polish_tol(self, xi_star, tol):
         from .tolerances import tolerances_for
+
+        return tolerances_for(self._float(xi_star).dtype).projection_residual if tol is None else float(tol)
+
+    def _polish_start(self, xi_star, scene: Scene, xi, *, steps, qp_iterations, elastic_penalty, tol):
+        """``polish`` from one start xi (2n,): (PolishResult, multipliers)."""
 
         xi_star = self._float(xi_star)
         dtype = xi_star.dtype
-        tol = tolerances_for(dtype).projection_residual if tol is None else float(tol)
+        tol = self._polish_tol(xi_star, tol)
         n = self.num_coefficients
         mats = self.matrices
         prob = self._problem(xi_star, scene)
@@ -652,8 +734,7 @@ class ProjectionSolver(eqx.Module):
             return res, 0.5 * jnp.sum((c - xi_star) ** 2)
 
         def tier(res):
-            # 0: feasible to 1e-3 tol (the polished iterates' level), 1: within tol, 2: not
-            return jnp.where(res.total <= 1e-3 * tol, 0, jnp.where(res.total <= tol, 1, 2))
+            return polish_tier(res.total, tol)
 
         def better(res_a, obj_a, res_b, obj_b):
             ta, tb = tier(res_a), tier(res_b)
@@ -711,8 +792,9 @@ class ProjectionSolver(eqx.Module):
         (_, _, best), _ = jax.lax.scan(body, (z0, jnp.zeros(m_rows, dtype), best0),
                                        jnp.arange(steps, dtype=jnp.int32))
         c, res, obj, polished, k, gap, mult = best
-        out = PolishResult(xi=c, residual=res, objective=obj, polished=polished, steps=k, qp_gap=gap)
-        return (out, mult) if return_multipliers else out
+        out = PolishResult(xi=c, residual=res, objective=obj, polished=polished, steps=k, qp_gap=gap,
+                           start=jnp.zeros((), jnp.int32))
+        return out, mult
 
     def null_space_frame(self, xi_star, scene: Scene):
         """(N (2n, r), x_p (2n,)): xi = x_p + N z satisfies the boundary equalities A xi = b

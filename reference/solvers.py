@@ -108,13 +108,12 @@ def diffproj_solve_solver(xi_star, scene, iterations, config):
 def _diffproj_polish_fn(config, iterations: int):
     import jax
 
-    from diffproj.projection import ProjectionSolver, project_batch
+    from diffproj.projection import ProjectionSolver
 
     solver = ProjectionSolver(config)
 
     def run(xi_star, scene):
-        state = project_batch(solver, xi_star, scene, iterations=iterations)
-        out = jax.vmap(lambda x, xi: solver.polish(x, scene, xi))(xi_star, state.xi)
+        out, _ = jax.vmap(lambda x: solver.run_polished(x, scene, iterations=iterations))(xi_star)
         return out.xi, out.residual.total
 
     return jax.jit(run)
@@ -122,8 +121,9 @@ def _diffproj_polish_fn(config, iterations: int):
 
 def diffproj_polish_solver(xi_star, scene, iterations, config):
     """The batched projection (``iterations`` fixed ADMM iterations, as ``diffproj``) followed
-    by ``ProjectionSolver.polish``: sequential convex steps with exact interior-point QPs
-    that end at a KKT point near the ADMM answer. The default of ``reference.compare``."""
+    by ``ProjectionSolver.polish`` (``run_polished``): sequential convex steps with exact
+    interior-point QPs from the ADMM iterates at ``POLISH_STARTS`` of the run, each ending at a
+    KKT point near its start; the best is kept. The default of ``reference.compare``."""
     import jax.numpy as jnp
 
     xi_star = jnp.asarray(xi_star)

@@ -63,7 +63,7 @@ def load_stored(path: Path | str = STORED) -> StoredSuite:
 
 def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(objective (S,), c_res (S,), iterations (S,)) of the JAX projection, float64.
-    ``mode``: "run" (config.iterations fixed), "polish" (run, then ``polish``: compare's
+    ``mode``: "run" (config.iterations fixed), "polish" (``run_polished``: compare's
     default solver) or "solve" (stops on tolerance, cap 3x)."""
     import jax
     import jax.numpy as jnp
@@ -78,11 +78,11 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> tuple[np.
                                                for sp in suite.specs])[suite.scene_index]) for f in Scene._fields])
         p = jnp.asarray(suite.behaviour)
         xs = jax.vmap(lambda pp, e: BehaviouralQP().solve(pp, e))(p, scenes.ego)
-        if mode in ("run", "polish"):
+        its = np.full(len(p), config.iterations)
+        if mode == "run":
             out = jax.jit(jax.vmap(lambda x, s: solver.run(x, s)))(xs, scenes)
-            its = np.full(len(p), config.iterations)
-            if mode == "polish":
-                out = jax.jit(jax.vmap(solver.polish))(xs, scenes, out.xi)
+        elif mode == "polish":
+            out = jax.jit(jax.vmap(lambda x, s: solver.run_polished(x, s)[0]))(xs, scenes)
         else:
             out = jax.jit(jax.vmap(lambda x, s: solver.solve(x, s)))(xs, scenes)
             its = np.asarray(out.iterations)

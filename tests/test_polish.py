@@ -9,7 +9,7 @@ import pytest
 
 from diffproj.config import ProjectionConfig
 from diffproj.polish import cholesky_solve, solve_inequality_qp
-from diffproj.projection import ProjectionSolver, SolveStatus
+from diffproj.projection import POLISH_STARTS, ProjectionSolver, SolveStatus
 from diffproj.qp import BehaviouralQP
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
@@ -147,3 +147,53 @@ def test_polish_keeps_float32_and_stays_finite():
     assert bool(jnp.all(jnp.isfinite(out.xi)))
     # the rule "never worse than the input" holds in float32 too
     assert float(out.residual.total) <= float(solver.residuals(admm, scene).total) + 1e-6
+
+
+def test_polish_from_several_starts_returns_the_best_single_start_answer(x64, polished_cases):
+    """xi (m, 2n): each start is polished as on its own, and the best by ``best_start``
+    (feasibility tier, then objective) is returned with its index."""
+    solver = ProjectionSolver(polished_cases[0]["cfg"])
+    for c in polished_cases[::3]:
+        xs, scene = jnp.asarray(c["xi_star"]), c["scene"]
+        starts = jnp.stack([jnp.asarray(c["admm"]), xs, jnp.asarray(c["admm"]) * 0.9 + xs * 0.1])
+        multi = solver.polish(xs, scene, starts, steps=6)
+        singles = [solver.polish(xs, scene, s, steps=6) for s in starts]
+        tiers = [0 if float(o.residual.total) <= 1e-3 * TOL64.projection_residual else
+                 1 if float(o.residual.total) <= TOL64.projection_residual else 2 for o in singles]
+        best = min(tiers)
+        candidates = [i for i, t in enumerate(tiers) if t == best]
+        value = (lambda o: float(o.objective)) if best < 2 else (lambda o: float(o.residual.total))
+        want = min(candidates, key=lambda i: (value(singles[i]), -i))
+        assert int(multi.start) == want
+        # vmapped and single polishes round differently (measured: 1.9e-10 on coefficients ~ 200)
+        np.testing.assert_allclose(np.asarray(multi.xi), np.asarray(singles[want].xi), rtol=1e-8, atol=1e-8)
+        assert float(multi.objective) == pytest.approx(float(singles[want].objective), rel=1e-8)
+
+
+def test_polish_rejects_starts_of_the_wrong_rank(x64):
+    solver = ProjectionSolver(ProjectionConfig(iterations=10))
+    xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4), jnp.asarray(SCENES[0].ego))
+    with pytest.raises(ValueError, match=r"shape \(2n,\) or \(m, 2n\)"):
+        solver.polish(xs, SCENES[0], jnp.zeros((1, 2) + xs.shape))
+
+
+@pytest.mark.parametrize("name", [("2-lane-sparse-05", 1), ("4-lane-medium-06", 3)],
+                         ids=["infeasible-basin", "worse-minimum"])
+def test_run_polished_leaves_the_final_iterates_basin_when_an_earlier_start_is_better(x64, name):
+    """Built-in suite samples where polishing only the final ADMM iterate (1000 iterations)
+    ends infeasible (c_res 4.7) or in a local minimum 17 % above Ipopt's; an early iterate
+    of the same run (POLISH_STARTS) leads to Ipopt's optimum."""
+    from reference.suite_scores import load_stored
+
+    suite = load_stored()
+    i = suite.names.index(name)
+    scene = suite.specs[suite.scene_index[i]].scene
+    solver = ProjectionSolver(ProjectionConfig(iterations=1000))
+    xs = BehaviouralQP().solve(jnp.asarray(suite.behaviour[i]), jnp.asarray(scene.ego))
+    out, admm = jax.jit(lambda x: solver.run_polished(x, scene))(xs)
+    final_only = jax.jit(lambda x, a: solver.polish(x, scene, a))(xs, admm.xi)
+    assert float(out.residual.total) <= TOL64.projection_residual
+    assert int(out.start) < len(POLISH_STARTS) - 1
+    assert float(out.objective) <= 1.001 * suite.reference[i]
+    assert (float(final_only.residual.total) > TOL64.projection_residual
+            or float(final_only.objective) >= 1.1 * float(out.objective))

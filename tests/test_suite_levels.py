@@ -4,7 +4,8 @@ docs/figures/compare_full.jsonl holds, per built-in suite sample, Ipopt's multi-
 reference objective and the SOCP optimum, from ``python -m reference.compare`` (its
 command is in docs/convergence.md). Here only the JAX side is re-run, at the defaults
 (1000 iterations, float64), for the ADMM iterations alone and for compare's default
-solver (the same iterations, then ``ProjectionSolver.polish``). Floors are the levels
+solver (the same iterations, then ``ProjectionSolver.polish`` from several of their
+iterates: ``run_polished``). Floors are the levels
 reached (a regression breaks them); goals that are not met stay strict xfails.
 """
 
@@ -20,8 +21,12 @@ from reference.suite_scores import load_stored, project_suite, scores
 HEADLINE_FLOOR = 0.58  # measured 0.604; v1 reached 0.36
 CONVERGED_FLOOR = 0.74  # measured 0.770
 OBSTACLE_FREE_FLOOR = 0.875  # measured 0.917 (22 of 24)
-# With the polish: measured headline 0.906 (126 of 139), converged 0.950, obstacle-free 24 of 24.
-POLISHED_CONVERGED_FLOOR = 0.93
+# compare's default solver (run_polished: the polish from the ADMM iterates at POLISH_STARTS,
+# the best kept): measured headline 0.950 (132 of 139), converged 0.971, obstacle-free 24 of 24.
+# Polishing only the final iterate gave 126 of 139 (0.906, no margin over the goal: one sample
+# flips with the last bits of the ADMM's rounding).
+POLISHED_HEADLINE_FLOOR = 0.93
+POLISHED_CONVERGED_FLOOR = 0.95
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +42,7 @@ def test_polished_suite_meets_the_goals(polished_scores):
     """compare's default solver: the 90 % headline and every obstacle-free sample."""
     assert polished_scores["obstacle_samples_with_reference"] >= 100
     assert polished_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
+    assert polished_scores["headline_fraction"] >= POLISHED_HEADLINE_FLOOR
     assert polished_scores["converged_fraction"] >= POLISHED_CONVERGED_FLOOR
     assert polished_scores["obstacle_free_pass_fraction"] == 1.0
 
