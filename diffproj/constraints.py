@@ -35,41 +35,49 @@ def safe_norm(sum_of_squares):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sum_of_squares, 1.0)), 0.0)
 
 
+def normalised_obstacle_residual(u, v):
+    """Residual of a point (u, v) against the unit disc's exterior (any common shape).
+
+    In the ellipse's normalised coordinates (offset from the centre divided by the semi-axes)
+    the exterior projection is radial: the residual is -(u, v) max(1/r - 1, 0), r = ||(u, v)||.
+    Within r <= 1e-6 the direction defaults to +x: (u - 1, v). The projection's loop calls
+    this on its B x K x N obstacle pass, so it keeps to one select on the push factor."""
+    sq = u * u + v * v
+    ok = sq > TINY_SQUARED_NORM
+    push = jnp.where(ok, jnp.maximum(lax.rsqrt(jnp.maximum(sq, TINY_SQUARED_NORM)) - 1.0, 0.0), -1.0)
+    return -u * push - jnp.where(ok, 0.0, 1.0), -v * push
+
+
 def obstacle_residual(x, y, obs_x, obs_y, a, b):
     """Residual of x, y (num,) against ellipses (semi-axes a, b) centred at obs (K, num).
 
     Outside an ellipse the residual is zero; inside, it is the offset to the boundary point
     on the ray through the ellipse centre in normalised coordinates. Shapes (K, num).
     """
-    wc = x - obs_x
-    ws = y - obs_y
-    ok, inv_r = safe_inverse_norm(wc / a, ws / b)
-    push = jnp.maximum(inv_r - 1.0, 0.0)  # max(1, r) / r - 1
-    rx = jnp.where(ok, -wc * push, wc - a)
-    ry = jnp.where(ok, -ws * push, ws)
+    qu, qv = normalised_obstacle_residual((x - obs_x) / a, (y - obs_y) / b)
+    return a * qu, b * qv
+
+
+def norm_bound_residual(x, y, lo, hi, lower_active):
+    """Residual of lo <= ||(x, y)|| <= hi (radial clip); bounds may be per-sample arrays.
+
+    ``lower_active`` (1 or 0, may be an array) says what a (near-)zero vector does: project
+    onto the lower bound along +x (1, for lo > 0), or count as feasible (0)."""
+    ok, inv_s = safe_inverse_norm(x, y)
+    shrink = 1.0 - jnp.clip(1.0, lo * inv_s, hi * inv_s)  # 1 - clip(s, lo, hi) / s
+    rx = jnp.where(ok, x * shrink, lower_active * (x - lo))
+    ry = jnp.where(ok, y * shrink, lower_active * y)
     return rx, ry
 
 
 def velocity_residual(xd, yd, v_min, v_max):
     """Residual of the speed bound v_min <= ||(xd, yd)|| <= v_max, shapes (num,)."""
-    ok, inv_s = safe_inverse_norm(xd, yd)
-    shrink = 1.0 - jnp.clip(1.0, v_min * inv_s, v_max * inv_s)  # 1 - clip(s, lo, hi) / s
-    if v_min > 0:  # no direction: project onto the lower bound along +x
-        rx = jnp.where(ok, xd * shrink, xd - v_min)
-        ry = jnp.where(ok, yd * shrink, yd)
-    else:  # a (near-)zero velocity satisfies 0 <= |v| <= v_max
-        rx = jnp.where(ok, xd * shrink, 0.0)
-        ry = jnp.where(ok, yd * shrink, 0.0)
-    return rx, ry
+    return norm_bound_residual(xd, yd, v_min, v_max, 1.0 if v_min > 0 else 0.0)
 
 
 def acceleration_residual(xdd, ydd, a_max):
     """Residual of ||(xdd, ydd)|| <= a_max, shapes (num,)."""
-    ok, inv_s = safe_inverse_norm(xdd, ydd)
-    shrink = jnp.maximum(1.0 - a_max * inv_s, 0.0)
-    rx = jnp.where(ok, xdd * shrink, 0.0)
-    ry = jnp.where(ok, ydd * shrink, 0.0)
-    return rx, ry
+    return norm_bound_residual(xdd, ydd, 0.0, a_max, 0.0)
 
 
 def lane_residual(y, lower, upper):

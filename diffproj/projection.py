@@ -47,6 +47,23 @@ The coefficient-space multiplier ``lam = -F^T y`` (2n,) is returned and accepted
 start (lifted to duals by a least-squares map), as the learned planners need; ``dual`` is
 the exact state.
 
+**The loop's layout (issue 12).** On a CPU the iteration is bound by its passes over the
+B x K x N obstacle duals and by the number of separate loops XLA makes of it, so the loop
+carries the duals packed (``_Carry``; ``Duals`` stays the public form):
+- the obstacle duals as one complex array u + i v, scaled to the ellipse's normalised
+  coordinates (y_x = rho_x(s) a u, y_y = rho_y(s) b v, at the s that made them; a change
+  of s multiplies z's dual term by s_old / s_new). The obstacle step is then
+  u_new = -z max(1/|z| - 1, 0) on z = pos / (a, b) + u s_old / s_new - centre / (a, b):
+  one fused loop that reads and writes each dual once, with no mask (empty slots sit at a
+  far centre, where the step is exactly 0);
+- the speed, acceleration and lane duals as one complex row x + i y per row of F xi, one
+  pass for all three (each row a norm bound lo <= |.| <= hi and a lane clip);
+- F^T y, so that the gradient's F^T (2 y_{k+1} - y_k) never re-reads the previous duals
+  (XLA can then update them in place instead of copying them every iteration);
+- and the xi-step of both axes as three products with block matrices.
+Measured on the 2-core development VM (float32, batch 1000 x 100 iterations, planner mode):
+about 345 ms before, about 200 ms after (benchmarks/README.md).
+
 Two modes of one iteration: ``run`` (a fixed number of iterations, ``lax.scan``: planners
 and training; jit, vmap, grad, checkpointing) and ``solve`` (``lax.while_loop`` until the
 violation and the step fall below tolerances, with the iterations used and a status).
@@ -69,6 +86,8 @@ from .config import BasisConfig, BehaviourConfig, ProjectionConfig
 from .constraints import (
     acceleration_residual,
     lane_residual,
+    norm_bound_residual,
+    normalised_obstacle_residual,
     obstacle_residual,
     safe_inverse_norm,
     safe_norm,
@@ -99,7 +118,7 @@ class Duals(NamedTuple):
 
     obstacle_x, obstacle_y (K, num): per obstacle slot; velocity_x/_y, acceleration_x/_y
     (num,); lane (num,) for lower <= y <= upper (positive pushes down, negative up).
-    Kept as separate arrays: stacking them made XLA copy and transpose every iteration.
+    The loop carries them packed (``_Carry``); this is the form users see and pass back.
     """
 
     obstacle_x: jax.Array
@@ -109,6 +128,26 @@ class Duals(NamedTuple):
     acceleration_x: jax.Array
     acceleration_y: jax.Array
     lane: jax.Array
+
+
+class _Carry(NamedTuple):
+    """The duals as the loop carries them (``ProjectionSolver._pack`` / ``_unpack``).
+
+    obstacle (K, num) complex: the obstacle duals scaled to the ellipse's normalised
+      coordinates, u + i v with y_x = rho_x(s) a u and y_y = rho_y(s) b v at the penalty
+      factor s = ``scale`` of the iteration that made them; one complex array, so the
+      B x K x N pass is a single fused loop that reads and writes each dual once;
+    rows (3 num,) complex: the other duals, x + i y in the row order of F xi,
+      [i lane | velocity | acceleration];
+    pull (2, n) = F^T y, the duals' pull in coefficient space, carried so that the xi-step
+      never re-reads the previous duals (and XLA updates them in place);
+    scale () the penalty factor s that ``obstacle`` refers to.
+    """
+
+    obstacle: jax.Array
+    rows: jax.Array
+    pull: jax.Array
+    scale: jax.Array
 
 
 class SolverState(NamedTuple):
@@ -223,6 +262,10 @@ def best_start(results: PolishResult, tol: float):
     return (m - 1 - jnp.argmin(value[::-1])).astype(jnp.int32)
 
 
+# normalised distance at which an empty obstacle slot sits (its dual then stays exactly 0)
+_FAR = 1e8
+
+
 class ProjectionMatrices(NamedTuple):
     """float64 constants of the xi-step, per axis and per obstacle count 0..K.
 
@@ -294,6 +337,8 @@ class _Problem(NamedTuple):
     b_y: jax.Array
     obs_x: jax.Array  # (K, num) predicted centres
     obs_y: jax.Array
+    far_x: jax.Array  # (K, num) centres in normalised coordinates (x / a, y / b); empty slots
+    far_y: jax.Array  # far away, so that the loop needs no mask
     mask: jax.Array  # (K, 1)
     lanes: jax.Array  # (2,)
     NV_x: jax.Array  # (n, r) for the active obstacle count
@@ -304,6 +349,12 @@ class _Problem(NamedTuple):
     P_y: jax.Array
     lift_x: jax.Array  # (n, n)
     lift_y: jax.Array
+    # the xi-step of both axes as block matrices (x and y decouple), for the count:
+    equality: jax.Array  # (2n, m) [A_x^T 0; 0 A_y^T]
+    rhs: jax.Array  # (m,) [b_x, b_y]
+    reduce: jax.Array  # (2n + m, r) [[NV_x 0; 0 NV_y]; [P_x^T 0; 0 P_y^T]]
+    eig: jax.Array  # (r,) [eig_x, eig_y]
+    expand: jax.Array  # (r + m, 2n) [[NV_x^T 0; 0 NV_y^T]; [pinv_x^T 0; 0 pinv_y^T]]
 
 
 class ProjectionSolver(eqx.Module):
@@ -342,13 +393,21 @@ class ProjectionSolver(eqx.Module):
         count = jnp.clip(jnp.round(jnp.sum(scene.mask)).astype(jnp.int32), 0, self.config.max_obstacles)
         cast = functools.partial(jnp.asarray, dtype=dtype)
         mx = mats.A_x.shape[0]
+        NV_x, NV_y = cast(mats.NV_x)[count], cast(mats.NV_y)[count]
+        P_x, P_y = cast(mats.P_x)[count], cast(mats.P_y)[count]
+        eig_x, eig_y = cast(mats.eig_x)[count], cast(mats.eig_y)[count]
+        block = jax.scipy.linalg.block_diag
         return _Problem(
             anchor=xi_star.reshape(2, n), b_x=b[:mx], b_y=b[mx:], obs_x=obs_x, obs_y=obs_y,
+            far_x=jnp.where(scene.mask[:, None] > 0, obs_x / self.config.ellipse_a, _FAR),
+            far_y=jnp.where(scene.mask[:, None] > 0, obs_y / self.config.ellipse_b, _FAR),
             mask=scene.mask[:, None], lanes=scene.lanes,
-            NV_x=cast(mats.NV_x)[count], NV_y=cast(mats.NV_y)[count],
-            eig_x=cast(mats.eig_x)[count], eig_y=cast(mats.eig_y)[count],
-            P_x=cast(mats.P_x)[count], P_y=cast(mats.P_y)[count],
+            NV_x=NV_x, NV_y=NV_y, eig_x=eig_x, eig_y=eig_y, P_x=P_x, P_y=P_y,
             lift_x=cast(mats.lift_x)[count], lift_y=cast(mats.lift_y)[count],
+            equality=block(cast(mats.A_x).T, cast(mats.A_y).T), rhs=b,
+            reduce=jnp.concatenate([block(NV_x, NV_y), block(P_x.T, P_y.T)]),
+            eig=jnp.concatenate([eig_x, eig_y]),
+            expand=jnp.concatenate([block(NV_x.T, NV_y.T), block(cast(mats.pinv_x).T, cast(mats.pinv_y).T)]),
         )
 
     def _blocks(self, c):
@@ -379,45 +438,78 @@ class ProjectionSolver(eqx.Module):
         frac = jnp.clip(jnp.asarray(iteration, dtype) / jnp.maximum(jnp.asarray(ramp, dtype), 1.0), 0.0, 1.0)
         return jnp.asarray(s0, dtype) * jnp.asarray(s1 / s0, dtype) ** frac
 
-    def _iterate(self, prob: _Problem, c, y: Duals, s):
-        """One ADMM iteration at penalty factor s: returns (xi_{k+1}, y_{k+1}, violation of xi_k)."""
+    def _iterate(self, prob: _Problem, c, y: _Carry, s):
+        """One ADMM iteration at penalty factor s: returns (xi_{k+1}, y_{k+1}, violation of xi_k).
+
+        Laid out for few, large fused loops (issue 12, benchmarks/README.md): one B x K x N
+        pass over the scaled complex obstacle duals, one pass over the other rows in the
+        layout of F xi, one product with F for the duals' pull, and the xi-step of both axes
+        as three block products."""
         cfg = self.config
         F, num, pos, vel, acc = self._blocks(c)
         norms = self._violation(pos, vel, acc, prob)
+        a, b = cfg.ellipse_a, cfg.ellipse_b
         wx, wy = obstacle_metric(cfg)
         r_ox, r_oy = s * cfg.rho_obstacle * wx, s * cfg.rho_obstacle * wy
+        # obstacles, in normalised coordinates: z = F xi + y / rho is (pos / (a, b) + ratio U)
+        # with U the carried scaled duals; the exterior projection of z is radial there, so
+        # the new scaled dual is z - Pi(z) = -z max(1/|z| - 1, 0) (exact: constraints.py's
+        # obstacle_residual divided by (a, b)); at |z| <= 1e-6 the push is along +x
+        ratio = y.scale / s
+        un = (pos[0] * (1.0 / a))[None] + ratio * jnp.real(y.obstacle) - prob.far_x
+        vn = (pos[1] * (1.0 / b))[None] + ratio * jnp.imag(y.obstacle) - prob.far_y
+        obstacle = jax.lax.complex(*normalised_obstacle_residual(un, vn))
+        # the speed, acceleration and lane rows in one pass, complex x + i y per row of F xi:
+        # per row a norm bound lo <= ||(x, y)|| <= hi and a lane clip of y (each inactive
+        # where it does not apply)
         r_v, r_a, r_l = s * cfg.rho_velocity, s * cfg.rho_acceleration, s * cfg.rho_lane
-        x, yy = pos[0], pos[1]
-        # z = F xi + y / rho; the new dual is rho (z - Pi_C(z)) = rho q
-        # scalar reciprocals: a division inside the B x K x N pass makes XLA materialise its
-        # result for each consumer instead of fusing it (benchmarks/README.md)
-        i_ox, i_oy, i_v, i_a, i_l = 1.0 / r_ox, 1.0 / r_oy, 1.0 / r_v, 1.0 / r_a, 1.0 / r_l
-        qox, qoy = obstacle_residual(x + y.obstacle_x * i_ox, yy + y.obstacle_y * i_oy,
-                                     prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
-        qvx, qvy = velocity_residual(vel[0] + y.velocity_x * i_v, vel[1] + y.velocity_y * i_v, cfg.v_min, cfg.v_max)
-        qax, qay = acceleration_residual(acc[0] + y.acceleration_x * i_a, acc[1] + y.acceleration_y * i_a, cfg.a_max)
-        zl = yy + y.lane * i_l
-        ql = zl - jnp.clip(zl, prob.lanes[0], prob.lanes[1])
-        y1 = Duals(r_ox * qox * prob.mask, r_oy * qoy * prob.mask, r_v * qvx, r_v * qvy,
-                   r_a * qax, r_a * qay, r_l * ql)
-        # gradient of the xi-step's objective at xi_k: w (xi - xi*) + F^T (2 y_{k+1} - y_k)
-        px = jnp.sum(2.0 * y1.obstacle_x - y.obstacle_x, axis=0)
-        py = jnp.sum(2.0 * y1.obstacle_y - y.obstacle_y, axis=0) + (2.0 * y1.lane - y.lane)
-        W, Wd, Wdd = F[:num], F[num:2 * num], F[2 * num:]
-        w = cfg.rho_anchor
-        gx = w * (c[0] - prob.anchor[0]) + px @ W + (2.0 * y1.velocity_x - y.velocity_x) @ Wd \
-            + (2.0 * y1.acceleration_x - y.acceleration_x) @ Wdd
-        gy = w * (c[1] - prob.anchor[1]) + py @ W + (2.0 * y1.velocity_y - y.velocity_y) @ Wd \
-            + (2.0 * y1.acceleration_y - y.acceleration_y) @ Wdd
-        mats = self.matrices
+        big = 1e30
         dtype = c.dtype
-        rbx = prob.b_x - jnp.asarray(mats.A_x, dtype) @ c[0]
-        rby = prob.b_y - jnp.asarray(mats.A_y, dtype) @ c[1]
-        dx = prob.NV_x @ ((gx @ prob.NV_x + s * (prob.P_x @ rbx)) / (w + s * prob.eig_x))
-        dy = prob.NV_y @ ((gy @ prob.NV_y + s * (prob.P_y @ rby)) / (w + s * prob.eig_y))
-        cx = c[0] - dx + jnp.asarray(mats.pinv_x, dtype) @ rbx
-        cy = c[1] - dy + jnp.asarray(mats.pinv_y, dtype) @ rby
-        return jnp.stack([cx, cy]), y1, norms
+        block = lambda p, v, q: jnp.concatenate([jnp.full(num, p, dtype), jnp.full(num, v, dtype),
+                                                 jnp.full(num, q, dtype)])
+        rho_row = block(r_l, r_v, r_a)
+        inv_row = block(1.0 / r_l, 1.0 / r_v, 1.0 / r_a)
+        lane_lo = jnp.pad(jnp.full(num, prob.lanes[0], dtype), (0, 2 * num), constant_values=-big)
+        lane_hi = jnp.pad(jnp.full(num, prob.lanes[1], dtype), (0, 2 * num), constant_values=big)
+        Z = jnp.concatenate([pos, vel, acc], axis=1)  # (2, 3 num)
+        zx = Z[0] + jnp.real(y.rows) * inv_row
+        zy = Z[1] + jnp.imag(y.rows) * inv_row
+        qx, qy = norm_bound_residual(zx, zy, block(0.0, cfg.v_min, 0.0), block(big, cfg.v_max, cfg.a_max),
+                                     block(0.0, 1.0 if cfg.v_min > 0 else 0.0, 0.0))
+        rows = jax.lax.complex(rho_row * qx, rho_row * (qy + (zy - jnp.clip(zy, lane_lo, lane_hi))))
+        total = jnp.sum(obstacle, axis=0)
+        total = jnp.pad(jax.lax.complex(r_ox * a * jnp.real(total), r_oy * b * jnp.imag(total)), (0, 2 * num)) + rows
+        pull = jnp.stack([jnp.real(total), jnp.imag(total)]) @ F  # F^T y_{k+1}, (2, n)
+        # gradient of the xi-step's objective at xi_k: w (xi - xi*) + F^T (2 y_{k+1} - y_k);
+        # then the null-space step with the equality defect r = b - A xi_k (module docstring)
+        w = cfg.rho_anchor
+        g = (w * (c - prob.anchor) + 2.0 * pull - y.pull).reshape(-1)
+        cf = c.reshape(-1)
+        rb = prob.rhs - cf @ prob.equality
+        t = jnp.concatenate([g, s * rb]) @ prob.reduce
+        d = t / (w + s * prob.eig)
+        c1 = cf + jnp.concatenate([-d, rb]) @ prob.expand
+        return c1.reshape(c.shape), _Carry(obstacle, rows, pull, jnp.asarray(s, dtype) + 0 * y.scale), norms
+
+    def _pack(self, y: Duals, prob: _Problem, s) -> _Carry:
+        """Duals -> the loop's carry (``_Carry``) at penalty factor s; empty slots are masked."""
+        cfg = self.config
+        wx, wy = obstacle_metric(cfg)
+        rows = jax.lax.complex(jnp.concatenate([jnp.zeros_like(y.lane), y.velocity_x, y.acceleration_x]),
+                               jnp.concatenate([y.lane, y.velocity_y, y.acceleration_y]))
+        lam = self._coefficient_multiplier(y, prob, y.lane.dtype)
+        ux = y.obstacle_x * prob.mask / (s * cfg.rho_obstacle * wx * cfg.ellipse_a)
+        uy = y.obstacle_y * prob.mask / (s * cfg.rho_obstacle * wy * cfg.ellipse_b)
+        return _Carry(jax.lax.complex(ux, uy), rows, -lam, jnp.asarray(s, y.lane.dtype))
+
+    def _unpack(self, y: _Carry) -> Duals:
+        cfg = self.config
+        wx, wy = obstacle_metric(cfg)
+        num = y.rows.shape[-1] // 3
+        r = y.rows
+        sx, sy = y.scale * cfg.rho_obstacle * wx * cfg.ellipse_a, y.scale * cfg.rho_obstacle * wy * cfg.ellipse_b
+        return Duals(sx * jnp.real(y.obstacle), sy * jnp.imag(y.obstacle), jnp.real(r[num:2 * num]),
+                     jnp.imag(r[num:2 * num]), jnp.real(r[2 * num:]), jnp.imag(r[2 * num:]), jnp.imag(r[:num]))
 
     # ---------------------------------------------------------------- multipliers
     def zero_duals(self, dtype=jnp.float32) -> Duals:
@@ -492,8 +584,8 @@ class ProjectionSolver(eqx.Module):
         xi_star = self._float(xi_star)
         prob = self._problem(xi_star, scene)
         s = self.penalty_factor(state.iteration, state.ramp, xi_star.dtype)
-        c, y, _ = self._iterate(prob, state.xi.reshape(2, -1), state.dual, s)
-        return SolverState(c.reshape(-1), y, state.iteration + 1, state.ramp)
+        c, y, _ = self._iterate(prob, state.xi.reshape(2, -1), self._pack(state.dual, prob, s), s)
+        return SolverState(c.reshape(-1), self._unpack(y), state.iteration + 1, state.ramp)
 
     def run(self, xi_star, scene: Scene, lam0=None, xi0=None, iterations: int | None = None,
             dual0: Duals | None = None, *, state: SolverState | None = None) -> ProjectionState:
@@ -522,14 +614,17 @@ class ProjectionSolver(eqx.Module):
             return (c1, y1, k + 1), (norms if record else None)
 
         c0 = state.xi.reshape(2, -1).astype(dtype)
-        (c, y, k), hist = _scan(body, (c0, state.dual, state.iteration), num_iter, self.config.checkpoint)
+        s0 = self.penalty_factor(state.iteration, state.ramp, dtype)
+        (c, yc, k), hist = _scan(body, (c0, self._pack(state.dual, prob, s0), state.iteration), num_iter,
+                                 self.config.checkpoint)
+        y = self._unpack(yc)
         _, _, pos, vel, acc = self._blocks(c)
         final = self._violation(pos, vel, acc, prob)
         if record:
             history = Residuals(*(jnp.concatenate([h, f[None]]) for h, f in zip(hist, final)))
         else:
             history = Residuals(*(f[None] for f in final))
-        lam = self._coefficient_multiplier(y, prob, dtype)
+        lam = -yc.pull
         out = SolverState(c.reshape(-1), y, k, state.ramp)
         return ProjectionState(xi=out.xi, lam=lam.reshape(-1), history=history, dual=y, state=out)
 
@@ -578,12 +673,15 @@ class ProjectionSolver(eqx.Module):
                                jnp.where(stalled, int(SolveStatus.STALLED), -1)).astype(jnp.int32)
             return c1, y1, k + 1, step, status, snaps
 
+        s0 = self.penalty_factor(init.iteration, init.ramp, dtype)
         snaps0 = jnp.zeros((cuts.shape[0],) + c0.shape, dtype) + c0[None]
-        carry0 = (c0, init.dual, init.iteration, big, jnp.full((), -1, jnp.int32) + init.iteration * 0, snaps0)
-        c, y, k, step, status, snaps = jax.lax.while_loop(cond, body, carry0)
+        carry0 = (c0, self._pack(init.dual, prob, s0), init.iteration, big,
+                  jnp.full((), -1, jnp.int32) + init.iteration * 0, snaps0)
+        c, yc, k, step, status, snaps = jax.lax.while_loop(cond, body, carry0)
+        y = self._unpack(yc)
         status = jnp.where(status < 0, int(SolveStatus.ITERATION_LIMIT), status).astype(jnp.int32)
         _, _, pos, vel, acc = self._blocks(c)
-        lam_out = self._coefficient_multiplier(y, prob, dtype)
+        lam_out = -yc.pull
         residual = self._violation(pos, vel, acc, prob)
         xi_out, polished = c.reshape(-1), jnp.asarray(False)
         if polish:

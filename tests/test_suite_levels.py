@@ -22,7 +22,8 @@ HEADLINE_FLOOR = 0.58  # measured 0.604; v1 reached 0.36
 CONVERGED_FLOOR = 0.74  # measured 0.770
 OBSTACLE_FREE_FLOOR = 0.875  # measured 0.917 (22 of 24)
 # compare's default solver (run_polished: the polish from the ADMM iterates at POLISH_STARTS,
-# the best kept): measured headline 0.950 (132 of 139), converged 0.971, obstacle-free 24 of 24.
+# the best kept): measured headline 0.942 (131 of 139, against the references of compare's run
+# with it; 132 against the previous run's), converged 0.971, obstacle-free 24 of 24.
 # Polishing only the final iterate gave 126 of 139 (0.906, no margin over the goal: one sample
 # flips with the last bits of the ADMM's rounding).
 POLISHED_HEADLINE_FLOOR = 0.93
