@@ -61,24 +61,32 @@ def load_stored(path: Path | str = STORED) -> StoredSuite:
                        np.asarray(free))
 
 
+def suite_inputs(suite: StoredSuite):
+    """(xi* (S, 2n), batched Scene) of the stored suite, float64 (call under jax.enable_x64)."""
+    import jax
+    import jax.numpy as jnp
+
+    from diffproj.qp import BehaviouralQP
+    from diffproj.scene import Scene
+
+    scenes = Scene(*[jnp.asarray(np.stack([np.asarray(getattr(sp.scene, f), np.float64)
+                                           for sp in suite.specs])[suite.scene_index]) for f in Scene._fields])
+    xs = jax.vmap(lambda pp, e: BehaviouralQP().solve(pp, e))(jnp.asarray(suite.behaviour), scenes.ego)
+    return xs, scenes
+
+
 def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(objective (S,), c_res (S,), iterations (S,)) of the JAX projection, float64.
     ``mode``: "run" (config.iterations fixed), "polish" (``run_polished``: compare's
     default solver) or "solve" (stops on tolerance, cap 3x)."""
     import jax
-    import jax.numpy as jnp
 
     from diffproj.projection import ProjectionSolver
-    from diffproj.qp import BehaviouralQP
-    from diffproj.scene import Scene
 
     with jax.enable_x64(True):
         solver = ProjectionSolver(config)
-        scenes = Scene(*[jnp.asarray(np.stack([np.asarray(getattr(sp.scene, f), np.float64)
-                                               for sp in suite.specs])[suite.scene_index]) for f in Scene._fields])
-        p = jnp.asarray(suite.behaviour)
-        xs = jax.vmap(lambda pp, e: BehaviouralQP().solve(pp, e))(p, scenes.ego)
-        its = np.full(len(p), config.iterations)
+        xs, scenes = suite_inputs(suite)
+        its = np.full(xs.shape[0], config.iterations)
         if mode == "run":
             out = jax.jit(jax.vmap(lambda x, s: solver.run(x, s)))(xs, scenes)
         elif mode == "polish":
