@@ -137,8 +137,10 @@ class _Carry(NamedTuple):
       coordinates, u + i v with y_x = rho_x(s) a u and y_y = rho_y(s) b v at the penalty
       factor s = ``scale`` of the iteration that made them; one complex array, so the
       B x K x N pass is a single fused loop that reads and writes each dual once;
-    rows (3 num,) complex: the other duals, x + i y in the row order of F xi,
-      [i lane | velocity | acceleration];
+    rows (x, y), each (3 num,): the other duals in the row order of F xi ([lane |
+      velocity | acceleration]; the lane duals are y-only, their x part is 0), two arrays
+      so that their pass reads F xi and writes them, and their pull F^T y is two products,
+      with no reshuffle;
     pull (2, n) = F^T y, the duals' pull in coefficient space, carried so that the xi-step
       never re-reads the previous duals (and XLA updates them in place);
     scale () the penalty factor s that ``obstacle`` refers to.
@@ -472,14 +474,16 @@ class ProjectionSolver(eqx.Module):
         lane_lo = jnp.pad(jnp.full(num, prob.lanes[0], dtype), (0, 2 * num), constant_values=-big)
         lane_hi = jnp.pad(jnp.full(num, prob.lanes[1], dtype), (0, 2 * num), constant_values=big)
         Z = jnp.concatenate([pos, vel, acc], axis=1)  # (2, 3 num)
-        zx = Z[0] + jnp.real(y.rows) * inv_row
-        zy = Z[1] + jnp.imag(y.rows) * inv_row
+        zx = Z[0] + y.rows[0] * inv_row
+        zy = Z[1] + y.rows[1] * inv_row
         qx, qy = norm_bound_residual(zx, zy, block(0.0, cfg.v_min, 0.0), block(big, cfg.v_max, cfg.a_max),
                                      block(0.0, 1.0 if cfg.v_min > 0 else 0.0, 0.0))
-        rows = jax.lax.complex(rho_row * qx, rho_row * (qy + (zy - jnp.clip(zy, lane_lo, lane_hi))))
+        rows = (rho_row * qx, rho_row * (qy + (zy - jnp.clip(zy, lane_lo, lane_hi))))
         total = jnp.sum(obstacle, axis=0)
-        total = jnp.pad(jax.lax.complex(r_ox * a * jnp.real(total), r_oy * b * jnp.imag(total)), (0, 2 * num)) + rows
-        pull = jnp.stack([jnp.real(total), jnp.imag(total)]) @ F  # F^T y_{k+1}, (2, n)
+        # F^T y_{k+1}, (2, n): the rows' pull plus the obstacles' (their rows are W's)
+        W = F[:num]
+        pull = jnp.stack([rows[0] @ F + (r_ox * a * jnp.real(total)) @ W,
+                          rows[1] @ F + (r_oy * b * jnp.imag(total)) @ W])
         # gradient of the xi-step's objective at xi_k: w (xi - xi*) + F^T (2 y_{k+1} - y_k);
         # then the null-space step with the equality defect r = b - A xi_k (module docstring)
         w = cfg.rho_anchor
@@ -495,8 +499,8 @@ class ProjectionSolver(eqx.Module):
         """Duals -> the loop's carry (``_Carry``) at penalty factor s; empty slots are masked."""
         cfg = self.config
         wx, wy = obstacle_metric(cfg)
-        rows = jax.lax.complex(jnp.concatenate([jnp.zeros_like(y.lane), y.velocity_x, y.acceleration_x]),
-                               jnp.concatenate([y.lane, y.velocity_y, y.acceleration_y]))
+        rows = (jnp.concatenate([jnp.zeros_like(y.lane), y.velocity_x, y.acceleration_x]),
+                jnp.concatenate([y.lane, y.velocity_y, y.acceleration_y]))
         lam = self._coefficient_multiplier(y, prob, y.lane.dtype)
         ux = y.obstacle_x * prob.mask / (s * cfg.rho_obstacle * wx * cfg.ellipse_a)
         uy = y.obstacle_y * prob.mask / (s * cfg.rho_obstacle * wy * cfg.ellipse_b)
@@ -505,8 +509,8 @@ class ProjectionSolver(eqx.Module):
     def _unpack(self, y: _Carry) -> Duals:
         cfg = self.config
         wx, wy = obstacle_metric(cfg)
-        num = y.rows.shape[-1] // 3
-        r = y.rows
+        num = y.rows[0].shape[-1] // 3
+        r = jax.lax.complex(y.rows[0], y.rows[1])
         sx, sy = y.scale * cfg.rho_obstacle * wx * cfg.ellipse_a, y.scale * cfg.rho_obstacle * wy * cfg.ellipse_b
         return Duals(sx * jnp.real(y.obstacle), sy * jnp.imag(y.obstacle), jnp.real(r[num:2 * num]),
                      jnp.imag(r[num:2 * num]), jnp.real(r[2 * num:]), jnp.imag(r[2 * num:]), jnp.imag(r[:num]))
