@@ -198,7 +198,8 @@ class ProjectionState(NamedTuple):
 #: Fractions of the penalty ramp at which the ADMM iterate is taken as a start for ``polish``
 #: (``run_polished``, ``solve(..., polish=True)``). The early iterates, at low penalty, lie
 #: in other basins than the final one; polishing from all three and keeping the best raised
-#: the suite headline from 126 to 132 of 139 (docs/convergence.md, "Polish starts").
+#: the suite headline from 126 to 132 of 139 (125 to 131 against compare's later references;
+#: docs/convergence.md, "Polish starts").
 POLISH_STARTS = (0.1, 0.25, 1.0)
 
 
