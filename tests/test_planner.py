@@ -151,3 +151,29 @@ def test_cli_builtin_scenes_float64(tmp_path):
         jax.config.update("jax_enable_x64", False)
     result = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(result) >= 5 and all(r["dtype"] == "float64" and r["status"] == "ok" for r in result)
+
+
+@pytest.mark.parametrize("warm", [False, True], ids=["cold", "warm-anchor"])
+def test_grid_step_in_one_jit_plans_as_the_host_qp_path(warm):
+    """MPC-Grid's step runs QP, warm anchor, projection and selection in one jit
+    (``ProjectionPlanner._plan_behaviour``); it picks the same plans as solving the QP on
+    the host first and projecting the anchors (the path it replaced), step after step."""
+    from diffproj.planners.base import Proposal, StepContext
+    from diffproj.planners.grid import GridConfig, GridPlanner
+    from diffproj.scene_json import builtin_scenes
+
+    class HostQP(GridPlanner):
+        def anchors(self, scene, context):
+            p = super().anchors(scene, context).behaviour
+            return Proposal(np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64))))
+
+    scene = next(s for s in builtin_scenes() if s.name == "four-lane-dense").scene
+    config = PlannerConfig(projection=ProjectionConfig(iterations=20))
+    one, host = (cls(config, 64, grid=GridConfig(warm_start=warm)) for cls in (GridPlanner, HostQP))
+    one.reset(0), host.reset(0)
+    context = StepContext(step=0, dt=0.2, displacement=np.array([2.0, 0.0]))
+    for _ in range(3):
+        a, b = one.plan(scene, context), host.plan(scene, context)
+        assert a.info["index"] == b.info["index"]
+        np.testing.assert_allclose(a.xi, b.xi, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(a.candidates, b.candidates, rtol=0, atol=1e-4)

@@ -31,8 +31,9 @@ class Proposal(NamedTuple):
     """What a ``ProjectionPlanner`` proposes for one step: the anchors, and optionally the
     projection's initial multipliers."""
 
-    xi_star: Any  # (B, 2n) anchors xi* (QP solutions or other trajectories)
+    xi_star: Any  # (B, 2n) anchors xi* (QP solutions or other trajectories), or None with behaviour
     lam0: Any = None  # (B, 2n) initial coefficient-space multipliers, or None (zeros)
+    behaviour: Any = None  # (B, 2m) behavioural inputs whose QP runs inside the step's jit
 
 
 class PlanOutput(NamedTuple):
@@ -83,6 +84,16 @@ def _plan_anchors_jit(planner: Planner, scene: Scene, xi_star, lam0, xi0):
     return planner.plan_anchors(scene, xi_star, lam0, xi0)
 
 
+@eqx.filter_jit
+def _plan_behaviour_jit(planner: Planner, scene: Scene, p, last, use_last, lam0):
+    """One planning step from behavioural inputs p (B, 2m): the QP, then (with ``use_last``)
+    the batch's last anchor replaced by ``last`` (2n,), then ``plan_anchors``; one jit, so
+    the step makes a single transfer to the host."""
+    xi_star = planner.qp.solve(p, scene.ego)
+    xi_star = xi_star.at[-1].set(jnp.where(use_last, last, xi_star[-1]))
+    return planner.plan_anchors(scene, xi_star, lam0, None)
+
+
 class ProjectionPlanner(MotionPlanner):
     """Planners whose samples are anchors projected by the shared solver.
 
@@ -124,6 +135,8 @@ class ProjectionPlanner(MotionPlanner):
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
         validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
         proposal = self.anchors(scene, context)
+        if proposal.behaviour is not None:
+            return self._plan_behaviour(scene, context, proposal)
         xi_star = np.array(proposal.xi_star, dtype=np.float64)
         lam0 = None if proposal.lam0 is None else np.array(proposal.lam0, dtype=np.float64)
         last = self.warm_anchor(scene, context, xi_star.shape[0])
@@ -135,6 +148,25 @@ class ProjectionPlanner(MotionPlanner):
             raise FloatingPointError(f"{self.name}: non-finite anchors or multipliers")
         result = _plan_anchors_jit(self.planner, self.device_scene(scene), jnp.asarray(xi_star, self.dtype),
                                    None if lam0 is None else jnp.asarray(lam0, self.dtype), None)
+        return self.output(jax.device_get(result))
+
+    def _plan_behaviour(self, scene: Scene, context: StepContext, proposal: Proposal) -> PlanOutput:
+        """``plan`` for a proposal of behavioural inputs: QP, warm anchor, projection and
+        selection in one jit (``_plan_behaviour_jit``)."""
+        p = np.asarray(proposal.behaviour, dtype=np.float64)
+        lam0 = None if proposal.lam0 is None else np.asarray(proposal.lam0, dtype=np.float64)
+        last = self.warm_anchor(scene, context, p.shape[0])
+        if lam0 is not None and last is not None:
+            lam0 = lam0.copy()
+            lam0[-1] = 0.0
+        if (not np.all(np.isfinite(p)) or (lam0 is not None and not np.all(np.isfinite(lam0)))
+                or (last is not None and not np.all(np.isfinite(last)))):
+            raise FloatingPointError(f"{self.name}: non-finite behavioural inputs, warm anchor or multipliers")
+        n2 = 2 * self.config.basis.num_coefficients
+        result = _plan_behaviour_jit(self.planner, self.device_scene(scene), jnp.asarray(p, self.dtype),
+                                     jnp.asarray(np.zeros(n2) if last is None else last, self.dtype),
+                                     jnp.asarray(last is not None),
+                                     None if lam0 is None else jnp.asarray(lam0, self.dtype))
         return self.output(jax.device_get(result))
 
     def output(self, result) -> PlanOutput:

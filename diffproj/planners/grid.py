@@ -35,7 +35,8 @@ class GridPlanner(ProjectionPlanner):
     def anchors(self, scene: Scene, context: StepContext) -> Proposal:
         p = default_grid(scene, self.batch, speed_span=self.speed_span, config=self.config.behaviour)
         p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
-        return Proposal(np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64))))
+        # the QP runs inside the planning step's jit (ProjectionPlanner._plan_behaviour)
+        return Proposal(xi_star=None, behaviour=p)
 
     def describe(self) -> dict[str, Any]:
         return super().describe() | {"speed_span_mps": self.speed_span}
