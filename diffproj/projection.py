@@ -56,13 +56,13 @@ carries the duals packed (``_Carry``; ``Duals`` stays the public form):
   u_new = -z max(1/|z| - 1, 0) on z = pos / (a, b) + u s_old / s_new - centre / (a, b):
   one fused loop that reads and writes each dual once, with no mask (empty slots sit at a
   far centre, where the step is exactly 0);
-- the speed, acceleration and lane duals as one complex row x + i y per row of F xi, one
-  pass for all three (each row a norm bound lo <= |.| <= hi and a lane clip);
+- the speed, acceleration and lane duals as two real arrays (x, y) in the row order of
+  F xi, one pass for all three (each row a norm bound lo <= |.| <= hi and a lane clip);
 - F^T y, so that the gradient's F^T (2 y_{k+1} - y_k) never re-reads the previous duals
   (XLA can then update them in place instead of copying them every iteration);
 - and the xi-step of both axes as three products with block matrices.
 Measured on the 2-core development VM (float32, batch 1000 x 100 iterations, planner mode):
-about 345 ms before, about 200 ms after (benchmarks/README.md).
+about 345 ms before, 176-190 ms after (benchmarks/README.md).
 
 Two modes of one iteration: ``run`` (a fixed number of iterations, ``lax.scan``: planners
 and training; jit, vmap, grad, checkpointing) and ``solve`` (``lax.while_loop`` until the
@@ -147,7 +147,7 @@ class _Carry(NamedTuple):
     """
 
     obstacle: jax.Array
-    rows: jax.Array
+    rows: tuple[jax.Array, jax.Array]
     pull: jax.Array
     scale: jax.Array
 
@@ -462,7 +462,7 @@ class ProjectionSolver(eqx.Module):
         un = (pos[0] * (1.0 / a))[None] + ratio * jnp.real(y.obstacle) - prob.far_x
         vn = (pos[1] * (1.0 / b))[None] + ratio * jnp.imag(y.obstacle) - prob.far_y
         obstacle = jax.lax.complex(*normalised_obstacle_residual(un, vn))
-        # the speed, acceleration and lane rows in one pass, complex x + i y per row of F xi:
+        # the speed, acceleration and lane rows in one pass, x and y per row of F xi:
         # per row a norm bound lo <= ||(x, y)|| <= hi and a lane clip of y (each inactive
         # where it does not apply)
         r_v, r_a, r_l = s * cfg.rho_velocity, s * cfg.rho_acceleration, s * cfg.rho_lane
@@ -510,11 +510,11 @@ class ProjectionSolver(eqx.Module):
     def _unpack(self, y: _Carry) -> Duals:
         cfg = self.config
         wx, wy = obstacle_metric(cfg)
-        num = y.rows[0].shape[-1] // 3
-        r = jax.lax.complex(y.rows[0], y.rows[1])
+        rx, ry = y.rows
+        num = rx.shape[-1] // 3
         sx, sy = y.scale * cfg.rho_obstacle * wx * cfg.ellipse_a, y.scale * cfg.rho_obstacle * wy * cfg.ellipse_b
-        return Duals(sx * jnp.real(y.obstacle), sy * jnp.imag(y.obstacle), jnp.real(r[num:2 * num]),
-                     jnp.imag(r[num:2 * num]), jnp.real(r[2 * num:]), jnp.imag(r[2 * num:]), jnp.imag(r[:num]))
+        return Duals(sx * jnp.real(y.obstacle), sy * jnp.imag(y.obstacle), rx[num:2 * num], ry[num:2 * num],
+                     rx[2 * num:], ry[2 * num:], ry[:num])
 
     # ---------------------------------------------------------------- multipliers
     def zero_duals(self, dtype=jnp.float32) -> Duals:

@@ -156,7 +156,7 @@ def test_cli_builtin_scenes_float64(tmp_path):
 @pytest.mark.parametrize("warm", [False, True], ids=["cold", "warm-anchor"])
 def test_grid_step_in_one_jit_plans_as_the_host_qp_path(warm):
     """MPC-Grid's step runs QP, warm anchor, projection and selection in one jit
-    (``ProjectionPlanner._plan_behaviour``); it picks the same plans as solving the QP on
+    (``_plan_behaviour_jit`` in ``ProjectionPlanner.plan``); it picks the same plans as solving the QP on
     the host first and projecting the anchors (the path it replaced), step after step."""
     from diffproj.planners.base import Proposal, StepContext
     from diffproj.planners.grid import GridConfig, GridPlanner

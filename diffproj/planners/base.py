@@ -135,38 +135,28 @@ class ProjectionPlanner(MotionPlanner):
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
         validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
         proposal = self.anchors(scene, context)
-        if proposal.behaviour is not None:
-            return self._plan_behaviour(scene, context, proposal)
-        xi_star = np.array(proposal.xi_star, dtype=np.float64)
+        # behavioural inputs: their QP runs inside the step's jit (_plan_behaviour_jit)
+        from_behaviour = proposal.behaviour is not None
+        inputs = np.array(proposal.behaviour if from_behaviour else proposal.xi_star, dtype=np.float64)
         lam0 = None if proposal.lam0 is None else np.array(proposal.lam0, dtype=np.float64)
-        last = self.warm_anchor(scene, context, xi_star.shape[0])
+        last = self.warm_anchor(scene, context, inputs.shape[0])
         if last is not None:
-            xi_star[-1] = last
+            if not from_behaviour:
+                inputs[-1] = last
             if lam0 is not None:
                 lam0[-1] = 0.0
-        if not np.all(np.isfinite(xi_star)) or (lam0 is not None and not np.all(np.isfinite(lam0))):
-            raise FloatingPointError(f"{self.name}: non-finite anchors or multipliers")
-        result = _plan_anchors_jit(self.planner, self.device_scene(scene), jnp.asarray(xi_star, self.dtype),
-                                   None if lam0 is None else jnp.asarray(lam0, self.dtype), None)
-        return self.output(jax.device_get(result))
-
-    def _plan_behaviour(self, scene: Scene, context: StepContext, proposal: Proposal) -> PlanOutput:
-        """``plan`` for a proposal of behavioural inputs: QP, warm anchor, projection and
-        selection in one jit (``_plan_behaviour_jit``)."""
-        p = np.asarray(proposal.behaviour, dtype=np.float64)
-        lam0 = None if proposal.lam0 is None else np.asarray(proposal.lam0, dtype=np.float64)
-        last = self.warm_anchor(scene, context, p.shape[0])
-        if lam0 is not None and last is not None:
-            lam0 = lam0.copy()
-            lam0[-1] = 0.0
-        if (not np.all(np.isfinite(p)) or (lam0 is not None and not np.all(np.isfinite(lam0)))
+        if (not np.all(np.isfinite(inputs)) or (lam0 is not None and not np.all(np.isfinite(lam0)))
                 or (last is not None and not np.all(np.isfinite(last)))):
-            raise FloatingPointError(f"{self.name}: non-finite behavioural inputs, warm anchor or multipliers")
-        n2 = 2 * self.config.basis.num_coefficients
-        result = _plan_behaviour_jit(self.planner, self.device_scene(scene), jnp.asarray(p, self.dtype),
-                                     jnp.asarray(np.zeros(n2) if last is None else last, self.dtype),
-                                     jnp.asarray(last is not None),
-                                     None if lam0 is None else jnp.asarray(lam0, self.dtype))
+            raise FloatingPointError(f"{self.name}: non-finite anchors, behavioural inputs or multipliers")
+        device = self.device_scene(scene), jnp.asarray(inputs, self.dtype)
+        lam0 = None if lam0 is None else jnp.asarray(lam0, self.dtype)
+        if from_behaviour:
+            n2 = 2 * self.config.basis.num_coefficients
+            result = _plan_behaviour_jit(self.planner, *device,
+                                         jnp.asarray(np.zeros(n2) if last is None else last, self.dtype),
+                                         jnp.asarray(last is not None), lam0)
+        else:
+            result = _plan_anchors_jit(self.planner, *device, lam0, None)
         return self.output(jax.device_get(result))
 
     def output(self, result) -> PlanOutput:

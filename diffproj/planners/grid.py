@@ -35,7 +35,7 @@ class GridPlanner(ProjectionPlanner):
     def anchors(self, scene: Scene, context: StepContext) -> Proposal:
         p = default_grid(scene, self.batch, speed_span=self.speed_span, config=self.config.behaviour)
         p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
-        # the QP runs inside the planning step's jit (ProjectionPlanner._plan_behaviour)
+        # the QP runs inside the planning step's jit (ProjectionPlanner.plan, _plan_behaviour_jit)
         return Proposal(xi_star=None, behaviour=p)
 
     def describe(self) -> dict[str, Any]:
