@@ -45,7 +45,7 @@ def normalised_obstacle_residual(u, v):
     sq = u * u + v * v
     ok = sq > TINY_SQUARED_NORM
     push = jnp.where(ok, jnp.maximum(lax.rsqrt(jnp.maximum(sq, TINY_SQUARED_NORM)) - 1.0, 0.0), -1.0)
-    return -u * push - jnp.where(ok, 0.0, 1.0), -v * push
+    return -u * push - (~ok).astype(push.dtype), -v * push
 
 
 def obstacle_residual(x, y, obs_x, obs_y, a, b):
