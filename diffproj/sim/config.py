@@ -123,7 +123,7 @@ class Preset(ConfigMixin):
 
 PRESETS = {
     "cpu": Preset(name="cpu", sim=SimConfig(duration=15.0, simulation_frequency=10, policy_frequency=5),
-                  batch=1000, iterations=100, mppi_iterations=30, episodes=10),
+                  batch=4000, iterations=100, mppi_iterations=30, episodes=10),
     "paper": Preset(name="paper", sim=SimConfig(duration=50.0, simulation_frequency=100, policy_frequency=25),
                     batch=1000, iterations=100, mppi_iterations=30, episodes=50),
 }
