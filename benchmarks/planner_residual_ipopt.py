@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def main(argv=None) -> int:
@@ -31,8 +32,6 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
     import numpy as np
-
-    from pathlib import Path
 
     from diffproj.behaviour import default_grid
     from diffproj.bench.summary import wilson_interval
@@ -70,21 +69,17 @@ def main(argv=None) -> int:
                                       "ipopt_verdict": ipopt_verdict(r), "ipopt_max_violation": float(r.max_violation),
                                       "ipopt_objective": float(r.objective)})
             atomic_write_json(args.out, result)
-    for group in ("admm_unsolved", "admm_solved"):
+    share = result["share_le_1e-2"]
+    estimate, upper = 0.0, 0.0  # by strata, weighted by their shares of the 1000 inputs
+    for group, weight in (("admm_unsolved", 1.0 - share), ("admm_solved", share)):
         rows = [s for s in result["samples"] if s["group"] == group]
         feasible = sum(s["ipopt_max_violation"] <= 1e-3 for s in rows)
         verdicts = {v: sum(s["ipopt_verdict"] == v for s in rows) for v in sorted({s["ipopt_verdict"] for s in rows})}
         print(f"{group}: Ipopt feasible (violation <= 1e-3) on {feasible} of {len(rows)}; verdicts {verdicts}")
-    share = result["share_le_1e-2"]
+        if rows:
+            estimate += weight * feasible / len(rows)
+            upper += weight * wilson_interval(feasible, len(rows))[1]
     print(f"planner-mode share c_res <= 1e-2: {100 * share:.1f} %")
-    estimate, upper = 0.0, 0.0
-    for group, weight in (("admm_unsolved", 1.0 - share), ("admm_solved", share)):
-        rows = [s for s in result["samples"] if s["group"] == group]
-        if not rows:
-            continue
-        feasible = sum(s["ipopt_max_violation"] <= 1e-3 for s in rows)
-        estimate += weight * feasible / len(rows)
-        upper += weight * wilson_interval(feasible, len(rows))[1]
     result["ipopt_feasible_share_estimate"] = estimate
     result["ipopt_feasible_share_upper95"] = upper
     atomic_write_json(args.out, result)

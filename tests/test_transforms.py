@@ -37,7 +37,6 @@ def test_dtype_preserved(dtype, easy_scene):
         assert g.dtype == jnp.dtype(dtype)
 
 
-
 def test_float32_program_has_no_float64_ops(dense_scene):
     """With x64 enabled, a float32 projection compiles to a program with no float64 op:
     a Python float in a ``jnp.where`` of the loop once made its B x K x N obstacle pass
@@ -49,6 +48,7 @@ def test_float32_program_has_no_float64_ops(dense_scene):
             solver = ProjectionSolver(ProjectionConfig(iterations=3, history=history))
             text = jax.jit(lambda x: project_batch(solver, x, dense_scene).xi).lower(xs).compile().as_text()
             assert "f64" not in text, f"history={history}: a float64 op in the float32 projection"
+
 
 def test_jit_vmap_grad_compose(x64, easy_scene):
     """In float64, so that differences are those of the transforms, not of rounding."""
