@@ -57,7 +57,8 @@ def main(argv=None) -> int:
     results = {} if args.fresh or not out.exists() else json.loads(out.read_text())
     results.setdefault("runs", {})
     results["machine"] = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                          "device": str(jax.devices()[0]), "python": sys.version.split()[0]}
+                          "device": str(jax.devices()[0]), "devices": len(jax.devices()),
+                          "python": sys.version.split()[0]}
     todo = [(p, s) for s in args.sizes for p in args.planners]
     for name, size in tqdm(todo, desc="planning step", file=sys.stderr):
         key = f"{name}/{size}"
@@ -87,7 +88,8 @@ def main(argv=None) -> int:
     print(f"{'planner/size':22s} {'median ms':>10s} {'min ms':>8s} {'x target':>9s}")
     for key, r in results["runs"].items():
         print(f"{key:22s} {r['median_ms']:10.1f} {r['min_ms']:8.1f} {r['ratio_to_200ms_target']:9.2f}")
-    print(f"device: {results['machine']['device']}, {results['machine']['cpu_count']} CPUs")
+    print(f"device: {results['machine']['device']} of {results['machine']['devices']}, "
+          f"{results['machine']['cpu_count']} CPUs")
     return 0
 
 

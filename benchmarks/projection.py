@@ -53,7 +53,8 @@ def main(argv=None) -> int:
     results.setdefault("runs", {})
     results["machine"] = {"platform": platform.platform(), "processor": platform.processor(),
                           "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                          "device": str(jax.devices()[0]), "python": sys.version.split()[0]}
+                          "device": str(jax.devices()[0]), "devices": len(jax.devices()),
+                          "python": sys.version.split()[0]}
     spec = next(s for s in builtin_scenes() if s.name == args.scene)
     solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations, history=not args.no_history))
     qp = BehaviouralQP()

@@ -11,6 +11,15 @@ backend has started yet (XLA reads them once), and unless DIFFPROJ_KEEP_XLA_FLAG
 the development machine (AVX-512) the projection at batch 1000 x 100 iterations, float32,
 went from 347-358 ms to 300-331 ms in three alternated fresh-process pairs
 (benchmarks/README.md).
+
+``--xla_force_host_platform_device_count=<cores>`` gives JAX one CPU device per usable core
+(``os.sched_getaffinity``; ``DIFFPROJ_CPU_DEVICES`` overrides the count). ``project_batch``
+splits a batch across them (``jax.shard_map``), so each core runs its part of the loop as
+one single-threaded program. Otherwise XLA splits every fused loop of every iteration over
+the cores and joins them again, about 25 joins per iteration. The answers are
+bit-identical. Computations that are not split still run on device 0 with all cores, as
+before. Measured on the 2-core development machine (batch 1000 x 100, float32, planner
+mode): 156-183 ms on one device, 125-135 ms on two (benchmarks/README.md, session 8).
 """
 
 from __future__ import annotations
@@ -21,8 +30,32 @@ CPU_FLAGS = ("--xla_cpu_use_xnnpack=false", "--xla_cpu_experimental_ynn_fusion_t
              "--xla_cpu_prefer_vector_width=512")
 
 
+def cpu_device_count() -> int:
+    """Host CPU devices to ask XLA for: ``DIFFPROJ_CPU_DEVICES`` if set, else the usable cores."""
+    override = os.environ.get("DIFFPROJ_CPU_DEVICES", "").strip()
+    if override:
+        try:
+            count = int(override)
+        except ValueError:
+            raise ValueError(f"DIFFPROJ_CPU_DEVICES must be a positive integer, got {override!r}") from None
+        if count < 1:
+            raise ValueError(f"DIFFPROJ_CPU_DEVICES must be a positive integer, got {override!r}")
+        return count
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def cpu_flags() -> tuple[str, ...]:
+    """``CPU_FLAGS`` plus the host device count."""
+    return (*CPU_FLAGS, f"--xla_force_host_platform_device_count={cpu_device_count()}")
+
+
 def apply_cpu_flags() -> bool:
-    """Append ``CPU_FLAGS`` to XLA_FLAGS if that can still take effect; True if applied."""
+    """Append ``cpu_flags()`` to XLA_FLAGS if that can still take effect; True if applied.
+
+    A flag already in XLA_FLAGS (by name) is left as the user set it."""
     if os.environ.get("DIFFPROJ_KEEP_XLA_FLAGS"):
         return False
     try:
@@ -33,7 +66,7 @@ def apply_cpu_flags() -> bool:
     if not jaxlib.__version__.startswith("0.10.") or xla_bridge.backends_are_initialized():
         return False
     current = os.environ.get("XLA_FLAGS", "")
-    missing = [f for f in CPU_FLAGS if f.split("=")[0] not in current]
+    missing = [f for f in cpu_flags() if f.split("=")[0] not in current]
     if missing:
         os.environ["XLA_FLAGS"] = " ".join([current, *missing]).strip()
     return True

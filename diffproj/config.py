@@ -136,6 +136,8 @@ class ProjectionConfig(ConfigMixin):
     checkpoint: bool = unit_field(False, "-", "rematerialise each iteration in reverse mode (memory)")
     chunk_size: int = unit_field(0, "-", "project_batch works through larger batches this many at a time "
                                  "(0 = all at once)")
+    shard_batch: bool = unit_field(True, "-", "project_batch splits a batch across the host CPU devices "
+                                   "(one per core, diffproj/_xla.py); same answers, fewer thread joins")
     rho_growth: tuple = unit_field((0.01, 100.0), "-", "(start, end) factor on all four penalties: grows "
                            "geometrically from start to end over the run's iterations, then stays; "
                            "equal values keep rho fixed")
@@ -160,6 +162,7 @@ class ProjectionConfig(ConfigMixin):
         require(isinstance(self.checkpoint, bool), cls, "checkpoint",
                  f"must be a bool, got {self.checkpoint!r}")
         require(isinstance(self.history, bool), cls, "history", f"must be a bool, got {self.history!r}")
+        require(isinstance(self.shard_batch, bool), cls, "shard_batch", f"must be a bool, got {self.shard_batch!r}")
         if isinstance(self.rho_growth, list):
             object.__setattr__(self, "rho_growth", tuple(self.rho_growth))
         require(isinstance(self.rho_growth, tuple) and len(self.rho_growth) == 2 and all(

@@ -80,6 +80,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
+from jax.sharding import Mesh, PartitionSpec
 
 from .basis import make_basis
 from .config import BasisConfig, BehaviourConfig, ProjectionConfig
@@ -970,18 +971,55 @@ def _scan(step, carry, length: int, checkpoint: bool):
     return carry, hist
 
 
+def _host_shards(batch: int) -> int:
+    """How many host CPU devices ``project_batch`` splits a batch of this size across."""
+    devices = jax.devices()
+    if devices[0].platform != "cpu" or len(devices) < 2 or batch < 2 * len(devices):
+        return 1
+    return len(devices)
+
+
 def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi0=None,
                   iterations: int | None = None, dual0: Duals | None = None) -> ProjectionState:
     """Project a batch of anchors xi* (B, 2n) in one scene (lam0, xi0: (B, 2n); dual0
     batched Duals; or None). With ``config.chunk_size`` > 0, larger batches are processed
     in chunks of that size (vmapped within a chunk, sequential across chunks), which bounds
-    memory; on the 2-core development machine it was not faster, so it is off by default."""
-    def one(args):
-        x, l0, x0, d0 = args
+    memory; on the 2-core development machine it was not faster, so it is off by default.
+
+    With ``config.shard_batch`` and several host CPU devices (diffproj asks XLA for one per
+    core, ``diffproj/_xla.py``), the batch is split across them (``jax.shard_map``; padded
+    to a multiple by repeating its last sample), so that each core runs its part as one
+    single-threaded program. The answers are those of the unsplit batch, bit for bit (the
+    samples are independent); jit, grad and vmap compose."""
+    args = (xi_star, lam0, xi0, dual0)
+    size = xi_star.shape[0]
+    shards = _host_shards(size) if solver.config.shard_batch else 1
+    if shards == 1:
+        return _project_unsplit(solver, scene, args, iterations)
+    pad = -size % shards
+    if pad:
+        args = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), args)
+    out = _split_projection(solver, iterations, shards)(args, scene)
+    return jax.tree_util.tree_map(lambda a: a[:size], out) if pad else out
+
+
+@functools.lru_cache(maxsize=32)
+def _split_projection(solver: ProjectionSolver, iterations: int | None, shards: int):
+    """The jitted ``shard_map`` of the unsplit projection over ``shards`` host devices (cached,
+    so that eager calls of ``project_batch`` compile once)."""
+    mesh = Mesh(np.asarray(jax.devices()[:shards]), ("batch",))
+    return jax.jit(jax.shard_map(lambda a, sc: _project_unsplit(solver, sc, a, iterations), mesh=mesh,
+                                 in_specs=(PartitionSpec("batch"), PartitionSpec()),
+                                 out_specs=PartitionSpec("batch")))
+
+
+def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, iterations):
+    """project_batch on one device: vmapped, or in chunks of ``config.chunk_size``."""
+    def one(a):
+        x, l0, x0, d0 = a
         return solver.run(x, scene, l0, x0, iterations, d0)
 
-    args = (xi_star, lam0, xi0, dual0)
     chunk = solver.config.chunk_size
-    if chunk and xi_star.shape[0] > chunk:
+    if chunk and args[0].shape[0] > chunk:
         return jax.lax.map(one, args, batch_size=chunk)
     return jax.vmap(one)(args)
