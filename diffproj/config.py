@@ -201,6 +201,35 @@ class SelectionConfig(ConfigMixin):
 
 
 @dataclass(frozen=True)
+class RestartConfig(ConfigMixin):
+    """Batch restarts in a planning step: part-way through the projection, samples that are
+    still far from feasible continue from the state (iterate, duals, penalty) of a feasible sample
+    of the same batch, the one whose anchor is nearest, and then descend towards their own
+    anchor. The feasible set is the same for every sample of a scene, so this moves a sample
+    out of an infeasible basin that no local method leaves (docs/convergence.md)."""
+
+    at: float = unit_field(0.5, "-", "fraction of the projection iterations after which samples restart "
+                           "(0 = off: every sample on its own)")
+    residual: float = unit_field(0.01, "m", "c_res at or below which a sample can be a donor")
+    above: float = unit_field(0.3, "m", "c_res above which a sample is restarted (below, it is taken to be "
+                              "converging on its own: on four-lane-dense, every sample that ends feasible "
+                              "alone was at <= 0.26 m by 65 % of the run)")
+    donors: int = unit_field(64, "-", "the lowest-residual samples considered as donors")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        require_finite(cls, "at", self.at)
+        require(0.0 <= self.at < 1.0, cls, "at", f"must be in [0, 1), got {self.at!r}")
+        require_finite(cls, "residual", self.residual)
+        require(self.residual >= 0, cls, "residual", f"must be >= 0, got {self.residual!r}")
+        require_finite(cls, "above", self.above)
+        require(self.above >= self.residual, cls, "above",
+                f"must be >= residual ({self.residual}), got {self.above!r}")
+        require(isinstance(self.donors, int) and not isinstance(self.donors, bool) and self.donors >= 1, cls,
+                "donors", f"must be an integer >= 1, got {self.donors!r}")
+
+
+@dataclass(frozen=True)
 class VehicleConfig(ConfigMixin):
     """Ego vehicle parameters used to turn a trajectory into controls."""
 
@@ -224,11 +253,12 @@ class PlannerConfig(ConfigMixin):
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    restart: RestartConfig = field(default_factory=RestartConfig)
 
     def __post_init__(self) -> None:
         for name, kind in (("basis", BasisConfig), ("behaviour", BehaviourConfig),
                            ("projection", ProjectionConfig), ("selection", SelectionConfig),
-                           ("vehicle", VehicleConfig)):
+                           ("vehicle", VehicleConfig), ("restart", RestartConfig)):
             require(isinstance(getattr(self, name), kind), type(self), name,
                      f"must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         require(self.basis.num_samples >= self.behaviour.num_segments, type(self), "behaviour",
@@ -238,7 +268,7 @@ class PlannerConfig(ConfigMixin):
     def from_dict(cls, values: Mapping[str, Any]) -> "PlannerConfig":
         parts = {"basis": BasisConfig, "behaviour": BehaviourConfig,
                  "projection": ProjectionConfig, "selection": SelectionConfig,
-                 "vehicle": VehicleConfig}
+                 "vehicle": VehicleConfig, "restart": RestartConfig}
         unknown = sorted(set(values) - set(parts))
         if unknown:
             raise ValueError(f"PlannerConfig: unknown config key(s) {unknown}; "

@@ -19,6 +19,7 @@ from .config import PlannerConfig
 from .feasibility import check_feasible
 from .projection import ProjectionSolver, Residuals, project_batch
 from .qp import BehaviouralQP
+from .restarts import restart_states
 from .scene import Scene, validate_scene
 from .selection import Selection, select
 
@@ -31,6 +32,7 @@ class PlanResult(NamedTuple):
     lam: jax.Array  # (B, 2n) final multipliers (warm start for the next step)
     history: Residuals  # fields (B, N + 1)
     selection: Selection
+    restarted: jax.Array | None = None  # (B,) bool: continued from a donor (diffproj/restarts.py)
 
     @property
     def residual(self) -> Residuals:
@@ -95,11 +97,32 @@ class Planner(eqx.Module):
         goal QP, a shifted previous plan) and select one. Pure; dtype follows ``xi_star``."""
         xi_star = jnp.asarray(xi_star)
         scene = scene.astype(xi_star.dtype)
-        state = project_batch(self.solver, xi_star, scene, lam0, xi0, iterations=iterations)
+        state, restarted = self.project(scene, xi_star, lam0, xi0, iterations=iterations)
         sel = select(state.xi, state.history.total[..., -1], scene.v_des, self.config.selection,
                      self.config.basis)
         return PlanResult(xi_star=xi_star, xi=state.xi, lam=state.lam, history=state.history,
-                          selection=sel)
+                          selection=sel, restarted=restarted)
+
+    def project(self, scene: Scene, xi_star, lam0=None, xi0=None, iterations: int | None = None):
+        """(ProjectionState, restarted (B,) bool): ``project_batch`` with the batch restarts of
+        ``config.restart`` (diffproj/restarts.py). The run is split at ``restart.at`` of its
+        iterations; the penalty ramp spans the whole run, as without restarts. With history,
+        entry k is the violation of iterate k of the sample's path, restart included."""
+        solver = self.solver
+        total = solver.config.iterations if iterations is None else int(iterations)
+        first = int(round(self.config.restart.at * total))
+        batch = xi_star.shape[0]
+        if first < 1 or first >= total or batch < 2:
+            state = project_batch(solver, xi_star, scene, lam0, xi0, iterations=total)
+            return state, jnp.zeros(batch, bool)
+        start = jax.vmap(lambda x, lam, x0: solver.init(x, scene, xi0=x0, lam=lam, ramp=total))(xi_star, lam0, xi0)
+        head = project_batch(solver, xi_star, scene, iterations=first, state=start)
+        resumed, restarted = restart_states(head.state, head.history.total[:, -1], xi_star, self.config.restart)
+        tail = project_batch(solver, xi_star, scene, iterations=total - first, state=resumed)
+        if solver.config.history:
+            tail = tail._replace(history=Residuals(*(jnp.concatenate([h[:, :-1], t], axis=1)
+                                                     for h, t in zip(head.history, tail.history))))
+        return tail, restarted
 
     def validate_inputs(self, scene: Scene, behaviours, lam0=None, *, name: str = "scene",
                         require_feasible: bool = True) -> None:

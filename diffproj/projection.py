@@ -980,9 +980,11 @@ def _host_shards(batch: int) -> int:
 
 
 def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi0=None,
-                  iterations: int | None = None, dual0: Duals | None = None) -> ProjectionState:
+                  iterations: int | None = None, dual0: Duals | None = None, *,
+                  state: SolverState | None = None) -> ProjectionState:
     """Project a batch of anchors xi* (B, 2n) in one scene (lam0, xi0: (B, 2n); dual0
-    batched Duals; or None). With ``config.chunk_size`` > 0, larger batches are processed
+    batched Duals; ``state`` a batched SolverState to continue from, as ``run(state=)``;
+    or None). With ``config.chunk_size`` > 0, larger batches are processed
     in chunks of that size (vmapped within a chunk, sequential across chunks), which bounds
     memory; on the 2-core development machine it was not faster, so it is off by default.
 
@@ -991,7 +993,7 @@ def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi
     to a multiple by repeating its last sample), so that each core runs its part as one
     single-threaded program. The answers are those of the unsplit batch, bit for bit (the
     samples are independent); jit, grad and vmap compose."""
-    args = (xi_star, lam0, xi0, dual0)
+    args = (xi_star, lam0, xi0, dual0, state)
     size = xi_star.shape[0]
     shards = _host_shards(size) if solver.config.shard_batch else 1
     if shards == 1:
@@ -1016,8 +1018,8 @@ def _split_projection(solver: ProjectionSolver, iterations: int | None, shards: 
 def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, iterations):
     """project_batch on one device: vmapped, or in chunks of ``config.chunk_size``."""
     def one(a):
-        x, l0, x0, d0 = a
-        return solver.run(x, scene, l0, x0, iterations, d0)
+        x, l0, x0, d0, st = a
+        return solver.run(x, scene, l0, x0, iterations, d0, state=st)
 
     chunk = solver.config.chunk_size
     if chunk and args[0].shape[0] > chunk:
