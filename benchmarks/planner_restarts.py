@@ -1,6 +1,7 @@
 """Planner-mode convergence with and without batch restarts, and Ipopt's check of the restarted answers.
 
-    python benchmarks/planner_restarts.py [--check 40] [--out benchmarks/results/planner_restarts.json]
+    python benchmarks/planner_restarts.py [--check 40] [--time-rounds 5]
+                                          [--out benchmarks/results/planner_restarts.json]
 
 Built-in dense four-lane scene, the default grid of 1000 behavioural inputs, the planner's
 projection in planner mode (float32, 100 iterations), through ``Planner.plan``:
@@ -11,8 +12,10 @@ that copies of a donor would show. Then, in float64, Ipopt (``reference.ipopt``)
 warm-started at ``--check`` random restarted answers with c_res <= 1e-2: if an answer is
 a local solution of its own sample's projection problem, Ipopt stays there (the move
 criterion of ``reference.compare``: <= 1e-2 relative) and does not find a lower
-objective. Not a timing benchmark; results are written after every Ipopt solve
-(atomically) and a rerun with the same settings resumes.
+objective. Last, the cost: ``Planner.project`` with and without restarts, both compiled
+first and then timed in alternation (``--time-rounds`` rounds of 4 calls; 0 skips it).
+Results are written after every Ipopt solve (atomically), and a rerun with the same
+settings resumes.
 """
 
 from __future__ import annotations
@@ -27,8 +30,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", type=int, default=40, help="restarted feasible answers checked with Ipopt")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--time-rounds", type=int, default=5)
     ap.add_argument("--out", default="benchmarks/results/planner_restarts.json")
     args = ap.parse_args(argv)
+    import time
+
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -86,6 +93,24 @@ def main(argv=None) -> int:
     result["ipopt_move_le_1e-2"] = stays
     result["objective_ratio_median"] = float(np.median(ratios)) if ratios else None
     atomic_write_json(args.out, result)
+    if args.time_rounds > 0:
+        fns, times = {}, {}
+        for name, run in runs.items():
+            planner = Planner(PlannerConfig(projection=ProjectionConfig(iterations=100, history=False),
+                                            restart=RestartConfig.from_dict(run["restart"])))
+            anchors = planner.behaviour_anchors(scene, p)
+            fns[name] = jax.jit(lambda x, sc, pl=planner: pl.project(sc, x)[0].xi).lower(anchors, scene).compile()
+            jax.block_until_ready(fns[name](anchors, scene))
+            times[name] = []
+        for _ in range(args.time_rounds):
+            for name, fn in fns.items():
+                for _ in range(4):
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(fn(anchors, scene))
+                    times[name].append(time.perf_counter() - t0)
+        result["project_ms_median"] = {name: 1e3 * float(np.median(t)) for name, t in times.items()}
+        atomic_write_json(args.out, result)
+        print("Planner.project, median ms: " + ", ".join(f"{n} {v:.1f}" for n, v in result["project_ms_median"].items()))
     for name, run in runs.items():
         print(f"{name:24s} share c_res <= 1e-2: {100 * run['share_le_1e-2']:5.1f} % ({run['feasible']} of 1000), "
               f"restarted {run['restarted']}, distinct feasible answers {run['distinct_feasible_answers_1cm']}")

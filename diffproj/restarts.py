@@ -38,10 +38,13 @@ def restart_states(state: SolverState, residual, xi_star, config: RestartConfig 
     candidates = xi_star[idx]  # (k, 2n)
     dist = (jnp.sum(xi_star * xi_star, axis=1)[:, None] + jnp.sum(candidates * candidates, axis=1)[None]
             - 2.0 * xi_star @ candidates.T)
-    donor = idx[jnp.argmin(jnp.where(usable[None], dist, jnp.inf), axis=1)]
+    choice = jnp.argmin(jnp.where(usable[None], dist, jnp.inf), axis=1)  # (B,) into the candidates
     restarted = ~(residual <= config.above) & jnp.any(usable)
+    # only the k candidates' states are gathered (when the batch is split across devices,
+    # that is what crosses between them), then each sample picks from those
+    candidate_states = jax.tree_util.tree_map(lambda a: a[idx], state)
 
-    def pick(a):
-        return jnp.where(restarted.reshape((batch,) + (1,) * (a.ndim - 1)), a[donor], a)
+    def pick(a, c):
+        return jnp.where(restarted.reshape((batch,) + (1,) * (a.ndim - 1)), c[choice], a)
 
-    return jax.tree_util.tree_map(pick, state), restarted
+    return jax.tree_util.tree_map(pick, state, candidate_states), restarted
