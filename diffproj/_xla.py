@@ -16,10 +16,11 @@ went from 347-358 ms to 300-331 ms in three alternated fresh-process pairs
 (``os.sched_getaffinity``; ``DIFFPROJ_CPU_DEVICES`` overrides the count). ``project_batch``
 splits a batch across them (``jax.shard_map``), so each core runs its part of the loop as
 one single-threaded program. Otherwise XLA splits every fused loop of every iteration over
-the cores and joins them again, about 25 joins per iteration. The answers are
-bit-identical. Computations that are not split still run on device 0 with all cores, as
-before. Measured on the 2-core development machine (batch 1000 x 100, float32, planner
-mode): 156-183 ms on one device, 125-135 ms on two (benchmarks/README.md, session 8).
+the cores and joins them again, about 25 joins per iteration. The answers agree up to
+rounding (``benchmarks/batch_split.py``). Computations that are not split still run on
+device 0 with all cores, as before. Measured on the 2-core development machine (batch
+1000 x 100, float32, planner mode, a quiet host): 164.6-169.6 ms on one device, 128-134 ms
+on two (benchmarks/README.md, session 8).
 """
 
 from __future__ import annotations

@@ -137,7 +137,8 @@ class ProjectionConfig(ConfigMixin):
     chunk_size: int = unit_field(0, "-", "project_batch works through larger batches this many at a time "
                                  "(0 = all at once)")
     shard_batch: bool = unit_field(True, "-", "project_batch splits a batch across the host CPU devices "
-                                   "(one per core, diffproj/_xla.py); same answers, fewer thread joins")
+                                   "(one per core, diffproj/_xla.py); the same answers up to rounding, "
+                                   "fewer thread joins")
     rho_growth: tuple = unit_field((0.01, 100.0), "-", "(start, end) factor on all four penalties: grows "
                            "geometrically from start to end over the run's iterations, then stays; "
                            "equal values keep rho fixed")

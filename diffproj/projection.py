@@ -62,7 +62,8 @@ carries the duals packed (``_Carry``; ``Duals`` stays the public form):
   (XLA can then update them in place instead of copying them every iteration);
 - and the xi-step of both axes as three products with block matrices.
 Measured on the 2-core development VM (float32, batch 1000 x 100 iterations, planner mode):
-about 345 ms before, 176-190 ms after (benchmarks/README.md).
+about 345 ms before, 176-190 ms after (benchmarks/README.md). ``project_batch`` then splits
+the batch across one host CPU device per core (session 8): 128-134 ms.
 
 Two modes of one iteration: ``run`` (a fixed number of iterations, ``lax.scan``: planners
 and training; jit, vmap, grad, checkpointing) and ``solve`` (``lax.while_loop`` until the
