@@ -116,12 +116,10 @@ class Planner(eqx.Module):
         if first < 1 or first >= total or batch < 2:
             state = project_batch(solver, xi_star, scene, lam0, xi0, iterations=total)
             return state, jnp.zeros(batch, bool)
+        head = project_batch(solver, xi_star, scene, lam0, xi0, iterations=first, ramp=total)
+        resumed, restarted = restart_states(head.state, head.history.total[:, -1], xi_star, self.config.restart)
         # the iteration count and the ramp are shared by the batch (scalars: project_batch)
         count = functools.partial(jnp.asarray, dtype=jnp.int32)
-        start = jax.vmap(lambda x, lam, x0: solver.init(x, scene, xi0=x0, lam=lam))(xi_star, lam0, xi0)
-        start = start._replace(iteration=count(0), ramp=count(total))
-        head = project_batch(solver, xi_star, scene, iterations=first, state=start)
-        resumed, restarted = restart_states(head.state, head.history.total[:, -1], xi_star, self.config.restart)
         resumed = resumed._replace(iteration=count(first), ramp=count(total))
         tail = project_batch(solver, xi_star, scene, iterations=total - first, state=resumed)
         if solver.config.history:

@@ -595,20 +595,23 @@ class ProjectionSolver(eqx.Module):
         return SolverState(c.reshape(-1), self._unpack(y), state.iteration + 1, state.ramp)
 
     def run(self, xi_star, scene: Scene, lam0=None, xi0=None, iterations: int | None = None,
-            dual0: Duals | None = None, *, state: SolverState | None = None) -> ProjectionState:
+            dual0: Duals | None = None, *, state: SolverState | None = None,
+            ramp: int | None = None) -> ProjectionState:
         """Project anchor xi* (2n,) in ``scene`` for a fixed number of iterations.
 
         Warm starts: ``xi0`` (2n,) initial iterate (default xi*); ``dual0`` exact duals from
         a previous state; or ``lam0`` (2n,) coefficient-space multipliers, lifted to duals;
         or ``state`` (a SolverState) to continue a run exactly, penalty ramp included.
         ``iterations`` overrides the config (it is static: a new value recompiles); without
-        ``state`` the penalty ramp spans these iterations.
+        ``state`` the penalty ramp spans these iterations, or ``ramp`` (static) iterations
+        when given (a run that another continues, as the planner's batch restarts do).
         """
         xi_star = self._float(xi_star)
         dtype = xi_star.dtype
         num_iter = self.config.iterations if iterations is None else int(iterations)
         if state is None:
-            state = self.init(xi_star, scene, xi0=xi0, duals=dual0, lam=lam0, ramp=num_iter)
+            state = self.init(xi_star, scene, xi0=xi0, duals=dual0, lam=lam0,
+                              ramp=num_iter if ramp is None else int(ramp))
         prob = self._problem(xi_star, scene)
 
         record = self.config.history
@@ -982,12 +985,13 @@ def _host_shards(batch: int) -> int:
 
 def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi0=None,
                   iterations: int | None = None, dual0: Duals | None = None, *,
-                  state: SolverState | None = None) -> ProjectionState:
+                  state: SolverState | None = None, ramp: int | None = None) -> ProjectionState:
     """Project a batch of anchors xi* (B, 2n) in one scene (lam0, xi0: (B, 2n); dual0
     batched Duals; or None). ``state`` continues a run as ``run(state=)`` does: a
     SolverState with xi and dual batched, and iteration and ramp either batched (B,) or
     scalars shared by the batch (then the penalty factor is one scalar per iteration, as in
     a fresh run, which XLA folds into the loop; batched counts cost a pass per iteration).
+    ``ramp`` as in ``run``.
     With ``config.chunk_size`` > 0, larger batches are processed in chunks of that size
     (vmapped within a chunk, sequential across chunks), which bounds memory; on the 2-core
     development machine it was not faster, so it is off by default.
@@ -1006,32 +1010,32 @@ def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, lam0=None, xi
     size = xi_star.shape[0]
     shards = _host_shards(size) if solver.config.shard_batch else 1
     if shards == 1:
-        return _project_unsplit(solver, scene, args, shared, iterations)
+        return _project_unsplit(solver, scene, args, shared, iterations, ramp)
     pad = -size % shards
     if pad:
         args = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), args)
-    out = _split_projection(solver, iterations, shards)(args, shared, scene)
+    out = _split_projection(solver, iterations, ramp, shards)(args, shared, scene)
     return jax.tree_util.tree_map(lambda a: a[:size], out) if pad else out
 
 
 @functools.lru_cache(maxsize=32)
-def _split_projection(solver: ProjectionSolver, iterations: int | None, shards: int):
+def _split_projection(solver: ProjectionSolver, iterations: int | None, ramp: int | None, shards: int):
     """The jitted ``shard_map`` of the unsplit projection over ``shards`` host devices (cached,
     so that eager calls of ``project_batch`` compile once)."""
     mesh = Mesh(np.asarray(jax.devices()[:shards]), ("batch",))
-    return jax.jit(jax.shard_map(lambda a, sh, sc: _project_unsplit(solver, sc, a, sh, iterations), mesh=mesh,
+    return jax.jit(jax.shard_map(lambda a, sh, sc: _project_unsplit(solver, sc, a, sh, iterations, ramp), mesh=mesh,
                                  in_specs=(PartitionSpec("batch"), PartitionSpec(), PartitionSpec()),
                                  out_specs=PartitionSpec("batch")))
 
 
-def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, shared, iterations):
+def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, shared, iterations, ramp=None):
     """project_batch on one device: vmapped, or in chunks of ``config.chunk_size``;
     ``shared`` None or the (iteration, ramp) scalars of a batched state."""
     def one(a, sh):
         x, l0, x0, d0, st = a
         if sh is not None:
             st = st._replace(iteration=sh[0], ramp=sh[1])
-        return solver.run(x, scene, l0, x0, iterations, d0, state=st)
+        return solver.run(x, scene, l0, x0, iterations, d0, state=st, ramp=ramp)
 
     chunk = solver.config.chunk_size
     if chunk and args[0].shape[0] > chunk:
