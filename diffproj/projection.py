@@ -1028,7 +1028,7 @@ def _split_projection(solver: ProjectionSolver, iterations: int | None, ramp: in
                                  out_specs=PartitionSpec("batch")))
 
 
-def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, shared, iterations, ramp=None):
+def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, shared, iterations, ramp):
     """project_batch on one device: vmapped, or in chunks of ``config.chunk_size``;
     ``shared`` None or the (iteration, ramp) scalars of a batched state."""
     def one(a, sh):

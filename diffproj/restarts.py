@@ -5,9 +5,9 @@ own anchor xi*. Many anchors drive through another car, and from there a local m
 the ADMM or Ipopt alike, ends in an infeasible stationary point (docs/convergence.md). A
 sample that is feasible part-way through the run shows where the feasible set is. So at
 that point every sample whose violation c_res is still above ``RestartConfig.above``
-(stalled, not converging) takes over the whole solver state (iterate, duals, penalty) of the feasible sample whose
-anchor is nearest to its own, and the remaining iterations pull it towards its own anchor
-from there. Its answer is then a point of the feasible set near its anchor (a local
+(stalled, not converging) takes over the whole solver state (iterate, duals, penalty) of
+the feasible sample whose anchor is nearest to its own, and the remaining iterations pull
+it towards its own anchor from there. Its answer is then a point of the feasible set near its anchor (a local
 solution of its own projection problem from another start), not a copy of the donor's.
 
 Samples at or below ``above`` keep their state, so a batch with no stalled sample, or
