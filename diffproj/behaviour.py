@@ -20,12 +20,16 @@ def constant_behaviour(speeds, offsets, num_segments: int = 4) -> np.ndarray:
     return np.concatenate([np.repeat(speeds, num_segments, 1), np.repeat(offsets, num_segments, 1)], 1)
 
 
-def default_grid(scene: Scene, batch: int, *, speed_span: float = 16.0,
-                 config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:
-    """A speed x offset grid of at most ``batch`` inputs around v_des, across the lanes.
+GRID_SAMPLERS = ("road", "published")
 
-    Speeds span v_des +- speed_span m/s (clipped at 0); offsets span the lane bounds. The
-    split keeps about 2 offsets per speed (batch 1000 -> 20 speeds x 50 offsets).
+
+def default_grid(scene: Scene, batch: int, *, speed_span: float = 16.0,
+                 config: BehaviourConfig = BehaviourConfig(), speeds: tuple[float, float] | None = None) -> np.ndarray:
+    """A speed x offset grid of at most ``batch`` inputs, offsets across the lane bounds.
+
+    Speeds span v_des +- speed_span m/s (clipped at 0; the published grid), or the interval
+    ``speeds`` (low, high) m/s when given (``road_grid``). The split keeps about 2 offsets per
+    speed (batch 1000 -> 20 speeds x 50 offsets).
     """
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
@@ -33,10 +37,27 @@ def default_grid(scene: Scene, batch: int, *, speed_span: float = 16.0,
     n_off = max(1, batch // n_speed)
     v_des = float(np.asarray(scene.v_des))
     lower, upper = (float(v) for v in np.asarray(scene.lanes))
-    speeds = np.clip(np.linspace(v_des - speed_span, v_des + speed_span, n_speed), 0.0, None)
+    low, high = (v_des - speed_span, v_des + speed_span) if speeds is None else speeds
+    speed_values = np.clip(np.linspace(low, high, n_speed), 0.0, None)
     offsets = np.linspace(lower, upper, n_off) if n_off > 1 else np.array([0.5 * (lower + upper)])
-    sv, ov = np.meshgrid(speeds, offsets, indexing="ij")
+    sv, ov = np.meshgrid(speed_values, offsets, indexing="ij")
     return constant_behaviour(sv.ravel(), ov.ravel(), config.num_segments)
+
+
+def road_grid(scene: Scene, batch: int, v_max: float, *, config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:
+    """The grid of ``default_grid`` with speeds from 0 (a stop) to ``v_max`` m/s: every speed a
+    planner may drive, so that slow queues and standing traffic have samples that follow them."""
+    return default_grid(scene, batch, config=config, speeds=(0.0, float(v_max)))
+
+
+def grid_inputs(scene: Scene, batch: int, sampler: str, v_max: float, *, speed_span: float = 16.0,
+                config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:
+    """The grid of ``sampler``: ``road`` (``road_grid``) or ``published`` (v_des +- speed_span)."""
+    if sampler not in GRID_SAMPLERS:
+        raise ValueError(f"unknown grid sampler {sampler!r}; known samplers are {list(GRID_SAMPLERS)}")
+    if sampler == "road":
+        return road_grid(scene, batch, v_max, config=config)
+    return default_grid(scene, batch, speed_span=speed_span, config=config)
 
 
 def clip_behaviour(p, lanes, v_max: float, num_segments: int):

@@ -182,23 +182,69 @@ class ProjectionConfig(ConfigMixin):
                             rho_acceleration=self.rho_acceleration * factor, rho_lane=self.rho_lane * factor)
 
 
+SELECTION_RULES = ("safe", "meta-cost")
+
+
 @dataclass(frozen=True)
 class SelectionConfig(ConfigMixin):
-    """Meta-cost and top-k selection among projected samples."""
+    """How one sample is chosen among the projected ones (``diffproj.selection``).
 
-    top_k: int = unit_field(10, "-", "keep this many lowest-residual samples")
+    ``safe``: if any sample is feasible (c_res <= ``feasible_residual``), the feasible sample of
+    lowest meta-cost; otherwise the sample whose first predicted contact with a car (the two
+    bodies' boxes, grown by ``contact_margin``) comes latest, ties broken by the lower c_res.
+    Speed never offsets a violation. ``meta-cost``: the published rule, the lowest meta-cost
+    among the ``top_k`` lowest residuals and the feasible samples."""
+
+    rule: str = unit_field("safe", "-", "'safe' (feasible first, then the latest predicted contact) or "
+                           "'meta-cost' (the published rule)")
+    top_k: int = unit_field(10, "-", "meta-cost rule: keep this many lowest-residual samples")
     speed_weight: float = unit_field(0.001, "s/m", "weight of ||xd - v_des|| in the meta-cost")
     v_des: float = unit_field(20.0, "m/s", "default desired speed when a scene gives none")
-    feasible_residual: float = unit_field(0.01, "m", "samples with c_res at most this also compete on the "
-                                              "meta-cost (0 keeps only the top-k)")
+    feasible_residual: float = unit_field(0.01, "m", "a sample with c_res at most this is feasible (it "
+                                              "competes on the meta-cost; 0 keeps only the top-k)")
+    contact_length: float = unit_field(5.0, "m", "vehicle length for the predicted-contact test (ego and cars)")
+    contact_width: float = unit_field(2.0, "m", "vehicle width for the predicted-contact test")
+    contact_margin: float = unit_field(0.25, "m", "added to each half-size of the two-vehicle box in the "
+                                       "predicted-contact test")
 
     def __post_init__(self) -> None:
         cls = type(self)
+        require(self.rule in SELECTION_RULES, cls, "rule", f"must be one of {SELECTION_RULES}, got {self.rule!r}")
         require(isinstance(self.top_k, int) and self.top_k >= 1, cls, "top_k",
                  f"must be an integer >= 1, got {self.top_k!r}")
-        for name in ("speed_weight", "v_des", "feasible_residual"):
+        for name in ("speed_weight", "v_des", "feasible_residual", "contact_margin"):
             require_finite(cls, name, getattr(self, name))
             require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
+        for name in ("contact_length", "contact_width"):
+            require_finite(cls, name, getattr(self, name))
+            require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class SafetyConfig(ConfigMixin):
+    """Safety candidates: behavioural inputs put into every batch of a planning step, whatever
+    the sampler (``diffproj.safety``): keep the current lane and follow the car ahead at its
+    speed, follow it ``slower`` m/s slower, and stop in the lane."""
+
+    candidates: bool = unit_field(True, "-", "put the safety candidates into every batch")
+    lane_width: float = unit_field(4.0, "m", "width of a lane (the lane centres are found from the lane bounds)")
+    bound_inset: float = unit_field(1.0, "m", "distance from the road edge to the lane bound of the ego centre "
+                                    "(half the ego width plus the lane margin)")
+    follow_range: float = unit_field(100.0, "m", "a car ahead within this distance in the ego's lane is followed")
+    slower: float = unit_field(3.0, "m/s", "the second candidate follows the car ahead this much slower")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        require(isinstance(self.candidates, bool), cls, "candidates", f"must be a bool, got {self.candidates!r}")
+        for name in ("lane_width", "follow_range", "slower"):
+            require_finite(cls, name, getattr(self, name))
+            require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
+        require_finite(cls, "bound_inset", self.bound_inset)
+        require(0 <= self.bound_inset < self.lane_width, cls, "bound_inset",
+                f"must be in [0, lane_width), got {self.bound_inset!r}")
+
+    #: rows a batch gives up to the candidates (follow, follow slower, stop)
+    count = 3
 
 
 @dataclass(frozen=True)
@@ -255,11 +301,12 @@ class PlannerConfig(ConfigMixin):
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     restart: RestartConfig = field(default_factory=RestartConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
         for name, kind in (("basis", BasisConfig), ("behaviour", BehaviourConfig),
                            ("projection", ProjectionConfig), ("selection", SelectionConfig),
-                           ("vehicle", VehicleConfig), ("restart", RestartConfig)):
+                           ("vehicle", VehicleConfig), ("restart", RestartConfig), ("safety", SafetyConfig)):
             require(isinstance(getattr(self, name), kind), type(self), name,
                      f"must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         require(self.basis.num_samples >= self.behaviour.num_segments, type(self), "behaviour",
@@ -269,7 +316,7 @@ class PlannerConfig(ConfigMixin):
     def from_dict(cls, values: Mapping[str, Any]) -> "PlannerConfig":
         parts = {"basis": BasisConfig, "behaviour": BehaviourConfig,
                  "projection": ProjectionConfig, "selection": SelectionConfig,
-                 "vehicle": VehicleConfig, "restart": RestartConfig}
+                 "vehicle": VehicleConfig, "restart": RestartConfig, "safety": SafetyConfig}
         unknown = sorted(set(values) - set(parts))
         if unknown:
             raise ValueError(f"PlannerConfig: unknown config key(s) {unknown}; "

@@ -65,22 +65,41 @@ class Planner(eqx.Module):
         return ProjectionSolver(self.config.projection, self.config.basis, self.config.behaviour)
 
     def plan_step(self, scene: Scene, behaviours, lam0=None, iterations: int | None = None, *,
-                  clip: bool = False, last_anchor=None) -> PlanResult:
+                  clip: bool = False, last_anchor=None, safety=None) -> PlanResult:
         """Pure planning step for behaviours (B, 2m); dtype follows ``behaviours``.
 
         ``clip`` first clips the inputs to their ranges (``behaviour.clip_behaviour``: speeds
-        to [0, v_max], offsets to the lanes). ``last_anchor`` (2n,), when given, replaces the
-        last QP anchor (a warm start: the previous plan, shifted), and its multipliers in
-        ``lam0`` (B, 2n) start from zero.
+        to [0, v_max], offsets to the lanes). ``last_anchor`` (2n,) and ``safety`` (S, 2m)
+        place the warm start and the safety candidates (``place_rows``).
         """
         behaviours = jnp.asarray(behaviours)
         scene = scene.astype(behaviours.dtype)
         xi_star = self.behaviour_anchors(scene, behaviours, clip=clip)
+        return self.plan_anchors(scene, xi_star, lam0, iterations=iterations, last_anchor=last_anchor,
+                                 safety=safety)
+
+    def place_rows(self, scene: Scene, xi_star, lam0=None, *, last_anchor=None, safety=None):
+        """(xi_star, lam0) with the fixed rows of a planning step's batch in place; the rows
+        they replace are the sampler's last ones, and their multipliers start from zero.
+
+        ``last_anchor`` (2n,), the previous plan shifted (a warm start), replaces row B - 1.
+        ``safety`` (S, 2m), the safety candidates' behavioural inputs (``safety.
+        safety_behaviours``), replace rows B - 1 - S .. B - 2 with their QP anchors; they are
+        left out when the batch has fewer than S + 2 rows."""
+        xi_star = jnp.asarray(xi_star)
+        batch = xi_star.shape[0]
+        rows = []
         if last_anchor is not None:
             xi_star = xi_star.at[-1].set(jnp.asarray(last_anchor, xi_star.dtype))
-            if lam0 is not None:
-                lam0 = jnp.asarray(lam0).at[-1].set(0.0)
-        return self.plan_anchors(scene, xi_star, lam0, iterations=iterations)
+            rows.append(batch - 1)
+        if safety is not None and batch >= jnp.shape(safety)[0] + 2:
+            count = jnp.shape(safety)[0]
+            anchors = self.behaviour_anchors(scene, jnp.asarray(safety, xi_star.dtype), clip=True)
+            xi_star = xi_star.at[batch - 1 - count:batch - 1].set(anchors)
+            rows.extend(range(batch - 1 - count, batch - 1))
+        if lam0 is not None and rows:
+            lam0 = jnp.asarray(lam0).at[jnp.asarray(rows)].set(0.0)
+        return xi_star, lam0
 
     def behaviour_anchors(self, scene: Scene, behaviours, *, clip: bool = False):
         """QP anchors xi* (B, 2n) of behaviours (B, 2m), first clipped to their ranges when
@@ -93,14 +112,16 @@ class Planner(eqx.Module):
         return self.qp.solve(behaviours, scene.ego)
 
     def plan_anchors(self, scene: Scene, xi_star, lam0=None, xi0=None,
-                     iterations: int | None = None) -> PlanResult:
+                     iterations: int | None = None, *, last_anchor=None, safety=None) -> PlanResult:
         """Project anchors xi* (B, 2n) that came from any source (the behavioural QP, a
-        goal QP, a shifted previous plan) and select one. Pure; dtype follows ``xi_star``."""
+        goal QP, a shifted previous plan), with the warm start and safety rows in place
+        (``place_rows``), and select one. Pure; dtype follows ``xi_star``."""
         xi_star = jnp.asarray(xi_star)
         scene = scene.astype(xi_star.dtype)
+        xi_star, lam0 = self.place_rows(scene, xi_star, lam0, last_anchor=last_anchor, safety=safety)
         state, restarted = self.project(scene, xi_star, lam0, xi0, iterations=iterations)
         sel = select(state.xi, state.history.total[..., -1], scene.v_des, self.config.selection,
-                     self.config.basis)
+                     self.config.basis, scene)
         return PlanResult(xi_star=xi_star, xi=state.xi, lam=state.lam, history=state.history,
                           selection=sel, restarted=restarted)
 

@@ -25,7 +25,7 @@ def test_default_grid_covers_speeds_and_lanes(easy_scene):
     assert default_grid(easy_scene, 7).shape[0] <= 7
 
 
-def test_selection_prefers_low_residual_then_speed():
+def test_meta_cost_rule_prefers_low_residual_then_speed():
     from diffproj.basis import make_basis
 
     n = 11
@@ -35,13 +35,13 @@ def test_selection_prefers_low_residual_then_speed():
     for i, v in enumerate([10.0, 19.0, 21.0, 30.0]):
         xi[i, :n] = v * ramp  # constant speed v
     residual = np.array([0.0, 0.5, 0.0, 0.0])
-    sel = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(top_k=3))
+    sel = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(rule="meta-cost", top_k=3))
     assert set(np.asarray(sel.top).tolist()) == {0, 2, 3}
     assert int(sel.index) == 2  # 19 m/s has residual 0.5 and is not in the top 3
     assert np.isinf(np.asarray(sel.cost)[1])
 
 
-def test_selection_breaks_ties_among_feasible_samples_by_meta_cost():
+def test_meta_cost_rule_breaks_ties_among_feasible_samples_by_meta_cost():
     from diffproj.basis import make_basis
 
     n = 11
@@ -51,10 +51,10 @@ def test_selection_breaks_ties_among_feasible_samples_by_meta_cost():
     for i, v in enumerate(speeds):
         xi[i, :n] = v * ramp
     residual = np.full(len(speeds), 0.005)  # all feasible: top-2 alone keeps samples 0 and 1
-    sel = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(top_k=2))
+    sel = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(rule="meta-cost", top_k=2))
     assert int(sel.index) == 4
     strict = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0),
-                    SelectionConfig(top_k=2, feasible_residual=0.0))
+                    SelectionConfig(rule="meta-cost", top_k=2, feasible_residual=0.0))
     assert int(strict.index) == 1
 
 

@@ -43,6 +43,11 @@ def _records_path(path: str | Path) -> Path:
     return path / RECORDS_NAME if path.is_dir() else path
 
 
+def records_dir(path: str | Path) -> Path:
+    """The directory that holds the records ``path`` names (a directory or its ``episodes.jsonl``)."""
+    return _records_path(path).parent
+
+
 def load_records(path: str | Path) -> list[dict[str, Any]]:
     """The episode records in ``path`` (``episodes.jsonl``, or a directory holding one).
 

@@ -29,7 +29,40 @@ COLUMNS = ("planner", "lanes", "density", "episodes", "collisions", "collision_r
            *(f"cause_{c}" for c in CAUSES), "cause_unknown",
            "traffic_crashes_without_ego_mean", "infeasible_start_steps_mean", "overlap_start_steps_mean",
            "brake_fallback_steps_mean", "collisions_after_infeasible_start", "collisions_after_brake",
+           "planned_steps", "driven_infeasible_steps", "driven_infeasible_outside_starts",
+           "driven_infeasible_with_feasible_sample",
            "plan_ms_median", "plan_ms_p95", "plan_failures", "clipped_commands", "seeds")
+
+#: m: a plan with a larger residual is known to violate a constraint (SelectionConfig.feasible_residual)
+FEASIBLE_RESIDUAL = 0.01
+
+
+def driven_steps(rs: Iterable[dict[str, Any]]) -> dict[str, int | None]:
+    """Planning steps of a group of records, the steps that drove a plan with residual above
+    ``FEASIBLE_RESIDUAL``, those outside infeasible starts, and those of them at which the batch
+    held a feasible sample (None when a record does not say: made before it was recorded)."""
+    out: dict[str, Any] = {"planned_steps": 0, "driven_infeasible_steps": 0, "driven_infeasible_outside_starts": 0,
+                           "driven_infeasible_with_feasible_sample": 0}
+    known = True
+    for r in rs:
+        infeasible = {int(e["step"]) for e in r.get("infeasible_steps", [])}
+        feasible = r.get("feasible_samples")
+        known = known and feasible is not None
+        for i, (res, choice) in enumerate(zip(r.get("residual", []), r.get("choice", []))):
+            if choice == "self":
+                continue
+            out["planned_steps"] += 1
+            if choice != "plan" or res is None or res <= FEASIBLE_RESIDUAL:
+                continue
+            out["driven_infeasible_steps"] += 1
+            if i in infeasible:
+                continue
+            out["driven_infeasible_outside_starts"] += 1
+            if feasible is not None and (feasible[i] or 0) > 0:
+                out["driven_infeasible_with_feasible_sample"] += 1
+    if not known:
+        out["driven_infeasible_with_feasible_sample"] = None
+    return out
 
 
 def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float] | tuple[None, None]:
@@ -120,6 +153,7 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             **{k: stats[k] for k in ("traffic_crashes_without_ego_mean", "infeasible_start_steps_mean",
                                      "overlap_start_steps_mean", "brake_fallback_steps_mean",
                                      "collisions_after_infeasible_start", "collisions_after_brake")},
+            **driven_steps(rs),
             "plan_ms_median": float(np.median(times)) if times.size else None,
             "plan_ms_p95": float(np.percentile(times, 95)) if times.size else None,
             "plan_failures": sum(int(r.get("plan_failures", 0)) for r in rs),
@@ -155,7 +189,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     """Plain-text table: rates as count/episodes, % and Wilson 95 % interval; speed as the
     collision-free mean with its 95 % t-interval and the number of those episodes."""
     head = (f"{'planner':16s} {'lanes':>5s} {'density':>7s} {'collision [95% CI]':>22s} {'off-road [95% CI]':>22s} "
-            f"{'speed m/s [95% CI] (n)':>26s} {'plan ms med':>11s} {'p95':>7s} {'seeds':>7s}  causes")
+            f"{'speed m/s [95% CI] (n)':>26s} {'drove c_res>0.01':>16s} {'plan ms med':>11s} {'p95':>7s} "
+            f"{'seeds':>7s}  causes")
     lines = [head]
     for r in rows:
         med = "-" if r["plan_ms_median"] is None else f"{r['plan_ms_median']:.1f}"
@@ -163,8 +198,10 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         collision = format_rate(r["collisions"], r["episodes"], r["collision_ci_low"], r["collision_ci_high"])
         off_road = format_rate(r["off_road_episodes"], r["episodes"], r["off_road_ci_low"], r["off_road_ci_high"])
         speed = format_speed(r["mean_speed"], r["speed_ci_low"], r["speed_ci_high"], r["speed_episodes"])
+        steps = r.get("planned_steps") or 0
+        drove = f"{100.0 * r['driven_infeasible_steps'] / steps:.1f}%" if steps else "-"
         lines.append(f"{r['planner']:16s} {r['lanes']:5d} {r['density']:7.2f} {collision:>22s} {off_road:>22s} "
-                     f"{speed:>26s} {med:>11s} {p95:>7s} {r['seeds']:>7s}  {format_causes(r)}")
+                     f"{speed:>26s} {drove:>16s} {med:>11s} {p95:>7s} {r['seeds']:>7s}  {format_causes(r)}")
     return "\n".join(lines)
 
 

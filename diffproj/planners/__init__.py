@@ -13,14 +13,16 @@ PLANNER_NAMES = ("grid", "batch", "mppi") + LEARNED_NAMES + ("cem", "idm")
 
 
 def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iterations: int = 10,
-                 dtype: str = "float32", model=None) -> MotionPlanner:
+                 dtype: str = "float32", model=None, sampler: str = "road") -> MotionPlanner:
     """The planner called ``name`` on the command line. The learned ones need ``model``, a
     loaded network (``planners.learned.LearnedModel``; ``diffproj.learn.weights.
-    load_planner_model(name)`` reads the shipped CPU-preset weights or a given file)."""
+    load_planner_model(name)`` reads the shipped CPU-preset weights or a given file).
+    ``sampler`` picks the grid of ``grid``, ``batch`` and ``cem``: ``road`` (speeds 0 to v_max)
+    or ``published``."""
     if name == "grid":
-        return GridPlanner(config, batch, dtype=dtype)
+        return GridPlanner(config, batch, dtype=dtype, grid=GridConfig(sampler=sampler))
     if name == "batch":
-        return BatchMPCPlanner(config, batch, dtype=dtype)
+        return BatchMPCPlanner(config, batch, dtype=dtype, batch_mpc=BatchMPCConfig(sampler=sampler))
     if name == "mppi":
         return MPPIPlanner(config, batch, dtype=dtype, mppi=MPPIConfig(iterations=mppi_iterations))
     if name in LEARNED_NAMES:
@@ -34,7 +36,7 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
     if name == "cem":
         from .cem import CEMPlanner
 
-        return CEMPlanner(config, batch, dtype=dtype)
+        return CEMPlanner(config, batch, dtype=dtype, sampler=sampler)
     if name == "idm":
         from .idm import IDMPlanner
 

@@ -15,8 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import PlannerConfig
+from ..config import PlannerConfig, SafetyConfig
 from ..planner import Planner
+from ..safety import SAFETY_KINDS, safety_behaviours
 from ..scene import Scene, validate_scene
 from .warm_start import shift_plan
 
@@ -70,7 +71,8 @@ class MotionPlanner(abc.ABC):
 
         scene = make_scene(lanes=(-1.0, 13.0), ego=(10.0, 0.0, 0.0, 0.0), obstacles=[(30.0, 0.0, 10.0, 0.0)],
                            max_obstacles=self.config.projection.max_obstacles)
-        self.plan(scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
+        for step in range(2):  # the first step, and one with the previous plan to warm start from
+            self.plan(scene, StepContext(step=step, dt=0.2, displacement=np.array([2.0, 0.0]) * step))
         self.reset(self.seed)
 
     def describe(self) -> dict[str, Any]:
@@ -80,18 +82,13 @@ class MotionPlanner(abc.ABC):
 
 
 @eqx.filter_jit
-def _plan_anchors_jit(planner: Planner, scene: Scene, xi_star, lam0, xi0):
-    return planner.plan_anchors(scene, xi_star, lam0, xi0)
-
-
-@eqx.filter_jit
-def _plan_behaviour_jit(planner: Planner, scene: Scene, p, last, use_last, lam0):
-    """One planning step from behavioural inputs p (B, 2m): the QP, then (with ``use_last``)
-    the batch's last anchor replaced by ``last`` (2n,), then ``plan_anchors``; one jit, so
-    the step makes a single transfer to the host."""
-    xi_star = planner.qp.solve(p, scene.ego)
-    xi_star = xi_star.at[-1].set(jnp.where(use_last, last, xi_star[-1]))
-    return planner.plan_anchors(scene, xi_star, lam0, None)
+def _plan_jit(planner: Planner, scene: Scene, inputs, lam0, last, safety, from_behaviour: bool):
+    """One planning step in one jit, so it makes a single transfer to the host: from
+    behavioural inputs (their QP runs here) or from anchors, with the warm start ``last``
+    (2n,) and the safety candidates ``safety`` (S, 2m) in place (``Planner.place_rows``)."""
+    if from_behaviour:
+        return planner.plan_step(scene, inputs, lam0, last_anchor=last, safety=safety)
+    return planner.plan_anchors(scene, inputs, lam0, last_anchor=last, safety=safety)
 
 
 class ProjectionPlanner(MotionPlanner):
@@ -132,31 +129,26 @@ class ProjectionPlanner(MotionPlanner):
         """The scene's arrays in the planner's dtype."""
         return Scene(*(np.asarray(a, self.dtype) for a in scene))
 
+    def safety_inputs(self, scene: Scene) -> np.ndarray | None:
+        """(S, 2m) float64 the safety candidates' behavioural inputs for this step
+        (``safety.safety_behaviours``), or None when they are off or the batch is too small."""
+        if not self.config.safety.candidates or self.batch < SafetyConfig.count + 2:
+            return None
+        return safety_behaviours(scene, self.config.safety, self.config.behaviour)
+
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
         validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
         proposal = self.anchors(scene, context)
-        # behavioural inputs: their QP runs inside the step's jit (_plan_behaviour_jit)
+        # behavioural inputs: their QP runs inside the step's jit
         from_behaviour = proposal.behaviour is not None
         inputs = np.array(proposal.behaviour if from_behaviour else proposal.xi_star, dtype=np.float64)
         lam0 = None if proposal.lam0 is None else np.array(proposal.lam0, dtype=np.float64)
         last = self.warm_anchor(scene, context, inputs.shape[0])
-        if last is not None:
-            if not from_behaviour:
-                inputs[-1] = last
-            if lam0 is not None:
-                lam0[-1] = 0.0
-        if (not np.all(np.isfinite(inputs)) or (lam0 is not None and not np.all(np.isfinite(lam0)))
-                or (last is not None and not np.all(np.isfinite(last)))):
+        safety = self.safety_inputs(scene)
+        if not all(np.all(np.isfinite(a)) for a in (inputs, lam0, last, safety) if a is not None):
             raise FloatingPointError(f"{self.name}: non-finite anchors, behavioural inputs or multipliers")
-        device = self.device_scene(scene), jnp.asarray(inputs, self.dtype)
-        lam0 = None if lam0 is None else jnp.asarray(lam0, self.dtype)
-        if from_behaviour:
-            n2 = 2 * self.config.basis.num_coefficients
-            result = _plan_behaviour_jit(self.planner, *device,
-                                         jnp.asarray(np.zeros(n2) if last is None else last, self.dtype),
-                                         jnp.asarray(last is not None), lam0)
-        else:
-            result = _plan_anchors_jit(self.planner, *device, lam0, None)
+        device = (None if a is None else jnp.asarray(a, self.dtype) for a in (inputs, lam0, last, safety))
+        result = _plan_jit(self.planner, self.device_scene(scene), *device, from_behaviour)
         return self.output(jax.device_get(result))
 
     def output(self, result) -> PlanOutput:
@@ -166,10 +158,25 @@ class ProjectionPlanner(MotionPlanner):
             raise FloatingPointError(f"{self.name}: the projection produced non-finite values")
         index = int(result.selection.index)
         chosen = xi[index]
-        self._previous = chosen
         total = np.asarray(result.history.total)[:, -1]
+        kind = self.sample_kind(index, total.shape[0])
+        self._previous = chosen
+        feasible = int(np.sum(total <= self.config.selection.feasible_residual))
         return PlanOutput(xi=chosen, candidates=xi, residual=float(total[index]),
-                          info={"index": index, "residual_median": float(np.median(total))})
+                          info={"index": index, "residual_median": float(np.median(total)),
+                                "best_residual": float(np.min(total)), "feasible": feasible,
+                                "batch": int(total.shape[0]), "kind": kind})
+
+    def sample_kind(self, index: int, batch: int) -> str:
+        """What row ``index`` of a batch of ``batch`` is (called before the step's choice is
+        kept): ``warm`` (the shifted previous plan), ``safety-follow``, ``safety-slower``,
+        ``safety-stop`` (``Planner.place_rows``) or ``sampler`` (the planner's own samples)."""
+        if self.warm_start and self._previous is not None and batch > 1 and index == batch - 1:
+            return "warm"
+        count = SafetyConfig.count
+        if self.config.safety.candidates and batch >= count + 2 and batch - 1 - count <= index < batch - 1:
+            return SAFETY_KINDS[index - (batch - 1 - count)]
+        return "sampler"
 
     def describe(self) -> dict[str, Any]:
         return super().describe() | {"warm_start": self.warm_start}

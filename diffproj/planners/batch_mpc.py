@@ -19,6 +19,7 @@ import numpy as np
 
 from .._linalg import equality_qp_maps
 from ..basis import make_basis
+from ..behaviour import GRID_SAMPLERS
 from ..config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig, ConfigMixin, unit_field
 from ..qp import axis_cost, segment_matrix
 from ..scene import Scene
@@ -59,11 +60,15 @@ def goal_anchors(speeds, positions, ego, basis_config: BasisConfig = BasisConfig
 
 
 def goal_grid(v_des: float, lower: float, upper: float, batch: int, *, speed_span: float = 12.0,
-              projection: ProjectionConfig = ProjectionConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """Terminal (speeds, positions), each (B,), B <= batch, keeping the published 25 : 40 split."""
+              projection: ProjectionConfig = ProjectionConfig(), sampler: str = "published") -> tuple[np.ndarray, np.ndarray]:
+    """Terminal (speeds, positions), each (B,), B <= batch, keeping the published 25 : 40 split.
+    Speeds span v_des +- speed_span (``published``) or 0 to v_max (``road``)."""
+    if sampler not in GRID_SAMPLERS:
+        raise ValueError(f"unknown goal sampler {sampler!r}; known samplers are {list(GRID_SAMPLERS)}")
     n_speed = max(1, min(batch, int(round(math.sqrt(batch * 25.0 / 40.0)))))
     n_pos = max(1, batch // n_speed)
-    speeds = np.clip(np.linspace(v_des - speed_span, v_des + speed_span, n_speed), 0.0, projection.v_max)
+    low, high = (v_des - speed_span, v_des + speed_span) if sampler == "published" else (0.0, projection.v_max)
+    speeds = np.clip(np.linspace(low, high, n_speed), 0.0, projection.v_max)
     positions = np.linspace(lower, upper, n_pos) if n_pos > 1 else np.array([0.5 * (lower + upper)])
     sv, pv = np.meshgrid(speeds, positions, indexing="ij")
     return sv.ravel(), pv.ravel()
@@ -71,7 +76,8 @@ def goal_grid(v_des: float, lower: float, upper: float, batch: int, *, speed_spa
 
 @dataclass(frozen=True)
 class BatchMPCConfig(ConfigMixin):
-    speed_span: float = unit_field(12.0, "m/s", "terminal speeds span v_des +- this")
+    sampler: str = unit_field("road", "-", "'road': terminal speeds 0 to v_max; 'published': v_des +- speed_span")
+    speed_span: float = unit_field(12.0, "m/s", "the published terminal speeds span v_des +- this")
     warm_start: bool = unit_field(True, "-", "replace one sample by the shifted previous plan")
 
 
@@ -87,8 +93,9 @@ class BatchMPCPlanner(ProjectionPlanner):
     def anchors(self, scene: Scene, context: StepContext) -> Proposal:
         lower, upper = (float(v) for v in np.asarray(scene.lanes))
         speeds, positions = goal_grid(float(np.asarray(scene.v_des)), lower, upper, self.batch,
-                                      speed_span=self.speed_span, projection=self.config.projection)
+                                      speed_span=self.speed_span, projection=self.config.projection,
+                                      sampler=self.batch_mpc.sampler)
         return Proposal(goal_anchors(speeds, positions, scene.ego, self.config.basis, self.config.behaviour))
 
     def describe(self) -> dict[str, Any]:
-        return super().describe() | {"speed_span_mps": self.speed_span}
+        return super().describe() | {"sampler": self.batch_mpc.sampler, "speed_span_mps": self.speed_span}

@@ -60,12 +60,14 @@ def _key(seed_step):
 
 
 @eqx.filter_jit
-def _learned_step(planner: Planner, sample, network, obs, seed_step, scene: Scene, last_anchor, batch: int, std):
+def _learned_step(planner: Planner, sample, network, obs, seed_step, scene: Scene, last_anchor, safety,
+                  batch: int, std):
     """(PlanResult, anchors and multipliers finite) of one step, all on the device: samples
-    (p, lam) from the network, clips p, solves the QP, projects and selects. dtype: the scene's."""
+    (p, lam) from the network, clips p, solves the QP, puts the warm start and the safety
+    candidates in place, projects and selects. dtype: the scene's."""
     dtype = scene.ego.dtype
     p, lam = sample(network, obs, _key(seed_step), batch, std, dtype)
-    result = planner.plan_step(scene, p, lam, clip=True, last_anchor=last_anchor)
+    result = planner.plan_step(scene, p, lam, clip=True, last_anchor=last_anchor, safety=safety)
     return result, jnp.all(jnp.isfinite(result.xi_star)) & jnp.all(jnp.isfinite(lam))
 
 
@@ -112,9 +114,11 @@ class _LearnedPlanner(ProjectionPlanner):
         validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
         obs, seed_step = self._inputs(scene, context)
         last = self.warm_anchor(scene, context, self.batch)
+        safety = self.safety_inputs(scene)
+        last, safety = (None if a is None else jnp.asarray(a, self.dtype) for a in (last, safety))
         result, finite = jax.device_get(_learned_step(
             self.planner, self._sample, self.model, obs, seed_step, self.device_scene(scene),
-            None if last is None else jnp.asarray(last, self.dtype), self.batch, self._std()))
+            last, safety, self.batch, self._std()))
         if not finite:
             raise FloatingPointError(f"{self.name}: non-finite anchors or multipliers")
         return self.output(result)

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from ..config import ProjectionConfig, ConfigMixin, unit_field, require_finite, require
 
 TRAFFIC_KINDS = ("protocol", "upstream")
+RANKINGS = ("approach", "distance")
+PREDICTIONS = ("constant-velocity", "lane-following", "braking", "braking-lane")
 
 
 @dataclass(frozen=True)
@@ -42,11 +44,31 @@ class SimConfig(ConfigMixin):
                                             "before fitting the collision ellipse")
     lane_margin: float = unit_field(0.0, "m", "extra distance kept from the road edges")
     off_road_tolerance: float = unit_field(0.1, "m", "a centre this far beyond the lane bounds is off-road")
+    longitudinal_margin: float = unit_field(0.0, "m", "added to the length half-size only before fitting the "
+                                            "collision ellipse (a longer gap to the cars ahead and behind; "
+                                            "the ellipse's width, and so the neighbouring lanes, unchanged)")
+    obstacle_ranking: str = unit_field("approach", "-", "which cars fill the obstacle slots: 'approach' (least "
+                                       "distance over the next ranking_horizon s) or 'distance' (distance now, "
+                                       "the published code)")
+    ranking_horizon: float = unit_field(4.0, "s", "look-ahead of the 'approach' ranking")
+    prediction: str = unit_field("constant-velocity", "-", "how the planners predict the other cars: "
+                                 "'constant-velocity', 'lane-following' (no lateral velocity), 'braking' (a "
+                                 "braking car at its mean velocity over braking_horizon) or 'braking-lane' (both)")
+    braking_threshold: float = unit_field(0.5, "m/s^2", "deceleration above which a car counts as braking")
+    braking_horizon: float = unit_field(2.0, "s", "the 'braking' prediction matches the braking car's position "
+                                        "this far ahead")
 
     def __post_init__(self) -> None:
         cls = type(self)
         require(self.traffic in TRAFFIC_KINDS, cls, "traffic",
                  f"must be one of {TRAFFIC_KINDS}, got {self.traffic!r}")
+        require(self.obstacle_ranking in RANKINGS, cls, "obstacle_ranking",
+                f"must be one of {RANKINGS}, got {self.obstacle_ranking!r}")
+        require(self.prediction in PREDICTIONS, cls, "prediction",
+                f"must be one of {PREDICTIONS}, got {self.prediction!r}")
+        for name in ("ranking_horizon", "braking_horizon"):
+            require_finite(cls, name, getattr(self, name))
+            require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
         for name, lo in (("lanes", 1), ("vehicles_count", 0), ("simulation_frequency", 1),
                          ("policy_frequency", 1)):
             value = getattr(self, name)
@@ -61,7 +83,7 @@ class SimConfig(ConfigMixin):
         require(isinstance(self.brake_when_safer, bool), cls, "brake_when_safer",
                  f"must be true or false, got {self.brake_when_safer!r}")
         for name in ("ego_initial_speed", "v_des", "collision_margin", "lane_margin", "off_road_tolerance",
-                     "min_spawn_gap"):
+                     "min_spawn_gap", "longitudinal_margin", "braking_threshold"):
             require_finite(cls, name, getattr(self, name))
             require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
 
@@ -76,16 +98,17 @@ class SimConfig(ConfigMixin):
         return 1.0 / self.policy_frequency
 
 
-def collision_ellipse(length: float, width: float, margin: float) -> tuple[float, float]:
+def collision_ellipse(length: float, width: float, margin: float, longitudinal: float = 0.0) -> tuple[float, float]:
     """Semi-axes (a, b) in m of the collision ellipse for two vehicles of ``length`` x ``width``.
 
     Two such boxes touch when their centres' offset lies in a box of half-sizes
     (length + margin, width + margin); the smallest-area axis-aligned ellipse containing
     that box scales both half-sizes by sqrt(2). For highway-env's 5 m x 2 m vehicles and a
     0.3 m margin this gives a = 7.50 m, b = 3.25 m: below the 4 m lane width, so a car in
-    the next lane does not block the ego's lane.
+    the next lane does not block the ego's lane. ``longitudinal`` m is added to the length
+    half-size only.
     """
-    return math.sqrt(2.0) * (length + margin), math.sqrt(2.0) * (width + margin)
+    return math.sqrt(2.0) * (length + margin + longitudinal), math.sqrt(2.0) * (width + margin)
 
 
 def vehicle_dimensions() -> tuple[float, float]:
@@ -98,7 +121,7 @@ def vehicle_dimensions() -> tuple[float, float]:
 def projection_for(sim: SimConfig, base: ProjectionConfig = ProjectionConfig(), **changes) -> ProjectionConfig:
     """The projection config used when driving: ellipse from the simulator's vehicles."""
     length, width = vehicle_dimensions()
-    a, b = collision_ellipse(length, width, sim.collision_margin)
+    a, b = collision_ellipse(length, width, sim.collision_margin, sim.longitudinal_margin)
     return base.replace(ellipse_a=a, ellipse_b=b, **changes)
 
 

@@ -22,8 +22,9 @@ from .collisions import ego_collision, traffic_crash_counts
 from .config import SimConfig
 from .control import Command, command_for_interval, road_acceleration
 from .env import make_env
-from .fallback import score_brake, score_plan
-from .observe import Observed, motion_direction, observe
+from .fallback import brake_is_safer, score_brake, score_plan
+from .forensic import StepTrace
+from .observe import Observed, Predictor, motion_direction, observe
 
 StepCallback = Callable[[Any, Observed, Any, Command], None]
 
@@ -33,6 +34,11 @@ def _fallback_command(speed: float, a_max: float, steer_max: float, dt: float) -
     accel = -min(a_max, speed / dt)
     return Command(acceleration=accel, steering=0.0, clipped=False,
                    action=np.array([accel / a_max, 0.0]))
+
+
+def _finite(value: float):
+    """A time in s for a record: rounded, or None for +inf (never)."""
+    return round(float(value), 3) if np.isfinite(value) else None
 
 
 FOLLOW_WINDOW_S = 1.0  # s: a collision this soon after an infeasible start (or a brake) "follows" it
@@ -46,15 +52,17 @@ def _overlaps_at_start(scene, proj) -> bool:
 
 
 def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: StepCallback | None = None,
-                render: bool = False) -> dict[str, Any]:
+                render: bool = False, on_reset: Callable[[Any], None] | None = None) -> dict[str, Any]:
     """Drive one episode; returns its record (plain JSON types).
 
     ``on_step(env, observed, plan, command)`` is called after each plan (for rendering; plan
     is None when the ego brakes instead, command is None for a planner that drives itself).
+    ``on_reset(env)`` is called right after the reset (scripted scenes place their cars there).
 
     At a step whose start is infeasible (``infeasibility_reasons``), the plan is compared
-    with braking straight (``fallback``) by meta-cost, and with ``sim.brake_when_safer`` the
-    cheaper one is driven; each such step is listed in ``infeasible_steps``.
+    with braking straight (``fallback.brake_is_safer``: by the selection's rule), and with
+    ``sim.brake_when_safer`` the safer one is driven; each such step is listed in
+    ``infeasible_steps``.
     """
     config: PlannerConfig = planner.config
     a_max, steer_max = config.projection.a_max, config.vehicle.steer_max
@@ -62,12 +70,19 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
     env = make_env(sim, a_max=a_max, steer_max=steer_max, render=render)
     try:
         env.reset(seed=int(seed))
+        if on_reset is not None:
+            on_reset(env)
         planner.reset(int(seed))
         base = env.unwrapped
         if self_driven:
             planner.take_over(base)
         length = float(base.vehicle.LENGTH)
         speeds, lateral, residuals, plan_ms, choices = [], [], [], [], []
+        best_residuals: list[float | None] = []
+        feasible_counts: list[int | None] = []
+        trace = StepTrace(config, sim.dt)
+        predictor = Predictor(sim, sim.dt)
+        ellipse = (config.projection.ellipse_a, config.projection.ellipse_b)
         infeasible_log: list[dict[str, Any]] = []
         infeasible_at: list[int] = []
         off_road_steps = infeasible_steps = overlap_steps = brake_steps = clipped = failures = 0
@@ -78,10 +93,11 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
         steps = sim.steps
         for k in range(steps):
             observed = observe(base, sim, max_obstacles=config.projection.max_obstacles,
-                               ego_acceleration=accel_road)
+                               ego_acceleration=accel_road, predictor=predictor, ellipse=ellipse)
             displacement = observed.ego_position - last_position
             last_position = observed.ego_position.copy()
-            infeasible = bool(infeasibility_reasons(observed.scene, config.projection))
+            reasons = infeasibility_reasons(observed.scene, config.projection)
+            infeasible = bool(reasons)
             overlap = _overlaps_at_start(observed.scene, config.projection)
             infeasible_steps += int(infeasible)
             if infeasible:
@@ -89,13 +105,14 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
             overlap_steps += int(overlap)
             speed = float(base.vehicle.speed)
             t0 = time.perf_counter()
-            plan = command = None
+            plan = command = proposal = None
             if self_driven:
                 choice = "self"
                 residuals.append(None)
             else:
                 try:
                     plan = planner.plan(observed.scene, StepContext(step=k, dt=sim.dt, displacement=displacement))
+                    proposal = plan
                     residuals.append(plan.residual)
                     choice = "plan"
                 except FloatingPointError:
@@ -103,11 +120,13 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
                     residuals.append(None)
                     choice = "failure"
                 if infeasible:
-                    entry: dict[str, Any] = {"step": k, "overlap": overlap,
-                                             "brake_cost": round(score_brake(observed.scene, config).meta_cost, 6)}
+                    brake = score_brake(observed.scene, config)
+                    entry: dict[str, Any] = {"step": k, "overlap": overlap, "brake_cost": round(brake.meta_cost, 6),
+                                             "brake_contact_s": _finite(brake.contact)}
                     if plan is not None:
-                        entry["plan_cost"] = round(score_plan(plan.xi, observed.scene, config).meta_cost, 6)
-                        if sim.brake_when_safer and entry["brake_cost"] < entry["plan_cost"]:
+                        mine = score_plan(plan.xi, observed.scene, config)
+                        entry |= {"plan_cost": round(mine.meta_cost, 6), "plan_contact_s": _finite(mine.contact)}
+                        if sim.brake_when_safer and brake_is_safer(brake, mine, config):
                             plan, choice = None, "brake"
                     entry["choice"] = choice
                     infeasible_log.append(entry)
@@ -120,6 +139,11 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
                 brake_steps += int(choice == "brake")
             choices.append(choice)
             plan_ms.append(1000.0 * (time.perf_counter() - t0))
+            proposed = plan if plan is not None else proposal
+            info = {} if proposed is None else (proposed.info or {})
+            best_residuals.append(None if info.get("best_residual") is None else float(f"{info['best_residual']:.6g}"))
+            feasible_counts.append(info.get("feasible"))
+            trace.add(k, observed, proposed, choice, reasons, speed)
             if on_step is not None:
                 on_step(env, observed, plan, command)
             if command is not None:
@@ -182,6 +206,9 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
             "speed": [round(v, 6) for v in speeds],
             "lateral": [round(v, 6) for v in lateral],
             "residual": [None if r is None else float(f"{r:.6g}") for r in residuals],
+            "best_residual": best_residuals,
+            "feasible_samples": feasible_counts,
+            "forensic": trace.dump() if collided else None,
             "timing": {"plan_ms": [round(v, 3) for v in plan_ms]},
         }
     finally:

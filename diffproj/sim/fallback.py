@@ -1,4 +1,4 @@
-"""Infeasible starts: plan or brake straight, whichever the meta-cost calls safer.
+"""Infeasible starts: plan or brake straight, whichever the selection's rule calls safer.
 
 When a neighbour is already inside the ego's collision ellipse at t = 0 (or another
 constraint is violated at the pinned start), no trajectory has zero residual. The projection
@@ -8,13 +8,16 @@ at a_max to a stop. Both are scored with the selection's meta-cost
     c_m = c_res + speed_weight * ||xd - v_des||,
 
 c_res evaluated exactly as the projection does (``ProjectionSolver._violation``: the norms of
-the obstacle, speed, acceleration and lane residuals over the horizon's samples), and the
-lower one is driven. NumPy only, so it costs well under a millisecond per step.
+the obstacle, speed, acceleration and lane residuals over the horizon's samples), and with the
+first predicted contact with a car and the near clearance (``safety.danger``). Under the ``safe``
+rule the later contact wins (``brake_is_safer``, the order of ``selection.select``); under
+``meta-cost`` the lower meta-cost. NumPy only, so it costs well under a millisecond per step.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -23,6 +26,7 @@ from ..basis import evaluate_axes
 from ..basis import make_basis as _make_basis
 from ..config import PlannerConfig
 from ..obstacles import predict_obstacles
+from ..safety import danger
 
 make_basis = functools.lru_cache(maxsize=8)(_make_basis)
 
@@ -30,6 +34,22 @@ make_basis = functools.lru_cache(maxsize=8)(_make_basis)
 class Scored(NamedTuple):
     residual: float  # c_res, m (norm over the horizon's samples)
     meta_cost: float  # c_res + speed_weight * ||xd - v_des||
+    contact: float = math.inf  # s: first predicted contact with a car (``safety.danger``)
+    near_clearance: float = math.inf  # m: least clearance to the cars over the first 2 s
+
+
+def brake_is_safer(brake: Scored, plan: Scored, config: PlannerConfig) -> bool:
+    """Whether braking straight beats the plan, by the selection's rule (``selection.select``):
+    ``safe`` prefers the later first predicted contact; at equal ones, the lower residual when
+    neither makes contact, else the larger near clearance, then the lower residual.
+    ``meta-cost``: the lower meta-cost."""
+    if config.selection.rule != "safe":
+        return brake.meta_cost < plan.meta_cost
+    if brake.contact != plan.contact:
+        return brake.contact > plan.contact
+    if math.isfinite(brake.contact) and brake.near_clearance != plan.near_clearance:
+        return brake.near_clearance > plan.near_clearance
+    return brake.residual < plan.residual
 
 
 def residual_norms(pos, vel, acc, scene, proj, t) -> tuple[float, float, float, float]:
@@ -57,7 +77,9 @@ def _score(pos, vel, acc, scene, config: PlannerConfig, t) -> Scored:
     residual = float(sum(residual_norms(pos, vel, acc, scene, config.projection, t)))
     v_des = float(np.asarray(scene.v_des))
     cost = residual + config.selection.speed_weight * float(np.sqrt(np.sum((vel[0] - v_des) ** 2)))
-    return Scored(residual=residual, meta_cost=cost)
+    contact, near = danger(pos[0], pos[1], np.asarray(t, dtype=np.float64),
+                           np.asarray(scene.obstacles, dtype=np.float64), np.asarray(scene.mask), config.selection)
+    return Scored(residual=residual, meta_cost=cost, contact=float(contact), near_clearance=float(near))
 
 
 def score_plan(xi, scene, config: PlannerConfig) -> Scored:

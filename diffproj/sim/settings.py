@@ -12,13 +12,25 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from ..config import PlannerConfig
-from .config import Preset, SimConfig, projection_for
+from ..config import PlannerConfig, SafetyConfig, SelectionConfig
+from .config import Preset, SimConfig, projection_for, vehicle_dimensions
+
+
+STEPS = ("safe", "published")
+
+#: what ``--step published`` changes in the simulation settings: the published code's obstacle
+#: slots (the nearest cars now), constant-velocity prediction and the unpadded ellipse
+PUBLISHED_SIM = {"obstacle_ranking": "distance", "prediction": "constant-velocity", "longitudinal_margin": 0.0}
 
 
 @dataclass(frozen=True)
 class BenchSettings:
-    """What defines a benchmark run's results (stored in ``run.json``)."""
+    """What defines a benchmark run's results (stored in ``run.json``).
+
+    ``step``: ``safe`` (the default) is the planning step with the safety candidates, the safe
+    selection rule and the road-wide samplers; ``published`` is the published code's step (its
+    samplers, the meta-cost rule, no safety candidates, ``PUBLISHED_SIM``). ``sim_changes``:
+    (field, value) pairs that override ``SimConfig`` fields after the step's."""
 
     preset: Preset
     traffic: str = "protocol"
@@ -26,11 +38,22 @@ class BenchSettings:
     iterations: int | None = None
     duration: float | None = None  # s; None: the preset's
     dtype: str = "float32"
+    step: str = "safe"
+    sim_changes: tuple = ()
+
+    def __post_init__(self) -> None:
+        if self.step not in STEPS:
+            raise ValueError(f"BenchSettings.step: must be one of {STEPS}, got {self.step!r}")
+        object.__setattr__(self, "sim_changes", tuple(tuple(kv) for kv in self.sim_changes))
+        self.preset.sim.replace(**dict(self.sim_changes))  # unknown fields and bad values fail here
 
     def sim(self, lanes: int, density: float) -> SimConfig:
         changes: dict[str, Any] = {"lanes": int(lanes), "vehicles_density": float(density), "traffic": self.traffic}
         if self.duration is not None:
             changes["duration"] = float(self.duration)
+        if self.step == "published":
+            changes |= PUBLISHED_SIM
+        changes |= dict(self.sim_changes)
         return self.preset.sim.replace(**changes)
 
     @property
@@ -43,7 +66,8 @@ class BenchSettings:
 
     def to_dict(self) -> dict[str, Any]:
         return {"preset": self.preset.to_dict(), "traffic": self.traffic, "batch": self.planner_batch,
-                "iterations": self.planner_iterations, "duration": self.duration, "dtype": self.dtype}
+                "iterations": self.planner_iterations, "duration": self.duration, "dtype": self.dtype,
+                "step": self.step, "sim_changes": [list(kv) for kv in self.sim_changes]}
 
     def fingerprint(self) -> str:
         text = json.dumps(self.to_dict(), sort_keys=True)
@@ -52,9 +76,23 @@ class BenchSettings:
 
 def planner_config(settings: BenchSettings, lanes: int, density: float, *, history: bool = True) -> PlannerConfig:
     """The planners' configuration on a road of ``lanes`` lanes at ``density``: the projection
-    sized for that road's vehicles and the settings' iterations, and the road's v_des.
-    ``history=False`` is planner mode (only the final iterate's violation; driving), True
-    keeps every iterate's (training sums them)."""
+    sized for that road's vehicles and the settings' iterations, the road's v_des, the
+    predicted-contact box of its vehicles, and the settings' step (``safe``: the safety
+    candidates and the safe selection rule; ``published``: neither). ``history=False`` is
+    planner mode (only the final iterate's violation; driving), True keeps every iterate's
+    (training sums them)."""
     sim = settings.sim(lanes, density)
+    length, width = vehicle_dimensions()
+    safe = settings.step == "safe"
+    selection = SelectionConfig(v_des=sim.v_des, rule="safe" if safe else "meta-cost",
+                                contact_length=length, contact_width=width)
+    safety = SafetyConfig(candidates=safe, lane_width=lane_width(), bound_inset=0.5 * width + sim.lane_margin)
     return PlannerConfig(projection=projection_for(sim, iterations=settings.planner_iterations, history=history),
-                         selection=PlannerConfig().selection.replace(v_des=sim.v_des))
+                         selection=selection, safety=safety)
+
+
+def lane_width() -> float:
+    """Width of highway-env's straight lanes in m, read from the installed package."""
+    from highway_env.road.lane import StraightLane
+
+    return float(StraightLane.DEFAULT_WIDTH)
