@@ -22,11 +22,19 @@ RAY_MISSING = ("--ray needs the optional Ray dependency, which is not installed:
                "pip install 'diffproj[ray]' (or pip install 'ray[default]>=2.60,<2.61')")
 
 
+class RayUnavailableError(RuntimeError):
+    """--ray cannot be used: Ray is not installed, or the cluster cannot be reached (bad input: exit 2)."""
+
+
+class TaskLostError(RuntimeError):
+    """A Ray task whose worker died more often than --max-retries allows."""
+
+
 def require_ray():
     try:
         import ray
     except ImportError:
-        raise RuntimeError(RAY_MISSING) from None
+        raise RayUnavailableError(RAY_MISSING) from None
     return ray
 
 
@@ -38,10 +46,14 @@ def connect(address: str, *, num_cpus: int | None = None):
         return ray
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                               "configure_logging": False}
-    if address == "local":
-        ray.init(num_cpus=num_cpus, **kwargs)
-    else:
-        ray.init(address=address, **kwargs)
+    try:
+        if address == "local":
+            ray.init(num_cpus=num_cpus, **kwargs)
+        else:
+            ray.init(address=address, **kwargs)
+    except (ConnectionError, ValueError, TimeoutError) as exc:
+        raise RayUnavailableError(f"--ray {address!r}: cannot connect to a Ray cluster there "
+                                  f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
     return ray
 
 
@@ -78,7 +90,7 @@ def ray_imap(fn: Callable, items: Sequence[tuple], address: str, *, max_retries:
                     pending[remote.remote(*item)] = (item, attempt + 1)
                     continue
                 if _system_failure(ray, exc):
-                    raise RuntimeError(f"task {item} failed {attempt + 1} times (worker lost); giving up") from exc
+                    raise TaskLostError(f"task {item} failed {attempt + 1} times (worker lost); giving up") from exc
                 raise cause
             yield item, result
     finally:

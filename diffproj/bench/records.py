@@ -7,11 +7,14 @@ and fsynced, so an interrupted run loses at most the episode in flight. A torn l
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import sys
 from pathlib import Path
 from typing import Any, Iterable
+
+from ..io import ResultsWriteError
 
 
 class RecordFileError(ValueError):
@@ -55,18 +58,24 @@ def read_records(path: str | Path, *, repair: bool = False) -> list[dict[str, An
 
 
 def append_record(path: str | Path, record: dict[str, Any]) -> None:
-    """Append one record as a line (one write call, then fsync)."""
+    """Append one record as a line (one write call, then fsync). A failed write (a full
+    disk) raises ``ResultsWriteError`` naming the file; a partial line it leaves is the torn
+    last line that the next run cuts off."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     line = (json.dumps(record, allow_nan=False, sort_keys=True) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        written = os.write(fd, line)
-        if written != len(line):  # pragma: no cover - regular files write fully
-            raise OSError(f"short write to {path}")
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            written = os.write(fd, line)
+            if written != len(line):
+                raise OSError(errno.ENOSPC, f"short write ({written} of {len(line)} bytes)")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        raise ResultsWriteError(f"{path}: appending a record failed: {exc.strerror or exc}; the records "
+                                "before it are kept") from None
 
 
 def without_timing(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
