@@ -2,9 +2,17 @@
 
 Episode i of a run with ``--seed S`` resets highway-env with seed S + i, for every planner,
 so all planners meet the same traffic configurations. Records go to ``DIR/episodes.jsonl``
-as each episode ends (``records.append_record``); ``DIR/run.json`` holds the settings, and a
-re-run with the same settings skips the episodes already recorded. Summaries are rewritten
-atomically after every episode.
+as each episode ends (``records.append_record``); ``DIR/run.json`` holds the settings and the
+seeds recorded so far, and a re-run with the same settings skips the episodes already
+recorded.
+
+A directory holds one run's results, never a mix and never the same episode twice:
+  * a run holds ``DIR/.lock`` (``io.RunLock``) while it works, so a second run into the same
+    directory stops at once, naming the holder;
+  * a record whose settings id is not run.json's, records without a run.json, and a record
+    whose seed lies outside run.json's seed range are refused (``RunDirectoryError``);
+  * the summaries are rebuilt from the records on every run, before and after each
+    episode, so a damaged summary file is replaced.
 """
 
 from __future__ import annotations
@@ -14,7 +22,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
-from ..io import atomic_write_json
+from ..io import OutputPathError, RunLock, atomic_write_json, run_directory
 from ..jobs import pending, run_jobs
 from ..sim.settings import BenchSettings, planner_config
 from .records import append_record, read_records
@@ -49,7 +57,8 @@ def build_planner(name: str, settings: BenchSettings, lanes: int, density: float
 
         model = load_planner_model(name)
     planner = make_planner(name, planner_config(settings, lanes, density, history=False), settings.planner_batch,
-                           mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model)
+                           mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model,
+                           sampler="published" if settings.step == "published" else "road")
     planner.warm_up()  # compile now, so that planning times are not dominated by it
     return planner
 
@@ -65,18 +74,70 @@ def run_job(job: Job, settings: BenchSettings, planner=None) -> dict[str, Any]:
             "planner_settings": planner.describe()} | record
 
 
-def check_run_file(out: Path, settings: BenchSettings) -> None:
-    """Write ``run.json``, or refuse when ``out`` holds results made with other settings."""
+class RunDirectoryError(ValueError):
+    """A bench directory whose contents cannot belong to this run (one line naming the file)."""
+
+
+def _read_run_file(run_file: Path) -> dict[str, Any]:
+    try:
+        theirs = json.loads(run_file.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise RunDirectoryError(f"{run_file} is not valid JSON ({exc}); it should hold the settings of the "
+                                f"results in {run_file.parent}: restore it, or use another --out") from None
+    except OSError as exc:
+        raise RunDirectoryError(f"{run_file} cannot be read ({exc.strerror})") from None
+    seeds = theirs.get("seeds") if isinstance(theirs, dict) else None
+    if not isinstance(theirs, dict) or not isinstance(theirs.get("settings_id"), str) or not (
+            seeds is None or (isinstance(seeds, list) and len(seeds) == 2
+                              and all(isinstance(v, int) and not isinstance(v, bool) for v in seeds))):
+        raise RunDirectoryError(f"{run_file} is not a diffproj bench run file (expected an object with "
+                                "'settings_id' and 'seeds' [first, last]): restore it, or use another --out")
+    return theirs
+
+
+def check_run_file(out: Path, settings: BenchSettings, seeds: Sequence[int] = (),
+                   records: Sequence[dict[str, Any]] = ()) -> tuple[int, int] | None:
+    """Check ``out/run.json`` and the ``records`` already in ``out`` against this run, then
+    write run.json with the seed range widened to ``seeds``. Returns the new seed range.
+
+    Refused (``RunDirectoryError``, one line): a run.json of other settings; records without
+    a run.json; a record of other settings than run.json's, or outside its seed range."""
     run_file = out / "run.json"
     mine = settings.to_dict() | {"settings_id": settings.fingerprint()}
+    path = out / "episodes.jsonl"
     if run_file.exists():
-        theirs = json.loads(run_file.read_text())
-        if theirs.get("settings_id") != mine["settings_id"]:
-            raise ValueError(f"{out} holds results made with other settings (preset/batch/iterations/"
-                             f"traffic/duration/dtype): {json.dumps(theirs, sort_keys=True)}; "
-                             "use another --out directory")
-        return
-    atomic_write_json(run_file, mine)
+        theirs = _read_run_file(run_file)
+        if theirs["settings_id"] != mine["settings_id"]:
+            raise RunDirectoryError(
+                f"{out} holds results made with other settings (preset/batch/iterations/traffic/duration/dtype; "
+                f"settings id {theirs['settings_id']}, this run's {mine['settings_id']}): "
+                f"{json.dumps({k: v for k, v in theirs.items() if k != 'seeds'}, sort_keys=True)}; "
+                "use another --out directory")
+        known = theirs.get("seeds")
+    elif records:
+        raise RunDirectoryError(f"{path} holds {len(records)} record(s) but {run_file} is missing, so their "
+                                "settings cannot be checked: restore run.json, or use another --out")
+    else:
+        theirs, known = None, None
+    for i, record in enumerate(records):
+        where = f"{path}: record {i + 1}"
+        missing = [k for k in ("planner", "lanes", "density", "seed") if k not in record]
+        if not missing and (not isinstance(record["seed"], int) or isinstance(record["seed"], bool)):
+            missing = ["seed (an integer)"]
+        if missing:
+            raise RunDirectoryError(f"{where} lacks field(s) {missing}: not a diffproj bench record")
+        if record.get("settings_id") != mine["settings_id"]:
+            raise RunDirectoryError(f"{where} ({record['planner']}, seed {record['seed']}) was made with settings "
+                                    f"id {record.get('settings_id')}, not {mine['settings_id']} of {run_file}: "
+                                    "the file mixes runs; use another --out")
+        if known is not None and not known[0] <= int(record["seed"]) <= known[1]:
+            raise RunDirectoryError(f"{where} ({record['planner']}) has seed {record['seed']}, outside the seeds "
+                                    f"{known[0]}-{known[1]} of the runs recorded in {run_file}")
+    span = [int(r["seed"]) for r in records] + [int(s) for s in seeds] + (list(known) if known else [])
+    new = (min(span), max(span)) if span else None
+    if theirs is None or (new is not None and list(new) != known):
+        atomic_write_json(run_file, mine | ({"seeds": list(new)} if new is not None else {}))
+    return new
 
 
 def _local_runner(settings: BenchSettings, executor: Callable | None) -> Callable:
@@ -109,15 +170,24 @@ def run_bench(jobs: Iterable[Job], settings: BenchSettings, out: str | Path, *, 
     ``run_job`` when given); with ``ray_address`` each episode is a Ray task and records are
     appended in the order the tasks finish (``diffproj.jobs.run_jobs``).
     """
+    try:
+        out = run_directory(out)
+    except OutputPathError as exc:
+        raise RunDirectoryError(str(exc)) from None
+    with RunLock(out):
+        return _run_bench_locked(list(jobs), settings, out, progress=progress, executor=executor,
+                                 ray_address=ray_address, max_retries=max_retries)
+
+
+def _run_bench_locked(jobs: list[Job], settings: BenchSettings, out: Path, *, progress: bool,
+                      executor: Callable | None, ray_address: str | None, max_retries: int) -> list[dict[str, Any]]:
     from tqdm import tqdm
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    check_run_file(out, settings)
     path = out / "episodes.jsonl"
     records = read_records(path, repair=True)
+    check_run_file(out, settings, [j.seed for j in jobs], records)
+    write_summary(out, summarise(records))  # rebuilt from the records, whatever the file held
     done = {Job(r["planner"], r["lanes"], r["density"], r["seed"]).key for r in records}
-    jobs = list(jobs)
     todo = pending(jobs, done, key=lambda j: j.key, where=str(path))
     retries: list = []
     source = ((Job(*item[0]), record) for item, record in

@@ -3,8 +3,9 @@
 ``manifest.json`` lists every shard with its row count, byte size and SHA-256, plus the
 recipe (preset, seeds, CEM settings) that produced it. A shard is written to a temporary
 file and renamed, then the manifest is rewritten atomically, so an interrupted collection
-keeps every finished episode and resumes after it. When loading, each shard is checked
-against the manifest; a truncated or altered shard is reported by name, never loaded.
+keeps every finished episode and resumes after it. Each shard is checked against the
+manifest when a collection resumes (``shard_problems``: a missing, truncated or foreign
+shard is named and collected again) and when loading (a bad shard is named, never loaded).
 """
 
 from __future__ import annotations
@@ -138,10 +139,10 @@ def load_dataset(directory: str | Path) -> dict[str, np.ndarray]:
         if not path.exists():
             raise DatasetError(f"shard {path} is listed in the manifest but missing")
         data = path.read_bytes()
-        if len(data) != entry["bytes"] or _sha256(data) != entry["sha256"]:
-            raise DatasetError(f"shard {path} is truncated or corrupted ({len(data)} bytes, manifest says "
-                               f"{entry['bytes']}; checksum mismatch): delete it and its manifest entry, "
-                               "then re-run collect to regenerate it")
+        problem = _shard_problem(data, entry)
+        if problem:
+            raise DatasetError(f"shard {path} is truncated or corrupted ({problem}): re-run the `diffproj "
+                               "collect` that made it, which collects it again")
         try:
             with np.load(io.BytesIO(data)) as npz:
                 for key in FIELDS:
@@ -151,5 +152,37 @@ def load_dataset(directory: str | Path) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
+def _shard_problem(data: bytes, entry: dict[str, Any]) -> str | None:
+    """Why ``data`` is not the shard ``entry`` of the manifest describes, or None."""
+    if len(data) != entry.get("bytes"):
+        return f"{len(data)} bytes, the manifest says {entry.get('bytes')}"
+    if _sha256(data) != entry.get("sha256"):
+        return "its SHA-256 differs from the manifest's: a foreign or altered file"
+    return None
+
+
+def shard_problems(directory: str | Path) -> dict[str, str]:
+    """file name -> what is wrong with it, for every manifest entry whose shard is missing,
+    truncated or not the file the manifest lists (size and SHA-256)."""
+    directory = Path(directory)
+    problems = {}
+    for entry in read_manifest(directory)["shards"]:
+        path = directory / entry["file"]
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            problems[entry["file"]] = "missing"
+            continue
+        except OSError as exc:
+            problems[entry["file"]] = f"cannot be read ({exc.strerror})"
+            continue
+        problem = _shard_problem(data, entry)
+        if problem:
+            problems[entry["file"]] = problem
+    return problems
+
+
 def finished_shards(directory: str | Path) -> set[str]:
-    return {s["file"] for s in read_manifest(directory)["shards"]}
+    """The shards of the manifest whose files match it (size and SHA-256)."""
+    bad = shard_problems(directory)
+    return {s["file"] for s in read_manifest(directory)["shards"] if s["file"] not in bad}

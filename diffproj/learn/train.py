@@ -12,10 +12,14 @@ beta rises linearly from 0 to ``beta`` over the first ``beta_warmup`` of the ste
 a cosine learning-rate decay and gradient clipping. Every ``checkpoint_every`` steps the model,
 optimiser state, step and loss history are written atomically; a re-run resumes from there.
 Batches and noise are functions of (seed, step), so a resumed run equals an uninterrupted one.
+``checkpoint.json`` holds the SHA-256 of ``checkpoint.eqx`` and ``best.eqx``, checked before
+a resume (a damaged file is named, never loaded), and a run holds ``DIR/.lock``
+(``io.RunLock``), so two trainings cannot write into one directory at once.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import sys
@@ -30,7 +34,7 @@ import numpy as np
 import optax
 
 from ..config import PlannerConfig, ConfigMixin, unit_field, require
-from ..io import atomic_write_bytes, atomic_write_json
+from ..io import OutputPathError, RunLock, atomic_write_bytes, atomic_write_json, run_directory
 from ..planner import Planner
 from ..scene import Scene
 from .data import load_dataset, read_manifest
@@ -183,10 +187,32 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
     Returns {"model", "history", "steps", "best"}: with validation rows, "model" is the one
     with the lowest validation loss at a checkpoint (also in ``out/best.eqx``; "best" gives
     its step and loss), else the last one."""
+    try:
+        out = run_directory(out)
+    except OutputPathError as exc:
+        raise ValueError(str(exc)) from None
+    with RunLock(out):
+        return _train_locked(data_dir, out, cfg, planner_config, progress=progress, steps=steps)
+
+
+def _checked_bytes(path: Path, sha: str | None, meta_path: Path) -> bytes:
+    """The bytes of a checkpoint file, refused (one line naming it) when missing or not the
+    file ``meta_path`` describes."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path} cannot be read ({exc.strerror}), but {meta_path} refers to it: delete "
+                         f"{meta_path} to start the run again") from None
+    if sha is not None and hashlib.sha256(data).hexdigest() != sha:
+        raise ValueError(f"{path} does not match the checksum in {meta_path} ({len(data)} bytes; truncated or "
+                         f"altered): delete {path.name} and {meta_path.name} to start the run again")
+    return data
+
+
+def _train_locked(data_dir, out: Path, cfg: TrainConfig, planner_config: PlannerConfig, *, progress: bool,
+                  steps: int | None) -> dict[str, Any]:
     from tqdm import tqdm
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     data = load_dataset(data_dir)
     train_rows, val_rows = split_rows(data, cfg.validation_fraction)
     n = train_rows["observation"].shape[0]
@@ -204,16 +230,29 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
     best_model = None
     run_id = {"train": cfg.to_dict(), "planner": json.loads(json.dumps(planner_config.to_dict())),
               "dataset": dataset_id}
-    if meta_path.exists() and state_path.exists():
-        meta = json.loads(meta_path.read_text())
+    if meta_path.exists():
+        try:
+            meta = json.loads(meta_path.read_text())
+            if not isinstance(meta, dict) or not {"run", "step", "history"} <= set(meta):
+                raise ValueError("not a checkpoint description")
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{meta_path} is not a valid checkpoint file ({exc}): delete it (and "
+                             f"{state_path.name}) to start the run again") from None
         if meta.get("run") != run_id:
             raise ValueError(f"{out} holds a checkpoint of another run (different config or data); "
                              "use another --out directory")
-        model, opt_state = eqx.tree_deserialise_leaves(io.BytesIO(state_path.read_bytes()), (model, opt_state))
-        start, history = int(meta["step"]), list(meta["history"])
+        state_bytes = _checked_bytes(state_path, meta.get("state_sha256"), meta_path)
         best = meta.get("best")
-        if best is not None:
-            best_model = eqx.tree_deserialise_leaves(io.BytesIO(best_path.read_bytes()), model)
+        best_bytes = _checked_bytes(best_path, meta.get("best_sha256"), meta_path) if best is not None else None
+        try:
+            model, opt_state = eqx.tree_deserialise_leaves(io.BytesIO(state_bytes), (model, opt_state))
+            start, history = int(meta["step"]), list(meta["history"])
+            if best_bytes is not None:
+                best_model = eqx.tree_deserialise_leaves(io.BytesIO(best_bytes), model)
+        except (RuntimeError, ValueError, TypeError, KeyError) as exc:
+            raise ValueError(f"{out}: the checkpoint cannot be loaded ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''}): delete {state_path.name} and "
+                             f"{meta_path.name} to start the run again") from None
         print(f"resuming {out} at step {start}", file=sys.stderr)
 
     @eqx.filter_jit
@@ -248,8 +287,11 @@ def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_confi
         return totals
 
     def save_checkpoint(step):
-        atomic_write_bytes(state_path, model_bytes((model, opt_state)))
-        atomic_write_json(meta_path, {"run": run_id, "step": step, "history": history, "best": best})
+        state = model_bytes((model, opt_state))
+        atomic_write_bytes(state_path, state)
+        best_sha = hashlib.sha256(best_path.read_bytes()).hexdigest() if best is not None else None
+        atomic_write_json(meta_path, {"run": run_id, "step": step, "history": history, "best": best,
+                                      "state_sha256": hashlib.sha256(state).hexdigest(), "best_sha256": best_sha})
         write_loss_curve(out / "loss_curve.png", history, cfg)
 
     stop = cfg.steps if steps is None else min(cfg.steps, steps)
