@@ -14,7 +14,8 @@ import time
 import types
 from typing import Any, Sequence
 
-from .argtypes import positive_int as _positive_int
+from .argtypes import (MEMORY_CAP_BYTES, batch_int, episodes_int, iterations_int, memory_problem,
+                       positive_int as _positive_int, projection_memory_bytes, retries_int, seed_problem, steps_int)
 
 
 def _set_dtype(name: str) -> None:
@@ -23,21 +24,17 @@ def _set_dtype(name: str) -> None:
     jax.config.update("jax_enable_x64", name == "float64")
 
 
-#: refuse a plan whose projection state would need more than this (bytes, estimated)
-PLAN_MEMORY_CAP_BYTES = 4 * 1024**3
-#: estimated live floats per behavioural input during the projection, independent of the
-#: iteration count: the ADMM duals and their temporaries over the obstacle slots and the
-#: velocity / acceleration / lane rows (about 8 arrays of (2 K + 6) x samples floats)
-_FLOATS_PER_SAMPLE_FACTOR = 8
+#: refuse a run whose projection state would need more than this (bytes, estimated; the
+#: derivation is in diffproj/argtypes.py)
+PLAN_MEMORY_CAP_BYTES = MEMORY_CAP_BYTES
 SCENE_DOC = "docs/scene-format.md"
 
 
-def plan_memory_bytes(batch: int, dtype: str, max_obstacles: int = 10, num_samples: int = 100) -> int:
+def plan_memory_bytes(batch: int, dtype: str, max_obstacles: int = 10, num_samples: int = 100, *,
+                      iterations: int = 0, history: bool = False) -> int:
     """Estimated peak bytes of the projection state for ``batch`` inputs (see the cap)."""
-    import numpy as np
-
-    per_sample = _FLOATS_PER_SAMPLE_FACTOR * (2 * max_obstacles + 6) * num_samples
-    return int(batch) * per_sample * np.dtype(dtype).itemsize
+    return projection_memory_bytes(batch, dtype, iterations=iterations, history=history,
+                                   max_obstacles=max_obstacles, num_samples=num_samples)
 
 
 class _PlanInputError(Exception):
@@ -47,7 +44,8 @@ class _PlanInputError(Exception):
 def _plan_command(args: argparse.Namespace) -> int:
     """Exit 0: every scene planned with finite results (infeasible-start scenes included
     unless --strict); 1: a non-finite result, or --strict and an infeasible start; 2: bad
-    input (one line each) or nothing to plan; 3: a bug (traceback)."""
+    input (one line each) or nothing to plan; 3: a bug (traceback), or the results could
+    not be written (one line; the previous results are kept)."""
     try:
         return _plan(args)
     except _PlanInputError as exc:
@@ -55,12 +53,45 @@ def _plan_command(args: argparse.Namespace) -> int:
         return 2
     except KeyboardInterrupt:
         raise
-    except Exception:
-        import traceback
+    except Exception as exc:
+        return _unexpected(exc)
 
-        traceback.print_exc()
-        print("internal error (exit 3): please report it with the traceback above", file=sys.stderr)
+
+def _unexpected(exc: Exception) -> int:
+    """Exit 3: a results file that could not be written is one line; anything else is a bug
+    and gets its traceback."""
+    from .io import ResultsWriteError
+    from .jobs import TaskLostError
+
+    if isinstance(exc, (ResultsWriteError, TaskLostError)):
+        print(f"error: {exc} (exit 3)", file=sys.stderr)
         return 3
+    import traceback
+
+    traceback.print_exception(exc)
+    print("internal error (exit 3): please report it with the traceback above", file=sys.stderr)
+    return 3
+
+
+def _guarded(command):
+    """A subcommand with the documented exit codes: what it returns (0, 1, 2), 2 for a run
+    directory held by another run (one line), 3 for a results write that failed or a bug."""
+    def run(args: argparse.Namespace) -> int:
+        from .io import RunLockedError
+
+        try:
+            return command(args)
+        except RunLockedError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:
+            return _unexpected(exc)
+
+    run.__name__ = run.__qualname__ = command.__name__
+    run.__doc__ = command.__doc__
+    return run
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -90,14 +121,12 @@ def _plan(args: argparse.Namespace) -> int:
     num_samples = cfg.basis.num_samples
     for spec in specs:
         batch = spec.behaviour.shape[0] if spec.behaviour is not None else args.batch
-        need = plan_memory_bytes(batch, args.dtype, proj.max_obstacles, num_samples)
-        if need > PLAN_MEMORY_CAP_BYTES:
-            what = (f"scene {spec.name!r}: field 'behaviour' has {batch} entries" if spec.behaviour is not None
-                    else f"--batch {batch}")
-            limit = PLAN_MEMORY_CAP_BYTES // plan_memory_bytes(1, args.dtype, proj.max_obstacles, num_samples)
-            raise _PlanInputError(f"{source}: {what}: the projection would need about {need / 1024**3:.1f} GiB, "
-                                  f"more than the {PLAN_MEMORY_CAP_BYTES / 1024**3:.0f} GiB cap "
-                                  f"(at most {limit} inputs per scene in {args.dtype})")
+        what = (f"scene {spec.name!r}: field 'behaviour' has {batch} entries" if spec.behaviour is not None
+                else f"--batch {batch}")
+        problem = memory_problem(batch, args.dtype, what=what, iterations=proj.iterations, history=proj.history,
+                                 max_obstacles=proj.max_obstacles, num_samples=num_samples)
+        if problem:
+            raise _PlanInputError(f"{source}: {problem}")
     writer = None
     if args.json:
         try:
@@ -136,7 +165,6 @@ def _plan_scenes(args, cfg, specs, skipped, source, writer) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from .behaviour import default_grid
     from .feasibility import start_conflicts
     from .planner import Planner, positions
     from .scene import SceneError
@@ -152,7 +180,7 @@ def _plan_scenes(args, cfg, specs, skipped, source, writer) -> int:
               f"{'lane':>9s} {'c_res med':>9s} {'c_res p90':>9s} {'solve ms':>9s}  status")
     print(header)
     for spec in tqdm(specs, desc="plan", unit="scene", file=sys.stderr, disable=args.quiet):
-        behaviours = spec.behaviour if spec.behaviour is not None else default_grid(spec.scene, args.batch)
+        behaviours = spec.behaviour if spec.behaviour is not None else plan_grid(spec.scene, args.batch)
         behaviours = np.asarray(behaviours, dtype=dtype)
         conflicts = start_conflicts(spec.scene, cfg.projection)
         try:
@@ -244,6 +272,24 @@ def _plan_scenes(args, cfg, specs, skipped, source, writer) -> int:
     return rc
 
 
+def plan_grid(scene, batch: int):
+    """Exactly ``batch`` behavioural inputs for ``plan``: ``default_grid``'s speed x offset
+    grid when it has that many, else ``batch`` inputs spread evenly over the smallest such
+    grid that has more (``default_grid`` rounds to whole speeds x offsets: 16 gives 3 x 5)."""
+    import numpy as np
+
+    from .behaviour import default_grid
+
+    size = int(batch)
+    grid = default_grid(scene, size)
+    while grid.shape[0] < batch:
+        size += 1
+        grid = default_grid(scene, size)
+    if grid.shape[0] == batch:
+        return grid
+    return grid[np.round(np.linspace(0, grid.shape[0] - 1, batch)).astype(int)]
+
+
 def _planner_names() -> tuple[str, ...]:
     from .planners import PLANNER_NAMES
 
@@ -258,19 +304,32 @@ def _settings(args: argparse.Namespace):
                          iterations=args.iterations, duration=args.duration, dtype=args.dtype)
 
 
+def _size_problem(args: argparse.Namespace, settings, episodes: int | None = None) -> str | None:
+    """One line when the planning batch does not fit the memory cap or the seeds run past
+    2^32 - 1 (diffproj/argtypes.py), else None."""
+    batch = settings.planner_batch
+    problem = memory_problem(batch, settings.dtype, what=f"--batch {batch}")
+    return problem or (seed_problem(args.seed, episodes) if episodes is not None else None)
+
+
 def _bench_command(args: argparse.Namespace) -> int:
     _set_dtype(args.dtype)
     from .bench.records import RecordFileError
     from .bench.runner import jobs_for, run_bench
     from .bench.summary import format_table, summarise
+    from .jobs import RayUnavailableError
 
     settings = _settings(args)
     episodes = args.episodes or settings.preset.episodes
+    problem = _size_problem(args, settings, episodes)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     jobs = jobs_for(args.planner, args.lanes, args.density, episodes, args.seed)
     try:
         records = run_bench(jobs, settings, args.out, progress=not args.quiet, ray_address=args.ray,
                             max_retries=args.max_retries)
-    except (ValueError, RecordFileError, RuntimeError) as exc:
+    except (ValueError, RecordFileError, RayUnavailableError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(format_table(summarise(records)))
@@ -302,6 +361,10 @@ def _render_command(args: argparse.Namespace) -> int:
     from .bench.runner import build_planner
 
     settings = _settings(args)
+    problem = _size_problem(args, settings)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     try:
         planner = build_planner(args.planner, settings, args.lanes, args.density)
         result = render_episode(planner, settings.sim(args.lanes, args.density), args.seed, args.out)
@@ -315,16 +378,21 @@ def _render_command(args: argparse.Namespace) -> int:
 
 def _collect_command(args: argparse.Namespace) -> int:
     _set_dtype(args.dtype)
+    from .jobs import RayUnavailableError
     from .learn.collect import collect
     from .learn.data import DatasetError
     from .planners.cem import CEMConfig
 
     settings = _settings(args)
+    problem = _size_problem(args, settings, args.episodes)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     try:
         entries = collect(args.out, settings, lanes=args.lanes, densities=args.density,
                           episodes=args.episodes, seed=args.seed, cem=CEMConfig(rounds=args.rounds),
                           progress=not args.quiet, ray_address=args.ray, max_retries=args.max_retries)
-    except (DatasetError, RuntimeError) as exc:
+    except (DatasetError, RayUnavailableError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     from .learn.data import read_manifest
@@ -393,8 +461,8 @@ def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner:
                    help="cpu: short episodes sized for 2 cores; paper: the full protocol (default cpu)")
     p.add_argument("--traffic", choices=("protocol", "upstream"), default="protocol",
                    help="protocol: the paper's slow traffic; upstream: plain highway-v0 (default protocol)")
-    p.add_argument("--batch", type=_positive_int, default=None, help="samples per step (default: preset's)")
-    p.add_argument("--iterations", type=_positive_int, default=None,
+    p.add_argument("--batch", type=batch_int, default=None, help="samples per step (default: preset's)")
+    p.add_argument("--iterations", type=iterations_int, default=None,
                    help="projection iterations (default: preset's)")
     p.add_argument("--duration", type=_positive_float, default=None, help="episode length in s (default: preset's)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
@@ -404,7 +472,7 @@ def _add_ray_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run one episode per Ray task: 'local' (start a local cluster), 'auto' (a running "
                         "one) or a cluster address; needs pip install 'diffproj[ray]'")
-    p.add_argument("--max-retries", type=int, default=2,
+    p.add_argument("--max-retries", type=retries_int, default=2,
                    help="resubmissions of an episode whose Ray worker died (default 2)")
 
 
@@ -416,9 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
                                       "infeasible at t = 0), 2 bad input or nothing to plan, 3 internal error.")
     plan.error = types.MethodType(_one_line_error, plan)  # type: ignore[method-assign]
     plan.add_argument("--scenes", help="scene file (format: docs/scene-format.md)")
-    plan.add_argument("--iterations", type=_positive_int, default=None,
+    plan.add_argument("--iterations", type=iterations_int, default=None,
                       help="projection iterations (default: the config's, 100)")
-    plan.add_argument("--batch", type=_positive_int, default=1000,
+    plan.add_argument("--batch", type=batch_int, default=1000,
                       help="behavioural inputs per scene when the scene gives none, >= 1 and within the "
                            "memory cap (default 1000)")
     plan.add_argument("--dtype", choices=("float32", "float64"), default="float32")
@@ -433,12 +501,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="drive highway-env episodes; resumable JSONL records and a summary")
     _add_driving_options(bench, multiple=True)
-    bench.add_argument("--episodes", type=_positive_int, default=None,
+    bench.add_argument("--episodes", type=episodes_int, default=None,
                        help="episodes per planner, road and density (default: preset's, cpu 10)")
     bench.add_argument("--out", default="results/bench", help="output directory (default results/bench)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_ray_options(bench)
-    bench.set_defaults(func=_bench_command)
+    bench.set_defaults(func=_guarded(_bench_command))
 
     report = sub.add_parser("report", help="plots (the paper's Fig. 5) from a bench directory, or a paired "
                                            "comparison of two (report A B)")
@@ -447,16 +515,16 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a second bench directory: compare the two runs episode by episode on the same "
                              "seeds (compare.json, compare.txt)")
     report.add_argument("--out", default=None, help="where to put the output (default: the (first) directory)")
-    report.set_defaults(func=_report_command)
+    report.set_defaults(func=_guarded(_report_command))
 
     coll = sub.add_parser("collect", help="expert demonstrations (CEM planner) as resumable shards")
     _add_driving_options(coll, multiple=True, planner=False)
-    coll.add_argument("--episodes", type=_positive_int, default=4, help="episodes per road and density (default 4)")
+    coll.add_argument("--episodes", type=episodes_int, default=4, help="episodes per road and density (default 4)")
     coll.add_argument("--rounds", type=_positive_int, default=3, help="CEM rounds per step (default 3)")
     coll.add_argument("--out", default="data/expert", help="dataset directory (default data/expert)")
     coll.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_ray_options(coll)
-    coll.set_defaults(func=_collect_command)
+    coll.set_defaults(func=_guarded(_collect_command))
 
     tr = sub.add_parser("train", help="train the CVAE (supervised) or MLP (self-supervised) through the projection")
     tr.add_argument("model", choices=("cvae", "mlp"))
@@ -472,9 +540,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="road whose planner configuration the training uses (default 4)")
     tr.add_argument("--density", type=_positive_float, default=1.5,
                     help="traffic density of that road (default 1.5)")
-    tr.add_argument("--steps", type=_positive_int, default=None)
-    tr.add_argument("--unroll", type=_positive_int, default=None, help="projection iterations in the loss")
-    tr.add_argument("--batch-size", type=_positive_int, default=None)
+    tr.add_argument("--steps", type=steps_int, default=None)
+    tr.add_argument("--unroll", type=iterations_int, default=None, help="projection iterations in the loss")
+    tr.add_argument("--batch-size", type=batch_int, default=None)
     tr.add_argument("--learning-rate", type=_positive_float, default=None)
     tr.add_argument("--lane-weight", type=float, default=None,
                     help="MLP only: weight (1/m^2) of the lane-keeping term, which penalises planned "
@@ -484,12 +552,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "data term at the polished fixed point, by implicit differentiation (slower)")
     tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
-    tr.set_defaults(func=_train_command)
+    tr.set_defaults(func=_guarded(_train_command))
 
     render = sub.add_parser("render", help="film one episode with the planned trajectories drawn on it")
     _add_driving_options(render, multiple=False)
     render.add_argument("--out", default="episode.gif", help="output .gif or .mp4 (default episode.gif)")
-    render.set_defaults(func=_render_command)
+    render.set_defaults(func=_guarded(_render_command))
     for choice in sub.choices.values():  # every subcommand: bad flags give one line, exit 2
         choice.error = types.MethodType(_one_line_error, choice)  # type: ignore[method-assign]
     return parser

@@ -29,7 +29,8 @@ A scene infeasible at t = 0 is listed as such and left out of the criteria.
 
 Exit status: 0 at least one scene was compared and every criterion held; 1 a criterion
 failed; 2 bad input (flags, files, scenes: one line on stderr each) or nothing compared;
-3 an internal error (traceback printed).
+3 an internal error (traceback printed), a solver plug-in that raised or called
+``sys.exit`` (named), or results that could not be written (one line).
 
 ``--json OUT``: one JSON Lines record per scene appended to OUT as it finishes, and the
 summary written atomically to OUT.summary.json at the end; NaN/inf are written as null.
@@ -361,7 +362,22 @@ def _print_summary(summary: dict[str, Any], solver_label: str) -> None:
 
 
 # ------------------------------------------------------------------------------------ CLI
-from diffproj.argtypes import int_at_least  # noqa: E402
+from diffproj.argtypes import batch_int, int_at_least, iterations_int  # noqa: E402
+
+from .solvers import PluginError  # noqa: E402
+
+
+def _guard_plugin(label: str, solver: Callable) -> Callable:
+    """``solver`` with ``SystemExit`` turned into ``PluginError`` naming the plug-in: a
+    plug-in must return, never end the comparison."""
+    def guarded(*args, **kwargs):
+        try:
+            return solver(*args, **kwargs)
+        except SystemExit as exc:
+            raise PluginError(f"solver plug-in {label!r} called sys.exit({exc.code!r}) instead of returning "
+                              "(xi, residual): a bug in the plug-in") from None
+
+    return guarded
 
 
 class _Parser(argparse.ArgumentParser):
@@ -389,11 +405,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--solver", default="diffproj-polish",
                     help="solver under test: diffproj-polish (default: ADMM then polish), diffproj (ADMM only), "
                          "diffproj-solve, paper, or module:function (docs/solver-plugins.md)")
-    ap.add_argument("--iterations", type=int_at_least(1), default=1000,
+    ap.add_argument("--iterations", type=iterations_int, default=1000,
                     help="projection iterations, >= 1 (default 1000: the obstacle-free tolerance needs them)")
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float64")
-    ap.add_argument("--samples", type=int_at_least(1), default=4,
-                    help="behavioural inputs per scene, >= 1 (built-in suite, or scenes that give none)")
+    ap.add_argument("--samples", type=batch_int, default=4,
+                    help="behavioural inputs per scene, >= 1 and within the memory cap (built-in suite, or "
+                         "scenes that give none)")
     ap.add_argument("--max-wall-time", type=_positive_seconds, default=TOL.IPOPT_MAX_WALL_TIME_S,
                     help=f"Ipopt wall-clock limit per solve in s, > 0 (default {TOL.IPOPT_MAX_WALL_TIME_S:g})")
     ap.add_argument("--ipopt-max-iter", type=int_at_least(1), default=TOL.IPOPT_MAX_ITER,
@@ -409,17 +426,21 @@ def _run(args: argparse.Namespace) -> int:
     from diffproj.scene import SceneError
     from diffproj.scene_json import load_scenes
 
-    from .solvers import SolverSpecError, resolve_solver
+    from .solvers import resolve_solver
     from .suite import builtin_suite
 
     def bad(message: str) -> int:
         print(f"error: {message}", file=sys.stderr)
         return 2
 
-    try:
-        label, solver = resolve_solver(args.solver)
-    except SolverSpecError as exc:
-        return bad(str(exc))
+    from diffproj.argtypes import memory_problem
+
+    problem = memory_problem(args.samples, args.dtype, what=f"--samples {args.samples}",
+                             iterations=args.iterations, history=True)
+    if problem:
+        return bad(problem)
+    label, solver = resolve_solver(args.solver)  # SolverSpecError: exit 2, PluginError: exit 3 (main)
+    solver = _guard_plugin(label, solver)
     source = args.scenes or "built-in suite"
     skipped: list[tuple[str, str]] = []
     if args.scenes:
@@ -436,6 +457,13 @@ def _run(args: argparse.Namespace) -> int:
         print(f"error: {source}: skipped scene {name}: {msg} (format: {SCENE_DOC})", file=sys.stderr)
     if not specs:
         return bad(f"{source}: nothing to compare ({len(skipped)} scene(s) skipped, none usable)")
+    for spec in specs:
+        if spec.behaviour is not None:
+            problem = memory_problem(spec.behaviour.shape[0], args.dtype, iterations=args.iterations, history=True,
+                                     what=f"{source}: scene {spec.name!r}: field 'behaviour' has "
+                                          f"{spec.behaviour.shape[0]} entries")
+            if problem:
+                return bad(problem)
     writer = None
     if args.json:
         try:
@@ -498,11 +526,21 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
+    from diffproj.io import ResultsWriteError
+
+    from .solvers import SolverSpecError
+
     args = build_parser().parse_args(argv)
     try:
         return _run(args)
     except KeyboardInterrupt:
         raise
+    except SolverSpecError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (PluginError, ResultsWriteError) as exc:
+        print(f"error: {exc} (exit 3)", file=sys.stderr)
+        return 3
     except Exception:  # a bug, not bad input: show where
         traceback.print_exc()
         print("internal error (exit 3): please report it with the traceback above", file=sys.stderr)

@@ -33,6 +33,10 @@ class SolverSpecError(ValueError):
     """--solver names nothing usable (unknown name, module or attribute)."""
 
 
+class PluginError(Exception):
+    """A solver plug-in that raised or called ``sys.exit``: a bug in the plug-in (exit 3)."""
+
+
 @functools.lru_cache(maxsize=16)
 def _residual_fn(config, dtype_name: str):
     import jax
@@ -156,10 +160,17 @@ def resolve_solver(spec: str) -> tuple[str, Solver]:
         raise SolverSpecError(f"--solver {spec!r}: not a built-in ({', '.join(SOLVERS)}) "
                               "and not of the form module:function")
     module_name, _, attr = spec.partition(":")
+    if not module_name or not attr or not all(part.isidentifier() for part in module_name.split(".")) \
+            or not attr.isidentifier():
+        raise SolverSpecError(f"--solver {spec!r}: expected module:function, both Python names "
+                              "(e.g. mypackage.solvers:my_solver)")
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
         raise SolverSpecError(f"--solver {spec!r}: cannot import module {module_name!r} ({exc})") from None
+    except SystemExit as exc:
+        raise PluginError(f"solver plug-in module {module_name!r} called sys.exit({exc.code!r}) while being "
+                          "imported: a bug in the plug-in") from None
     fn = getattr(module, attr, None)
     if not callable(fn):
         raise SolverSpecError(f"--solver {spec!r}: module {module_name!r} has no callable {attr!r}")

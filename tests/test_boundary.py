@@ -156,8 +156,11 @@ def test_plan_flag_ranges(capsys, argv):
 
 
 def test_plan_batch_is_bounded_by_memory(capsys):
-    rc, out, err = _plan(["--batch", "300000"], capsys)
-    assert rc == 2 and "cap" in err and "--batch 300000" in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(SystemExit) as exc:  # beyond the flag's bound (the cap in float32)
+        cli.main(["plan", "--batch", "300000"])
+    assert exc.value.code == 2 and "cap" in capsys.readouterr().err
+    rc, out, err = _plan(["--batch", "51622", "--dtype", "float64"], capsys)  # within it, over the cap in float64
+    assert rc == 2 and "cap" in err and "--batch 51622" in err and len(err.strip().splitlines()) == 1
     assert cli.plan_memory_bytes(1000, "float32") < cli.PLAN_MEMORY_CAP_BYTES
 
 
@@ -256,7 +259,10 @@ def test_plan_bug_exits_3_with_traceback_and_keeps_earlier_records(tmp_path, cap
     out_path = tmp_path / "p.jsonl"
     rc, out, err = _plan(["--scenes", _write(tmp_path, [GOOD, _with(name="t")]), "--json", str(out_path)], capsys)
     assert rc == 3 and "Traceback" in err and "broadcast" in err
-    assert [json.loads(ln)["scene"] for ln in out_path.read_text().splitlines()] == ["s"]
+    assert not out_path.exists()  # OUT is only replaced by a finished run
+    (partial,) = tmp_path.glob(".p.jsonl.*.partial")  # the records so far, named on stderr
+    assert str(partial) in err
+    assert [json.loads(ln)["scene"] for ln in partial.read_text().splitlines()] == ["s"]
 
 
 # ------------------------------------------------------------------ compare behaviour
@@ -335,12 +341,16 @@ def test_strict_json_and_jsonl_writer(tmp_path):
     assert json.loads(path.read_text()) == {"a": None, "b": [None, 3], "c": [1.0, None]}
     with pytest.raises(OutputPathError, match="directory"):
         JsonlWriter(tmp_path)
+    (tmp_path / "r.jsonl").write_text("earlier run\n")
     w = JsonlWriter(tmp_path / "r.jsonl")
     for i in range(3):
         w.append({"i": i, "v": float("inf")})
-    assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 3  # visible before finish
+    (partial,) = tmp_path.glob(".r.jsonl.*.partial")
+    assert len(partial.read_text().splitlines()) == 3  # on disk before finish, next to OUT
+    assert (tmp_path / "r.jsonl").read_text() == "earlier run\n"
     w.finish({"done": True})
     assert json.loads((tmp_path / "r.jsonl.summary.json").read_text()) == {"done": True}
+    assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 3 and not partial.exists()
 
 
 @pytest.mark.parametrize("command", [["bench", "--planner", "idm"], ["render", "--planner", "idm"]])

@@ -245,6 +245,10 @@ def test_episode_with_a_scripted_crash_records_the_step_cause_and_forensic():
     rows = collision_rows(record)
     assert rows["summary"]["cause"] == "into_crashed_or_stopped" and rows["summary"]["steps_traced"] == 10
     assert rows["summary"]["max_prediction_error"] < 0.1  # the car stood still, as predicted
+    assert rows["summary"]["hit_car_seen_early"] is True
+    # the scripted planner claims residual 0, the prediction was right and the centres come within
+    # the default 6 m ellipse only at the contact: nothing the forensic can blame
+    assert rows["summary"]["infeasible_start_steps"] == 0 and rows["summary"]["category"] == "feasible_plans_only"
 
 
 def test_episode_that_leaves_the_road_is_flagged_off_road():

@@ -160,7 +160,15 @@ def collision_rows(record: dict[str, Any], feasible_residual: float = 0.01) -> d
     avoidable = [r for r in infeasible_driven if (r["feasible"] or 0) > 0]
     start_infeasible = [r for r in rows if r["reasons"] != "-"]
     pred = [r["other_prediction_error"] for r in rows if r["other_prediction_error"] is not None]
+    early = [r["other_prediction_error"] for r in rows if r["other_prediction_error"] is not None
+             and collision.get("time_s") is not None and collision["time_s"] - r["t"] >= EARLY_S]
     track = [r["tracking_error"] for r in rows if r["tracking_error"] is not None]
+    traced = record["forensic"] and record["forensic"][0].get("ego") is not None
+    seen = [r for r in rows if r.get("other_in_slots")]
+    if not traced or collision.get("time_s") is None:
+        seen_early = None
+    else:
+        seen_early = any(collision["time_s"] - r["t"] >= EARLY_S for r in seen)
     summary = {
         "planner": record.get("planner"), "lanes": record.get("lanes"), "density": record.get("density"),
         "seed": record.get("seed"), "step": record.get("collision_step"), "cause": record.get("collision_cause"),
@@ -170,32 +178,47 @@ def collision_rows(record: dict[str, Any], feasible_residual: float = 0.01) -> d
         "steps_traced": len(rows),
         "driven_infeasible_steps": len(infeasible_driven),
         "driven_infeasible_with_feasible_sample": len(avoidable),
+        "steps_without_feasible_sample": sum(r["feasible"] == 0 for r in planned),
         "infeasible_start_steps": len(start_infeasible),
         "brake_steps": sum(r["choice"] == "brake" for r in rows),
         "max_driven_residual": _r(max((r["residual"] for r in driven), default=None), 4),
         "min_feasible_samples": min((r["feasible"] for r in planned if r["feasible"] is not None), default=None),
         "max_tracking_error": _r(max(track, default=None), 3),
         "max_prediction_error": _r(max(pred, default=None), 3),
-        "category": _category(rows, infeasible_driven, avoidable, start_infeasible, pred, feasible_residual),
+        "early_prediction_error": _r(max(early, default=None), 3),
+        "hit_car_seen_early": seen_early,
     }
+    summary["category"] = category(summary)
     return {"summary": summary, "steps": rows}
 
 
-#: a prediction made 2 s ahead that misses the hit car's contact position by more than this is "wrong"
+#: m: a constant-velocity prediction that misses the hit car's contact position by more than this is wrong
 PREDICTION_ERROR_M = 1.0
+#: s: predictions made at least this long before the contact are the ones judged
+EARLY_S = 1.0
+
+#: the categories of ``category``, in the order they are tried
+CATEGORIES = ("drove_known_collision_with_feasible_alternative", "hit_car_seen_late",
+              "prediction_wrong", "no_feasible_sample", "infeasible_start", "feasible_plans_only")
 
 
-def _category(rows, infeasible_driven, avoidable, start_infeasible, pred, feasible_residual) -> str:
-    """One name for what most plausibly led to the collision (the first that applies):
-    ``drove_known_collision_with_feasible_alternative``, ``no_feasible_sample``,
-    ``infeasible_start``, ``prediction_wrong``, ``feasible_plans_only`` (every driven plan
-    feasible and the prediction right: tracking or the ellipse)."""
-    if avoidable:
-        return "drove_known_collision_with_feasible_alternative"
-    if infeasible_driven and not start_infeasible:
-        return "no_feasible_sample"
-    if start_infeasible:
-        return "infeasible_start"
-    if pred and max(pred) > PREDICTION_ERROR_M:
-        return "prediction_wrong"
-    return "feasible_plans_only"
+def category(summary: dict[str, Any]) -> str:
+    """What most plausibly led to a collision, the first of ``CATEGORIES`` that applies:
+    a plan known to collide was driven while a feasible one existed; the car that was hit filled
+    no obstacle slot until less than ``EARLY_S`` s before the contact (the planner saw it too
+    late); the constant-velocity prediction made
+    ``EARLY_S`` s or more before the contact missed the hit car by more than
+    ``PREDICTION_ERROR_M`` (it braked or changed lanes); a step had no feasible sample; a step
+    started infeasible (a car already inside the collision ellipse); none of these (every
+    driven plan feasible and the prediction right: tracking, the ellipse or the contact test)."""
+    if summary["driven_infeasible_with_feasible_sample"]:
+        return CATEGORIES[0]
+    if summary["hit_car_seen_early"] is False:
+        return CATEGORIES[1]
+    if (summary["early_prediction_error"] or 0.0) > PREDICTION_ERROR_M:
+        return CATEGORIES[2]
+    if summary["steps_without_feasible_sample"]:
+        return CATEGORIES[3]
+    if summary["infeasible_start_steps"]:
+        return CATEGORIES[4]
+    return CATEGORIES[5]
