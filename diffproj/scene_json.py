@@ -152,19 +152,25 @@ class SceneFileResult(NamedTuple):
     errors: list[tuple[str, str]]
 
 
-def parse_scene_document(doc: Any, *, strict: bool = True, **kwargs: Any) -> SceneFileResult:
-    """Parse a ``{"scenes": [...]}`` document.
+def parse_scene_document(doc: Any, *, strict: bool = True, source: str | Path | None = None,
+                         **kwargs: Any) -> SceneFileResult:
+    """Parse a ``{"scenes": [...]}`` document (``source``: the file it came from, named in
+    file-level errors).
 
     strict=True raises on the first bad scene; strict=False collects per-scene errors so
     that one bad scene does not stop the others.
     """
+    where = f"scene file {str(source)!r}" if source is not None else "scene file"
     if not isinstance(doc, Mapping):
-        raise SceneError("scene file must contain a JSON object with a 'scenes' list")
+        raise SceneError(f"{where} must contain a JSON object with a 'scenes' list, got a "
+                         f"{_json_type(doc)} at the top level")
     unknown = sorted(set(doc) - {"scenes"})
     if unknown:
-        raise SceneError(f"scene file: unknown top-level field(s) {unknown}")
+        raise SceneError(f"{where}: unknown top-level field(s) {unknown}")
+    if "scenes" not in doc:
+        raise SceneError(f"{where}: missing the top-level field 'scenes' (a list of scenes)")
     if not isinstance(doc.get("scenes"), list):
-        raise SceneError("scene file: field 'scenes' must be a list")
+        raise SceneError(f"{where}: field 'scenes' must be a list, got a {_json_type(doc['scenes'])}")
     specs: list[SceneSpec] = []
     errors: list[tuple[str, str]] = []
     seen: set[str] = set()
@@ -183,10 +189,38 @@ def parse_scene_document(doc: Any, *, strict: bool = True, **kwargs: Any) -> Sce
     return SceneFileResult(specs, errors)
 
 
+def _json_type(value: Any) -> str:
+    """The JSON name of a parsed value's type (for messages)."""
+    if isinstance(value, bool):
+        return "boolean"
+    if value is None:
+        return "null"
+    for kind, name in ((Mapping, "object"), (list, "list"), (str, "string"), ((int, float), "number")):
+        if isinstance(value, kind):
+            return name
+    return type(value).__name__
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """json object hook: an object that names a key twice is an error (JSON parsers differ
+    on which value wins, so the file is ambiguous)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
 def read_scene_document(path: str | Path) -> Any:
     """The parsed JSON of a scene file. Every way a file can be unreadable (missing, a
-    folder, unreadable, too large, binary, not UTF-8, not JSON, numbers beyond the JSON
-    parser's limits, nesting too deep) raises ``SceneError`` naming the file."""
+    folder, unreadable, too large, binary, not UTF-8, not JSON, a key given twice in one
+    object, numbers beyond the JSON parser's limits, nesting too deep) raises
+    ``SceneError`` naming the file."""
     path = Path(path)
     where = f"scene file {str(path)!r}"
     try:
@@ -210,7 +244,10 @@ def read_scene_document(path: str | Path) -> Any:
         raise SceneError(f"{where} is not UTF-8 text (byte {exc.start} is 0x{data[exc.start]:02x}); "
                          "save it as UTF-8") from None
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as exc:
+        raise SceneError(f"{where} gives the key {str(exc)!r} twice in one object; each key may appear "
+                         "once") from None
     except json.JSONDecodeError as exc:
         raise SceneError(f"{where} is not valid JSON: {exc}") from None
     except RecursionError:
@@ -223,7 +260,7 @@ def load_scenes(path: str | Path, *, strict: bool = True, **kwargs: Any) -> Scen
     """Read a scene file (see ``read_scene_document``); errors raise ``SceneError``."""
     doc = read_scene_document(path)
     try:
-        return parse_scene_document(doc, strict=strict, **kwargs)
+        return parse_scene_document(doc, strict=strict, source=path, **kwargs)
     except RecursionError:  # deep nesting inside a field: repr/validation of a huge tree
         raise SceneError(f"scene file {str(path)!r} is nested too deeply to be a scene file") from None
 
