@@ -22,6 +22,7 @@ from diffproj.learn.weights import WeightsError, load_planner_model, load_weight
 from diffproj.planner import Planner
 from diffproj.planners.cem import CEMConfig
 from diffproj.sim.config import Preset, SimConfig, get_preset
+from diffproj.tolerances import tolerances_for
 
 TINY = Preset(name="test", sim=SimConfig(duration=0.6, simulation_frequency=10, policy_frequency=5),
               batch=16, iterations=5, mppi_iterations=3, episodes=2)
@@ -188,9 +189,19 @@ def test_missing_weights_for_a_learned_planner_is_a_clear_error(tmp_path):
 def test_learned_planner_in_one_jit_plans_as_the_composed_path(name, monkeypatch):
     """The one-jit step chooses what the composed path chooses (network, clipping and QP in
     one jit, fetched to the host, then ``Planner.plan_anchors``: ``ProjectionPlanner.plan``),
-    with one transfer from the device. float32: the network compiled inside the larger
-    function rounds differently (~1e-7 relative). Built-in scene two-lane-dense, 10
-    iterations, batch 16, seed 7, step 3, the shipped weights."""
+    with one transfer from the device. Built-in scene two-lane-dense, 10 iterations, batch
+    16, seed 7, step 3, the shipped weights.
+
+    float32: the network compiled inside the larger function rounds differently (~1e-7
+    relative), and 10 iterations of a non-convex projection amplify that by a factor that
+    depends on the CPU and the device count. So the decision is compared exactly (the chosen
+    sample), and its trajectory and residual with tolerances derived from diffproj/tolerances.py:
+    each float32 path ends within ``projection_dtype_agreement`` x max(1, |xi|) of the exact
+    iterate, so the two paths end within twice that of each other; residuals closer than the
+    float32 convergence tolerance ``projection_residual`` are the same verdict. Measured: equal
+    on the 2-core development VM with 1, 2 and 3 host devices; up to 0.0073 apart in a full
+    run on another machine, on coefficients of up to 165 m: 4.4e-5 of the scale, 45 x below
+    the bound of 2e-3."""
     from diffproj.planners import make_planner
     from diffproj.planners.base import ProjectionPlanner, Proposal, StepContext
     from diffproj.scene_json import builtin_scenes
@@ -209,8 +220,10 @@ def test_learned_planner_in_one_jit_plans_as_the_composed_path(name, monkeypatch
     out = planner.plan(scene, context)
     assert len(calls) == 1
     assert out.info["index"] == composed.info["index"]
-    np.testing.assert_allclose(out.xi, composed.xi, rtol=1e-5, atol=1e-5 * np.max(np.abs(composed.xi)))
-    assert abs(out.residual - composed.residual) <= 1e-5 * composed.residual
+    tol = tolerances_for("float32")
+    scale = max(1.0, float(np.max(np.abs(composed.xi))))
+    assert float(np.max(np.abs(np.asarray(out.xi) - np.asarray(composed.xi)))) <= 2 * tol.projection_dtype_agreement * scale
+    assert abs(out.residual - composed.residual) <= tol.projection_residual
     assert composed.residual > 0  # the comparison is not between two empty plans
     proposal = planner.anchors(scene, context)
     assert isinstance(proposal, Proposal) and proposal.xi_star.shape == (16, 22) == proposal.lam0.shape

@@ -149,11 +149,11 @@ def test_polish_keeps_float32_and_stays_finite():
     assert float(out.residual.total) <= float(solver.residuals(admm, scene).total) + 1e-6
 
 
-def test_polish_from_several_starts_returns_the_best_single_start_answer(x64, polished_cases):
+def _several_starts_return_the_best_single_start_answer(cases):
     """xi (m, 2n): each start is polished as on its own, and the best by ``best_start``
     (feasibility tier, then objective) is returned with its index."""
-    solver = ProjectionSolver(polished_cases[0]["cfg"])
-    for c in polished_cases[::3]:
+    solver = ProjectionSolver(cases[0]["cfg"])
+    for c in cases:
         xs, scene = jnp.asarray(c["xi_star"]), c["scene"]
         starts = jnp.stack([jnp.asarray(c["admm"]), xs, jnp.asarray(c["admm"]) * 0.9 + xs * 0.1])
         multi = solver.polish(xs, scene, starts, steps=6)
@@ -174,6 +174,16 @@ def test_polish_from_several_starts_returns_the_best_single_start_answer(x64, po
         assert float(multi.objective) == pytest.approx(float(singles[want].objective), rel=1e-8)
 
 
+def test_polish_from_several_starts_returns_the_best_single_start_answer_on_one_scene(x64, polished_cases):
+    """The first case (one obstacle); the slow sibling below checks one case of every scene."""
+    _several_starts_return_the_best_single_start_answer(polished_cases[:1])
+
+
+@pytest.mark.slow
+def test_polish_from_several_starts_returns_the_best_single_start_answer(x64, polished_cases):
+    _several_starts_return_the_best_single_start_answer(polished_cases[::3])
+
+
 def test_polish_rejects_starts_of_the_wrong_rank(x64):
     solver = ProjectionSolver(ProjectionConfig(iterations=10))
     xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4), jnp.asarray(SCENES[0].ego))
@@ -181,8 +191,10 @@ def test_polish_rejects_starts_of_the_wrong_rank(x64):
         solver.polish(xs, SCENES[0], jnp.zeros((1, 2) + xs.shape))
 
 
-@pytest.mark.parametrize("name, reaches_reference", [(("2-lane-sparse-05", 1), False), (("4-lane-medium-06", 3), True)],
-                         ids=["infeasible-basin", "worse-minimum"])
+@pytest.mark.parametrize("name, reaches_reference", [
+    (("2-lane-sparse-05", 1), False),
+    pytest.param(("4-lane-medium-06", 3), True, marks=pytest.mark.slow),  # the same path, and Ipopt's optimum
+], ids=["infeasible-basin", "worse-minimum"])
 def test_run_polished_leaves_the_final_iterates_basin_when_an_earlier_start_is_better(x64, name, reaches_reference):
     """Built-in suite samples where polishing only the final ADMM iterate (1000 iterations)
     ends infeasible (c_res 4.7) or in a local minimum 17 % above Ipopt's; an early iterate
