@@ -205,6 +205,13 @@ def test_finished_bench_rerun_replaces_a_corrupt_summary_and_names_a_corrupt_run
     rc, _, err = _main(BENCH + ["--episodes", "1", "--out", str(out)], capsys)
     assert rc == 2
     _one_error_line(err, str(out / "run.json"), "not valid JSON")
+    # run.json deleted, then a resume at other iterations: refused, nothing rewritten
+    (out / "run.json").unlink()
+    other = list(BENCH)
+    other[other.index("--iterations") + 1] = "3"
+    rc, _, err = _main(other + ["--episodes", "1", "--out", str(out)], capsys)
+    assert rc == 2 and not (out / "run.json").exists()
+    _one_error_line(err, str(out / "episodes.jsonl"), "run.json is missing")
 
 
 @pytest.mark.parametrize("kind", ["file", "under-a-file"])
