@@ -32,8 +32,10 @@ failed; 2 bad input (flags, files, scenes: one line on stderr each) or nothing c
 3 an internal error (traceback printed), a solver plug-in that raised or called
 ``sys.exit`` (named), or results that could not be written (one line).
 
-``--json OUT``: one JSON Lines record per scene appended to OUT as it finishes, and the
-summary written atomically to OUT.summary.json at the end; NaN/inf are written as null.
+``--json OUT``: replaces OUT when the run finishes. One JSON Lines record per scene goes,
+as it finishes, to a temporary file next to OUT; at the end the summary is written
+atomically to OUT.summary.json and the records are renamed to OUT, so a run that fails
+leaves the previous OUT and its summary as they were. NaN/inf are written as null.
 """
 
 from __future__ import annotations
