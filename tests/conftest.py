@@ -1,9 +1,13 @@
 """Strict test set-up: warnings are errors (pyproject), float64 on request via fixture,
-Hypothesis profiles selected by HYPOTHESIS_PROFILE:
+and the Hypothesis profile, which follows the marker expression:
 
-ci            (the default) derandomized: the same examples on every run and machine
+ci            derandomized: the same examples on every run and machine (the default run,
+              ``-m 'not slow and not verification'``)
 dev           random examples, Hypothesis' database on, for exploring locally
-verification  at least 2000 examples per property (with ``-m verification`` or ``-m slow``)
+verification  at least 2000 examples per property: chosen whenever ``-m`` selects tests
+              marked ``verification`` or ``slow`` (``pytest -m verification``)
+
+HYPOTHESIS_PROFILE=NAME overrides the choice.
 """
 
 from __future__ import annotations
@@ -17,6 +21,25 @@ settings.register_profile("ci", derandomize=True, database=None, print_blob=True
 settings.register_profile("dev", derandomize=False, **_COMMON)
 settings.register_profile("verification", derandomize=False, max_examples=2000, **_COMMON)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def hypothesis_profile(markexpr: str, environ=os.environ) -> str:
+    """The profile for a ``-m`` expression: HYPOTHESIS_PROFILE if set, else "verification"
+    when the expression selects a test marked only ``verification`` or only ``slow``, else "ci"."""
+    if environ.get("HYPOTHESIS_PROFILE"):
+        return environ["HYPOTHESIS_PROFILE"]
+    if not markexpr:
+        return "ci"
+    from _pytest.mark.expression import Expression
+
+    expr = Expression.compile(markexpr)
+    selects = any(expr.evaluate(lambda name, m=marker: name == m) for marker in ("verification", "slow"))
+    return "verification" if selects else "ci"
+
+
+def pytest_configure(config):
+    # before collection: the test modules read the profile's example counts at import
+    settings.load_profile(hypothesis_profile(config.getoption("markexpr") or ""))
 
 import jax
 import numpy as np

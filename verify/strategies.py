@@ -414,7 +414,10 @@ def projection_configs(base: ProjectionConfig = ProjectionConfig()) -> st.Search
 
 
 def examples(n: int) -> int:
-    """``n`` examples, or at least 2000 under HYPOTHESIS_PROFILE=verification."""
-    import os
+    """``n`` examples, or at least the loaded Hypothesis profile's max_examples when that
+    profile asks for more than Hypothesis' default 100 (the verification profile of
+    tests/conftest.py, 2000, which ``pytest -m verification`` loads)."""
+    from hypothesis import settings
 
-    return max(n, 2000) if os.environ.get("HYPOTHESIS_PROFILE") == "verification" else n
+    floor = settings.default.max_examples
+    return max(n, floor) if floor > 100 else n
