@@ -22,32 +22,17 @@ mutated on every call: do not share it between threads.
 from __future__ import annotations
 
 import functools
-import math
 import time
 from typing import NamedTuple
 
 import cvxpy as cp
 import numpy as np
-from numpy.polynomial import polynomial as P
 
 from diffproj.config import BasisConfig, BehaviourConfig
 
+from verify.judge import bernstein_from_formula  # noqa: F401  (re-exported: the formula lives in verify)
+
 CLARABEL_OPTIONS = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11, "max_iter": 200}
-
-
-def bernstein_from_formula(degree: int, horizon: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(W, Wd, Wdd), each (len(t), degree + 1): B_{k,n}(t / T) and its first and second
-    time derivatives (1/s, 1/s^2), from the power-series expansion of each polynomial."""
-    s = np.asarray(t, np.float64) / horizon
-    cols = ([], [], [])
-    for k in range(degree + 1):
-        # C(n, k) s^k (1 - s)^(n - k) as power-series coefficients in s
-        poly = P.polymul(np.eye(1, k + 1, k)[0], P.polypow([1.0, -1.0], degree - k)) * math.comb(degree, k)
-        d1, d2 = P.polyder(poly, 1), P.polyder(poly, 2)
-        cols[0].append(P.polyval(s, poly))
-        cols[1].append(P.polyval(s, d1) / horizon)
-        cols[2].append(P.polyval(s, d2) / horizon**2)
-    return tuple(np.stack(c, axis=1) for c in cols)
 
 
 class IndependentQPResult(NamedTuple):

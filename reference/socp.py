@@ -6,7 +6,8 @@
                ||(xdd(t), ydd(t))|| <= a_max     every sample t   (SOC)
                lower <= y(t) <= upper            every sample t   (linear)
 
-with x = W c_x, xd = Wd c_x, ... on the basis' sample grid. The problem is convex, so the
+with x = W c_x, xd = Wd c_x, ... on the basis' sample grid (``verify.judge``'s basis and
+boundary rows, written from their definitions, not diffproj's). The problem is convex, so the
 interior-point answer is the certified global optimum of the projection when the scene
 has no obstacles and v_min == 0 (a lower speed bound ``||v|| >= v_min`` is a reverse
 cone constraint, i.e. non-convex: use reference.ipopt for that).
@@ -24,11 +25,10 @@ from typing import NamedTuple
 import cvxpy as cp
 import numpy as np
 
-from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, BehaviourConfig, ProjectionConfig
-from diffproj.qp import qp_matrices
 
-from verify.common import equality_rhs_np
+from verify.judge import basis as judge_basis
+from verify.judge import equality_matrix, equality_rhs
 
 # Interior-point tolerances, tighter than Clarabel's 1e-8 defaults (reached in ~20-30 steps).
 CLARABEL_SOCP_OPTIONS = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 500}
@@ -59,13 +59,13 @@ class _SOCP(NamedTuple):
 @functools.lru_cache(maxsize=8)
 def _build(basis_config: BasisConfig, behaviour_config: BehaviourConfig,
            v_max: float, a_max: float) -> _SOCP:
-    basis = make_basis(basis_config)
-    mats = qp_matrices(basis_config, behaviour_config)
+    basis = judge_basis(basis_config)  # from the formula, not diffproj's
+    A = equality_matrix(basis_config, behaviour_config)
     n = basis.num_coefficients
     W, Wd, Wdd = (np.array(m) for m in (basis.W, basis.Wd, basis.Wdd))
     xi = cp.Variable(2 * n, name="xi")
     xi_star = cp.Parameter(2 * n, name="xi_star")
-    b = cp.Parameter(mats.A.shape[0], name="b")
+    b = cp.Parameter(A.shape[0], name="b")
     lower = cp.Parameter(name="lower")
     upper = cp.Parameter(name="upper")
     cx, cy = xi[:n], xi[n:]
@@ -73,7 +73,7 @@ def _build(basis_config: BasisConfig, behaviour_config: BehaviourConfig,
     acc = cp.vstack([Wdd @ cx, Wdd @ cy])
     y = W @ cy
     constraints = [
-        np.array(mats.A) @ xi == b,
+        np.array(A) @ xi == b,
         cp.norm(vel, 2, axis=0) <= v_max,
         cp.norm(acc, 2, axis=0) <= a_max,
         y <= upper,
@@ -99,7 +99,7 @@ def solve_projection_socp(xi_star, scene, config: ProjectionConfig = ProjectionC
     prob = _build(basis_config, behaviour_config, float(config.v_max), float(config.a_max))
     xi_star = np.asarray(xi_star, dtype=np.float64).reshape(-1)
     prob.xi_star.value = xi_star
-    prob.b.value = equality_rhs_np(scene.ego, behaviour_config)
+    prob.b.value = equality_rhs(scene.ego, behaviour_config)
     lanes = np.asarray(scene.lanes, dtype=np.float64)
     prob.lower.value = float(lanes[0])
     prob.upper.value = float(lanes[1])

@@ -149,8 +149,9 @@ def test_ipopt_solve_returns_a_kkt_point(x64):
     assert res.success, res.status
     assert res.max_violation <= tol.IPOPT_VIOLATION
     assert res.lam_g.shape == (sum(s.stop - s.start for s in res.layout.values()),)
-    eq = res.layout["equality"]
-    assert np.all(np.delete(res.lam_g, np.arange(eq.start, eq.stop)) >= -1e-8)
+    equalities = np.arange(res.layout["link"].stop)  # boundary rows, then the sampled-value links
+    assert res.layout["equality"].stop == res.layout["link"].start == 7
+    assert np.all(np.delete(res.lam_g, equalities) >= -1e-8)
     kkt = projection_kkt_residual(res.xi, xi_star, scene, CFG)
     assert kkt["stationarity"] <= tol.IPOPT_KKT_STATIONARITY
     assert kkt["complementarity"] <= tol.IPOPT_KKT_COMPLEMENTARITY

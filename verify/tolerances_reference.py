@@ -14,6 +14,21 @@ SOCP_OBJECTIVE_GAP = 1e-3
 # Largest constraint violation accepted for a projection output regarded as converged.
 PROJECTION_VIOLATION = 1e-3
 
+# The independent judge (verify/judge.py), per dtype of the answer judged. An answer is
+# "feasible" (compare's "converged") when every inequality row violates by at most
+# JUDGE_VIOLATION in its own unit and the boundary equalities A xi = b hold to
+# JUDGE_EQUALITY (max |A xi - b| / max(1, max |b|)).
+# float64: the violation bound is PROJECTION_VIOLATION (1 mm on a lane or 1e-3 in the
+#   dimensionless ellipse value, about 2 mm of penetration); the equality bound covers
+#   Ipopt's constr_viol_tol 1e-8 (absolute) with a factor 10; the JAX answers meet the
+#   equalities to rounding (xi up to ~500, eps 1.1e-16, row 1-norms <= 1.6: ~1e-13).
+# float32: the violation bound is float32's projection_residual (1e-2, diffproj.tolerances);
+#   the equality bound is 10x the rounding of the boundary rows at float32: |xi| <= 500,
+#   eps 6e-8, row 1-norms <= 1.6 give 5e-5 absolute, and 1e-3 relative to max(1, |b|)
+#   leaves room for the QP's own float32 error (qp_solution 1e-5 relative).
+JUDGE_VIOLATION = {"float64": PROJECTION_VIOLATION, "float32": 1e-2}
+JUDGE_EQUALITY = {"float64": 1e-7, "float32": 1e-3}
+
 # Two independent references on the same convex problem (Ipopt on an obstacle-free scene
 # vs the Clarabel SOCP): relative max-norm distance of xi. Measured <= 3e-7 (Ipopt's tol
 # 1e-8 is on a scaled KKT error, so its xi is good to ~1e-7 relative).
@@ -24,6 +39,11 @@ REFERENCE_CROSS_AGREEMENT = 1e-5
 # and warm starts from the JAX answer end with slightly larger complementarity), and
 # violation (Ipopt's constr_viol_tol 1e-8).
 IPOPT_KKT_STATIONARITY = 1e-6
+# An exact solver's answer is accepted as a reference (reference/multistart.py) only when
+# the judge (verify/judge.py) finds it feasible to these bounds: 100x Ipopt's
+# constr_viol_tol (1e-8, on the NLP's own rows) and the float64 equality bound.
+REFERENCE_VIOLATION = 1e-6
+REFERENCE_EQUALITY = 1e-7
 IPOPT_KKT_COMPLEMENTARITY = 1e-5
 IPOPT_VIOLATION = 1e-7
 
@@ -49,6 +69,22 @@ IPOPT_MAX_WALL_TIME_S = 10.0
 # (relative to the gradient) do not resolve a derivative (kinks or chaos in the stencil);
 # tests/test_gradients.py and docs/convergence_experiments.py skip or flag them.
 FD_SPREAD_LIMIT = 1e-2
+
+# The 100-iteration gradient check (tests/test_gradients.py, verification run, 11 cases per
+# loss: the two test scenes and the built-in scenes), measured on the 2-core AMD EPYC VM:
+# - reconstruction loss: the 5 resolved cases within 1.6e-7, so it is held to the float64
+#   gradient tolerance itself (diffproj.tolerances: 1e-5);
+# - residual-sum loss: 5 of the 6 resolved cases within 3.1e-8 (3 of them exactly zero
+#   gradients, where the differences must vanish too), four-lane-sparse off by 4.6e-4 (p)
+#   and 7.1e-4 (lam0) while its directional check agrees to 2.2e-8: at most
+#   FD_LONG_ABOVE_TOLERANCE case above 1e-5 and none above its level 1e-3 (1.4x the worst).
+# - skipped (unresolved: h and h/2, or eps and eps/20, disagree by > FD_SPREAD_LIMIT): 6 of 11
+#   (reconstruction) and 5 of 11 (residual sum). The caps add one case each: two cases sit
+#   within 1.6x of the spread limit (spreads 1.5e-2 and 1.6e-2), so rounding on another CPU
+#   may move one of them across it.
+FD_LONG_LEVEL = {"reconstruction": 1e-5, "residual_sum": 1e-3}
+FD_LONG_ABOVE_TOLERANCE = {"reconstruction": 0, "residual_sum": 1}
+FD_LONG_SKIP_CAP = {"reconstruction": 7, "residual_sum": 6}
 
 # Central-difference steps of the gradient checks of z = [p, lam0]: relative (times
 # max(1, |z_i|)) for the behavioural inputs p (speeds ~10 m/s, offsets ~1 m); absolute for
