@@ -30,7 +30,8 @@ from diffproj.projection import ProjectionSolver
 from diffproj.scene import Scene, make_scene
 from diffproj.scene_json import builtin_scenes
 from diffproj.tolerances import tolerances_for
-from verify.tolerances_reference import FD_SPREAD_LIMIT, FD_STEP_INPUTS, FD_STEP_MULTIPLIERS
+from verify.tolerances_reference import (FD_LONG_ABOVE_TOLERANCE, FD_LONG_LEVEL, FD_LONG_SKIP_CAP, FD_SPREAD_LIMIT,
+                                        FD_STEP_INPUTS, FD_STEP_MULTIPLIERS)
 from verify.gradcheck import (
     DirectionalCheck,
     GradCheckResult,
@@ -234,11 +235,12 @@ def _verification_cases():
     return cases
 
 
-# Solver v2 (penalty growing to 1e4 over the 100 iterations): on four-lane-sparse the
-# residual-sum gradient differs from the finite differences by 4.6e-4 (p) and 7.1e-4 (lam0)
-# per coordinate while the directional check agrees to 2e-8; v1 met 1e-5 there. The level
-# reached is asserted below; the tolerance stays the goal (strict xfail).
-LONG_GRADIENT_LEVEL = 1e-3
+# 100 iterations (penalty growing to 1e4 over them): the levels per loss, the number of cases
+# allowed above the float64 tolerance and the cap on skipped cases are in
+# verify/tolerances_reference.py (FD_LONG_*), with how they were measured. On four-lane-sparse
+# the residual-sum gradient differs from the finite differences by 4.6e-4 (p) and 7.1e-4
+# (lam0) per coordinate while the directional check agrees to 2e-8: the tolerance stays the
+# goal there (strict xfail).
 
 
 def _long_gradient_errors(loss_name):
@@ -266,22 +268,27 @@ def _long_gradient_errors(loss_name):
           f"{ {k: tuple(f'{e:.1e}' for e in v) for k, v in checked.items()} }; "
           f"skipped (unresolved, |grad|): { {k: tuple(f'{e:.1e}' for e in v) for k, v in skipped.items()} }; "
           f"zero gradient: {zero}")
-    assert len(checked) >= 3, (checked, skipped, zero)
+    assert len(skipped) <= FD_LONG_SKIP_CAP[loss_name], (sorted(skipped), FD_LONG_SKIP_CAP[loss_name])
+    assert len(checked) - len(zero) >= 2, (checked, skipped, zero)  # some non-trivial gradients are compared
     return checked, skipped, tol
 
 
 @pytest.mark.verification
 @pytest.mark.parametrize("loss_name", sorted(LOSSES))
 def test_gradient_matches_finite_differences_long(loss_name):
-    """100 iterations (the config default), at the level reached (LONG_GRADIENT_LEVEL)."""
-    checked, skipped, _ = _long_gradient_errors(loss_name)
-    bad = {k: v for k, v in checked.items() if max(v) > LONG_GRADIENT_LEVEL}
+    """100 iterations (the config default): every resolved case within the loss's level
+    (FD_LONG_LEVEL), at most FD_LONG_ABOVE_TOLERANCE of them above the float64 gradient
+    tolerance, at most FD_LONG_SKIP_CAP cases skipped as unresolved."""
+    checked, skipped, tol = _long_gradient_errors(loss_name)
+    bad = {k: v for k, v in checked.items() if max(v) > FD_LONG_LEVEL[loss_name]}
     assert not bad, (bad, skipped)
+    above = {k: v for k, v in checked.items() if max(v) > tol}
+    assert len(above) <= FD_LONG_ABOVE_TOLERANCE[loss_name], above
 
 
 @pytest.mark.verification
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="v2: residual-sum gradient on four-lane-sparse is off by 7e-4 (see LONG_GRADIENT_LEVEL)")
+                   reason="residual-sum gradient on four-lane-sparse is off by 7e-4 (FD_LONG_LEVEL)")
 def test_gradient_long_residual_sum_meets_tolerance():
     checked, skipped, tol = _long_gradient_errors("residual_sum")
     bad = {k: v for k, v in checked.items() if max(v) > tol}
@@ -289,9 +296,10 @@ def test_gradient_long_residual_sum_meets_tolerance():
 
 
 @pytest.mark.verification
-@pytest.mark.xfail(strict=True, reason="diffproj bug: float32 forward-mode (jvp) tangents overflow to NaN "
-                                       "through 100 ADMM iterations when an obstacle rides on the ego; "
-                                       "reverse mode and float64 stay finite")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="diffproj bug: float32 forward-mode (jvp) tangents overflow to NaN "
+                          "through 100 ADMM iterations when an obstacle rides on the ego; "
+                          "reverse mode and float64 stay finite")
 def test_forward_mode_finite_float32_obstacle_on_the_ego():
     scene = make_scene(lanes=(-3.0, 3.0), ego=(10.0, 0.0, 0.0, 0.0), obstacles=[(0.0, 0.0, 10.0, 0.0)])
     solver = ProjectionSolver(ProjectionConfig())

@@ -12,6 +12,7 @@ from diffproj.projection import ProjectionSolver
 from diffproj.qp import BehaviouralQP
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
+from verify.kkt import projection_constraints
 
 TOL64 = tolerances_for("float64")
 SOLVER = ProjectionSolver(ProjectionConfig(iterations=300))
@@ -21,6 +22,9 @@ SCENES = [
                obstacles=[(20.0, 0.0, 9.0, 0.0), (30.0, 3.5, 11.0, 0.0)]),
 ]
 FD_STEP = 1e-5  # m-scale coefficients; the re-polished map is smooth at this scale
+# a row counts as active within this of its bound (in its unit); the polished answers meet
+# their active rows to ~1e-9 (the polish's interior-point QPs, tests/test_polish.py)
+ACTIVE_TOL = 1e-6
 
 
 @jax.jit
@@ -50,6 +54,10 @@ def test_implicit_gradient_matches_finite_differences(x64, scene_index):
         grad = _weighted_grad(xs, scene, w)
         base = project_implicit(SOLVER, xs, scene)
         assert float(SOLVER.residuals(base, scene).total) <= TOL64.projection_residual  # converged problem
+        # not vacuous: at least one constraint is active at the base solution (judged from the
+        # definitions, verify.judge), so the implicit map is not the identity there
+        g = projection_constraints(np.asarray(base), scene, SOLVER.config).stacked()[0]
+        assert np.sum(np.abs(g) <= ACTIVE_TOL) >= 1, np.max(g)
 
         def value(x):
             return _repolished_value(x, scene, base, w)
@@ -135,7 +143,8 @@ def test_float32_implicit_gradient_is_nonzero_and_mostly_agrees_with_float64(x64
 
 
 @pytest.mark.verification
-@pytest.mark.xfail(strict=True, reason="float32 polish picks another active set on 3 of 6 anchors (0.14-0.42)")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="float32 polish picks another active set on 3 of 6 anchors (0.14-0.42)")
 def test_float32_implicit_gradient_agrees_with_float64_everywhere(x64):
     errors = _float32_agreement()
     assert max(errors) <= tolerances_for("float32").implicit_gradient, errors
