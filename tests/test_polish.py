@@ -149,15 +149,17 @@ def test_polish_keeps_float32_and_stays_finite():
     assert float(out.residual.total) <= float(solver.residuals(admm, scene).total) + 1e-6
 
 
-def _several_starts_return_the_best_single_start_answer(cases):
+def _several_starts_return_the_best_single_start_answer(cases, transform=lambda f: f):
     """xi (m, 2n): each start is polished as on its own, and the best by ``best_start``
-    (feasibility tier, then objective) is returned with its index."""
+    (feasibility tier, then objective) is returned with its index. ``transform`` wraps the
+    polish (``jax.jit``: one compilation for every case, as the scenes share their shapes)."""
     solver = ProjectionSolver(cases[0]["cfg"])
+    polish = transform(lambda x, sc, s: solver.polish(x, sc, s, steps=6))
     for c in cases:
         xs, scene = jnp.asarray(c["xi_star"]), c["scene"]
         starts = jnp.stack([jnp.asarray(c["admm"]), xs, jnp.asarray(c["admm"]) * 0.9 + xs * 0.1])
-        multi = solver.polish(xs, scene, starts, steps=6)
-        singles = [solver.polish(xs, scene, s, steps=6) for s in starts]
+        multi = polish(xs, scene, starts)
+        singles = [polish(xs, scene, s) for s in starts]
         tiers = [0 if float(o.residual.total) <= 1e-3 * TOL64.projection_residual else
                  1 if float(o.residual.total) <= TOL64.projection_residual else 2 for o in singles]
         best = min(tiers)
@@ -174,9 +176,9 @@ def _several_starts_return_the_best_single_start_answer(cases):
         assert float(multi.objective) == pytest.approx(float(singles[want].objective), rel=1e-8)
 
 
-def test_polish_from_several_starts_returns_the_best_single_start_answer_on_one_scene(x64, polished_cases):
-    """The first case (one obstacle); the slow sibling below checks one case of every scene."""
-    _several_starts_return_the_best_single_start_answer(polished_cases[:1])
+def test_polish_from_several_starts_returns_the_best_single_start_answer_under_jit(x64, polished_cases):
+    """One case of every scene, the polish compiled once; the slow sibling calls it eagerly."""
+    _several_starts_return_the_best_single_start_answer(polished_cases[::3], jax.jit)
 
 
 @pytest.mark.slow
