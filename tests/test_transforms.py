@@ -50,6 +50,24 @@ def test_float32_program_has_no_float64_ops(dense_scene):
             assert "f64" not in text, f"history={history}: a float64 op in the float32 projection"
 
 
+def test_jit_vmap_grad_compose_under_jit(x64, easy_scene):
+    """The compositions that compile (jit of vmap of grad against grad per sample under jit,
+    value_and_grad in both arguments, forward against reverse mode), in float64; the slow
+    sibling below adds the eager ones."""
+    solver = ProjectionSolver(ProjectionConfig(iterations=8))
+    loss = _loss(solver, easy_scene)
+    p = jnp.asarray(P)
+    lam = jnp.zeros((3, 22))
+    one = jax.jit(jax.grad(loss))
+    per_sample = jnp.stack([one(p[i], lam[i]) for i in range(3)])
+    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(loss)))(p, lam), per_sample, rtol=1e-9, atol=1e-9)
+    val, (gp, gl) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(p[0], lam[0])
+    assert np.isfinite(float(val)) and gl.shape == (22,) and float(jnp.max(jnp.abs(gl))) > 0
+    np.testing.assert_allclose(gp, per_sample[0], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(jax.jit(jax.jacfwd(loss))(p[0], lam[0]), gp, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.slow
 def test_jit_vmap_grad_compose(x64, easy_scene):
     """In float64, so that differences are those of the transforms, not of rounding."""
     solver = ProjectionSolver(ProjectionConfig(iterations=8))
