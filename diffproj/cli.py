@@ -301,7 +301,8 @@ def _settings(args: argparse.Namespace):
     from .sim.settings import BenchSettings
 
     return BenchSettings(preset=get_preset(args.preset), traffic=args.traffic, batch=args.batch,
-                         iterations=args.iterations, duration=args.duration, dtype=args.dtype)
+                         iterations=args.iterations, duration=args.duration, dtype=args.dtype,
+                         step=args.step, sim_changes=tuple(args.sim))
 
 
 def _size_problem(args: argparse.Namespace, settings, episodes: int | None = None) -> str | None:
@@ -342,7 +343,15 @@ def _report_command(args: argparse.Namespace) -> int:
     from .bench.report import compare_runs, make_report
 
     try:
-        if args.other is not None:
+        if args.collisions:
+            from .bench.forensic_report import collision_report
+            from .bench.report import load_records, records_dir
+
+            if args.other is not None:
+                raise ValueError("--collisions takes one directory")
+            paths, text = collision_report(load_records(args.directory), args.out or records_dir(args.directory))
+            print(text)
+        elif args.other is not None:
             paths, text = compare_runs(args.directory, args.other, out=args.out)
             print(text)
         else:
@@ -447,6 +456,31 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _sim_change(text: str) -> tuple[str, Any]:
+    """FIELD=VALUE for a SimConfig field, VALUE read as the field's type."""
+    import dataclasses
+
+    from .sim.config import SimConfig
+
+    key, sep, raw = text.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(SimConfig)}
+    if not sep or key not in fields or key in ("lanes", "vehicles_density", "traffic", "duration"):
+        settable = sorted(k for k in fields if k not in ("lanes", "vehicles_density", "traffic", "duration"))
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE with FIELD one of {settable}, got {text!r}")
+    kind = type(fields[key].default)
+    try:
+        if kind is bool:
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(raw)
+            value: Any = raw.lower() in ("true", "1")
+        else:
+            value = kind(raw)
+        SimConfig().replace(**{key: value})
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--sim {text}: {exc}") from None
+    return key, value
+
+
 def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner: bool = True) -> None:
     nargs = "+" if multiple else None
     if planner:
@@ -466,6 +500,12 @@ def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner:
                    help="projection iterations (default: preset's)")
     p.add_argument("--duration", type=_positive_float, default=None, help="episode length in s (default: preset's)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    p.add_argument("--step", choices=("safe", "published"), default="safe",
+                   help="safe: safety candidates, the safe selection rule, road-wide grids (default); "
+                        "published: the published code's planning step, for the paper's comparison")
+    p.add_argument("--sim", metavar="FIELD=VALUE", type=_sim_change, action="append", default=[],
+                   help="override a SimConfig field (repeatable), e.g. --sim prediction=braking; "
+                        "stored in run.json")
 
 
 def _add_ray_options(p: argparse.ArgumentParser) -> None:
@@ -515,6 +555,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a second bench directory: compare the two runs episode by episode on the same "
                              "seeds (compare.json, compare.txt)")
     report.add_argument("--out", default=None, help="where to put the output (default: the (first) directory)")
+    report.add_argument("--collisions", action="store_true",
+                        help="print what preceded each collision (the last 2 s, step by step) and count the "
+                             "steps that drove a plan known to collide; writes collisions.{json,txt}")
     report.set_defaults(func=_guarded(_report_command))
 
     coll = sub.add_parser("collect", help="expert demonstrations (CEM planner) as resumable shards")

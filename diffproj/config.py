@@ -190,7 +190,7 @@ class SelectionConfig(ConfigMixin):
     """How one sample is chosen among the projected ones (``diffproj.selection``).
 
     ``safe``: if any sample is feasible (c_res <= ``feasible_residual``), the feasible sample of
-    lowest meta-cost; otherwise the sample whose first predicted contact with a car (the two
+    lowest meta-cost, among those that keep ``headway`` to the cars ahead when any does; otherwise the sample whose first predicted contact with a car (the two
     bodies' boxes, grown by ``contact_margin``) comes latest, ties broken by the lower c_res.
     Speed never offsets a violation. ``meta-cost``: the published rule, the lowest meta-cost
     among the ``top_k`` lowest residuals and the feasible samples."""
@@ -206,16 +206,22 @@ class SelectionConfig(ConfigMixin):
     contact_width: float = unit_field(2.0, "m", "vehicle width for the predicted-contact test")
     contact_margin: float = unit_field(0.25, "m", "added to each half-size of the two-vehicle box in the "
                                        "predicted-contact test")
+    contact_horizon: float = unit_field(4.0, "s", "safe rule: predicted contacts from this time on count as none "
+                                        "(the residual decides between such plans)")
+    headway: float = unit_field(0.0, "s", "safe rule: among the feasible samples, those whose bumper gap to every "
+                                "predicted car ahead in their path stays at least this times their speed "
+                                "(over headway_horizon) are preferred; 0: off")
+    headway_horizon: float = unit_field(3.0, "s", "how far ahead the headway is checked")
 
     def __post_init__(self) -> None:
         cls = type(self)
         require(self.rule in SELECTION_RULES, cls, "rule", f"must be one of {SELECTION_RULES}, got {self.rule!r}")
         require(isinstance(self.top_k, int) and self.top_k >= 1, cls, "top_k",
                  f"must be an integer >= 1, got {self.top_k!r}")
-        for name in ("speed_weight", "v_des", "feasible_residual", "contact_margin"):
+        for name in ("speed_weight", "v_des", "feasible_residual", "contact_margin", "headway"):
             require_finite(cls, name, getattr(self, name))
             require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
-        for name in ("contact_length", "contact_width"):
+        for name in ("contact_length", "contact_width", "headway_horizon", "contact_horizon"):
             require_finite(cls, name, getattr(self, name))
             require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
 

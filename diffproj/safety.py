@@ -89,20 +89,38 @@ def clearances(x, y, t, obstacles, mask, config: SelectionConfig = SelectionConf
 
 
 def danger(x, y, t, obstacles, mask, config: SelectionConfig = SelectionConfig()):
-    """(first contact time s, +inf if never; least clearance m over the first ``NEAR_HORIZON`` s)
-    of trajectories (..., num): contact is a clearance below ``contact_margin``. A later contact
-    is safer; at equal contact times (e.g. a car already too close at t = 0), the larger near
-    clearance is."""
+    """(first contact time s, +inf if none before ``contact_horizon``; least clearance m over the
+    first ``NEAR_HORIZON`` s) of trajectories (..., num): contact is a clearance below
+    ``contact_margin``. A later contact is safer; contacts from ``contact_horizon`` on count as
+    none (the plan is made again long before, and the residual decides between such plans); at
+    equal contact times (e.g. a car already too close at t = 0), the larger near clearance."""
     xp = np if isinstance(x, np.ndarray) else _jnp()
     gap = clearances(x, y, t, obstacles, mask, config)
-    contact = xp.min(xp.where(gap < config.contact_margin, t, xp.inf), axis=-1)
+    soon = (gap < config.contact_margin) & (t < config.contact_horizon)
+    contact = xp.min(xp.where(soon, t, xp.inf), axis=-1)
     near = xp.min(xp.where(t <= NEAR_HORIZON + 1e-9, gap, xp.inf), axis=-1)
     return contact, near
 
 
+def headway_kept(x, y, vx, t, obstacles, mask, config: SelectionConfig = SelectionConfig()):
+    """Whether trajectories (..., num) keep a time headway to the predicted cars ahead over the
+    first ``config.headway_horizon`` s: wherever a car's body overlaps the ego's laterally
+    (|dy| < contact_width + contact_margin) and it is ahead, the bumper gap is at least
+    ``config.headway`` x the ego's forward speed ``vx`` (..., num) m/s. Returns (...,) bools."""
+    xp = np if isinstance(x, np.ndarray) else _jnp()
+    ox, oy = predict_obstacles(obstacles, t)  # (K, num)
+    dx = ox - x[..., None, :]
+    beside = xp.abs(oy - y[..., None, :]) < config.contact_width + config.contact_margin
+    ahead = dx > 0.0
+    short = dx - config.contact_length < config.headway * xp.maximum(vx, 0.0)[..., None, :]
+    near = (t <= config.headway_horizon + 1e-9)
+    bad = beside & ahead & short & (mask[:, None] > 0) & near
+    return ~xp.any(bad, axis=(-2, -1))
+
+
 def first_contact_time(x, y, t, obstacles, mask, config: SelectionConfig = SelectionConfig()):
     """Time (s) at which trajectories (..., num) first come closer to a predicted car than
-    ``contact_margin`` (``danger``), +inf if never. Returns (...,)."""
+    ``contact_margin`` (``danger``), +inf if not before ``contact_horizon``. Returns (...,)."""
     return danger(x, y, t, obstacles, mask, config)[0]
 
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from .basis import evaluate_axes, make_basis
 from .config import BasisConfig, SelectionConfig
-from .safety import danger
+from .safety import danger, headway_kept
 
 
 class Selection(NamedTuple):
@@ -47,8 +47,8 @@ def select(xi, residual_total, v_des, config: SelectionConfig = SelectionConfig(
            basis_config: BasisConfig = BasisConfig(), scene=None) -> Selection:
     """Choose one of B samples xi (B, 2n) with residuals (B,) by ``config.rule``. jit/vmap-friendly.
 
-    ``safe`` (needs ``scene``): the feasible sample of lowest meta-cost when there is one;
-    otherwise the sample whose first predicted contact (``safety.danger``) comes latest; among
+    ``safe`` (needs ``scene``): the feasible sample of lowest meta-cost when there is one (those
+    that keep ``config.headway`` to the cars ahead first, when any does); otherwise the sample whose first predicted contact (``safety.danger``) comes latest; among
     equal ones, the lowest residual when none makes contact, else the largest clearance over
     the first 2 s, then the lowest residual. ``meta-cost``: the lowest meta-cost among the
     top-k residuals and the feasible samples."""
@@ -68,11 +68,24 @@ def select(xi, residual_total, v_des, config: SelectionConfig = SelectionConfig(
         tie = jnp.where(latest, tie, jnp.inf)
         closest = tie <= jnp.min(tie)
         fallback = jnp.where(closest & finite, residual_total, jnp.inf)
+        if config.headway > 0:  # among the feasible samples, those that keep the headway first
+            kept = feasible & headways(xi, scene, config, basis_config)
+            feasible = jnp.where(jnp.any(kept), kept, feasible)
         cost = jnp.where(jnp.any(feasible), jnp.where(feasible, cost_all, jnp.inf), fallback)
         return Selection(index=jnp.argmin(cost), top=top, cost=cost)
     in_top = jnp.zeros(xi.shape[0], bool).at[top].set(True) | feasible
     cost = jnp.where(in_top, cost_all, jnp.inf)
     return Selection(index=jnp.argmin(cost), top=top, cost=cost)
+
+
+def headways(xi, scene, config: SelectionConfig = SelectionConfig(), basis_config: BasisConfig = BasisConfig()):
+    """(B,) whether samples xi (B, 2n) keep ``config.headway`` to the cars ahead of ``scene``
+    (``safety.headway_kept``)."""
+    basis = make_basis(basis_config)
+    x, y = evaluate_axes(xi, jnp.asarray(basis.W, xi.dtype))
+    vx, _ = evaluate_axes(xi, jnp.asarray(basis.Wd, xi.dtype))
+    t = jnp.asarray(basis.t, xi.dtype)
+    return headway_kept(x, y, vx, t, jnp.asarray(scene.obstacles, xi.dtype), jnp.asarray(scene.mask), config)
 
 
 def dangers(xi, scene, config: SelectionConfig = SelectionConfig(), basis_config: BasisConfig = BasisConfig()):

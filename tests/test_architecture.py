@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("diffproj._xla", "diffproj.argtypes", "diffproj.io", "diffproj._linalg", "diffproj.tolerances",
      "diffproj.config", "diffproj.jobs"),
-    ("diffproj.scene", "diffproj.scene_json", "diffproj.obstacles", "diffproj.feasibility", "diffproj.behaviour"),
+    ("diffproj.scene", "diffproj.scene_json", "diffproj.obstacles", "diffproj.feasibility", "diffproj.behaviour",
+     "diffproj.safety"),
     ("diffproj.basis",),
     ("diffproj.constraints", "diffproj.qp"),
     ("diffproj.projection", "diffproj.polish", "diffproj.implicit", "diffproj.restarts", "diffproj.selection",

@@ -70,7 +70,7 @@ def test_first_contact_time_numpy_and_jax_agree_with_the_formula():
     x, y = np.zeros((1, t.size)), np.zeros((1, t.size))  # the ego stands still
     obstacles = np.array([[20.0, 0.5, -2.0, 0.0], [0.0, 8.0, 0.0, 0.0]])
     mask = np.array([1.0, 1.0])
-    config = SelectionConfig(contact_length=5.0, contact_width=2.0, contact_margin=0.25)
+    config = SelectionConfig(contact_length=5.0, contact_width=2.0, contact_margin=0.25, contact_horizon=15.0)
     # the first car's centre is within 5.25 m from t = (20 - 5.25) / 2 = 7.375 s on
     expected = t[t > 7.375][0]
     got = first_contact_time(x, y, t, obstacles, mask, config)
@@ -79,6 +79,8 @@ def test_first_contact_time_numpy_and_jax_agree_with_the_formula():
                                  jnp.asarray(mask), config)
     assert float(got_jax[0]) == pytest.approx(expected)
     assert np.isinf(first_contact_time(x, y, t, obstacles, np.zeros(2), config)[0])  # masked: never
+    later = config.replace(contact_horizon=7.0)  # a contact from the horizon on counts as none
+    assert np.isinf(first_contact_time(x, y, t, obstacles, mask, later)[0])
 
 
 def _straight(speeds):
@@ -92,7 +94,7 @@ def _straight(speeds):
 
 def test_safe_rule_never_trades_a_violation_for_speed():
     scene = make_scene(lanes=(-1.0, 5.0), ego=(10.0, 0.0, 0.0, 0.0), v_des=20.0,
-                       obstacles=[(60.0, 0.0, 5.0, 0.0)])
+                       obstacles=[(30.0, 0.0, 5.0, 0.0)])
     xi = _straight([5.0, 20.0, 30.0])
     residual = np.array([0.0, 0.02, 0.5])  # only the slow one is feasible
     safe = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(), scene=scene)
@@ -100,7 +102,7 @@ def test_safe_rule_never_trades_a_violation_for_speed():
     old = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(rule="meta-cost"))
     assert int(old.index) == 1  # the published rule: 0.02 m of violation bought by 15 m/s of speed
     # none feasible: the latest predicted contact wins, whatever its residual
-    # (5 m/s stays behind the car at 5 m/s; 20 and 30 m/s reach it at 4 s and 2.4 s)
+    # (5 m/s stays behind the car at 5 m/s; 20 and 30 m/s come within 5.25 m of it at 1.65 s and 1 s)
     residual = np.array([3.0, 0.02, 0.5])
     pick = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig(), scene=scene)
     assert int(pick.index) == 0
@@ -287,3 +289,59 @@ def test_report_collisions_prints_what_preceded_a_scripted_crash(tmp_path, capsy
     assert counts["driven_infeasible_steps"] == 0  # the scripted planner reports residual 0
     assert [r["step"] for r in data["collisions"][0]["steps"]] == list(range(3, 13))
     assert main(["report", "--collisions", str(tmp_path / "missing")]) == 2
+
+
+def test_obstacle_slots_rank_a_stopped_car_ahead_before_a_car_keeping_pace():
+    from diffproj.sim.config import SimConfig
+    from diffproj.sim.observe import rank_vehicles
+
+    rel = np.array([[12.0, 4.0], [60.0, 0.0], [-30.0, 0.0]])  # beside-ish, stopped far ahead, behind
+    vel = np.array([[20.0, 0.0], [0.0, 0.0], [20.0, 0.0]])
+    ego = np.array([20.0, 0.0])
+    # at 20 m/s the ego is 4 m from the standing car within 3 s; the others keep their distance
+    assert list(rank_vehicles(rel, vel, ego, SimConfig(), (10.3, 3.25))) == [1, 0, 2]
+    assert list(rank_vehicles(rel, vel, ego, SimConfig(obstacle_ranking="distance"))) == [0, 2, 1]
+
+
+def test_braking_prediction_puts_a_braking_car_where_it_will_stand():
+    from diffproj.sim.config import SimConfig
+    from diffproj.sim.observe import Predictor
+
+    sim = SimConfig(prediction="braking", braking_horizon=2.0, braking_threshold=0.5)
+    predict = Predictor(sim, 0.2)
+    np.testing.assert_allclose(predict(7, [10.0, 0.3]), [10.0, 0.3])  # first sight: as observed
+    # 10 -> 8.8 m/s in 0.2 s is -6 m/s^2: it stands after 8.8 / 6 s, 8.8^2 / 12 m further on
+    got = predict(7, [8.8, 0.3])
+    np.testing.assert_allclose(got, [8.8 ** 2 / 12.0 / 2.0, 0.3])
+    np.testing.assert_allclose(predict(7, [8.75, 0.3]), [8.75, 0.3])  # -0.25 m/s^2: not braking
+    lane = Predictor(sim.replace(prediction="lane-following"), 0.2)
+    np.testing.assert_allclose(lane(7, [10.0, 0.3]), [10.0, 0.0])
+    both = Predictor(sim.replace(prediction="braking-lane"), 0.2)
+    both(1, [10.0, 0.3])
+    np.testing.assert_allclose(both(1, [8.8, 0.3]), [8.8 ** 2 / 24.0, 0.0])
+
+
+def test_bench_settings_give_the_safe_or_the_published_step(capsys):
+    from diffproj.cli import main
+    from diffproj.sim.config import get_preset
+    from diffproj.sim.settings import BenchSettings, planner_config
+
+    safe = planner_config(BenchSettings(preset=get_preset("cpu")), 2, 3.0)
+    assert safe.selection.rule == "safe" and safe.safety.candidates
+    assert safe.projection.ellipse_a == pytest.approx(math.sqrt(2) * 7.3) and safe.safety.bound_inset == 1.0
+    published = BenchSettings(preset=get_preset("cpu"), step="published")
+    config = planner_config(published, 2, 3.0)
+    assert config.selection.rule == "meta-cost" and not config.safety.candidates
+    assert config.projection.ellipse_a == pytest.approx(math.sqrt(2) * 5.3)
+    sim = published.sim(2, 3.0)
+    assert (sim.obstacle_ranking, sim.prediction) == ("distance", "constant-velocity")
+    changed = BenchSettings(preset=get_preset("cpu"), sim_changes=(("prediction", "lane-following"),))
+    assert changed.sim(4, 1.5).prediction == "lane-following"
+    assert changed.fingerprint() != BenchSettings(preset=get_preset("cpu")).fingerprint() != published.fingerprint()
+    with pytest.raises(ValueError, match="prediction"):
+        BenchSettings(preset=get_preset("cpu"), sim_changes=(("prediction", "psychic"),))
+    for bad in (["--sim", "prediction=psychic"], ["--sim", "lanes=3"], ["--sim", "nonsense"], ["--step", "old"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["bench", "--planner", "grid", *bad])
+        assert exc.value.code == 2
+    capsys.readouterr()

@@ -44,14 +44,17 @@ class SimConfig(ConfigMixin):
                                             "before fitting the collision ellipse")
     lane_margin: float = unit_field(0.0, "m", "extra distance kept from the road edges")
     off_road_tolerance: float = unit_field(0.1, "m", "a centre this far beyond the lane bounds is off-road")
-    longitudinal_margin: float = unit_field(0.0, "m", "added to the length half-size only before fitting the "
-                                            "collision ellipse (a longer gap to the cars ahead and behind; "
-                                            "the ellipse's width, and so the neighbouring lanes, unchanged)")
+    longitudinal_margin: float = unit_field(2.0, "m", "added to the length half-size only before fitting the "
+                                            "collision ellipse (a longer gap to the cars ahead and behind, about "
+                                            "one planning interval at 10 m/s; the ellipse's width, and so the "
+                                            "neighbouring lanes, unchanged)")
+    headway: float = unit_field(1.0, "s", "time headway the safe selection prefers among feasible plans "
+                                "(SelectionConfig.headway; 0: off)")
     obstacle_ranking: str = unit_field("approach", "-", "which cars fill the obstacle slots: 'approach' (least "
                                        "distance over the next ranking_horizon s) or 'distance' (distance now, "
                                        "the published code)")
     ranking_horizon: float = unit_field(4.0, "s", "look-ahead of the 'approach' ranking")
-    prediction: str = unit_field("constant-velocity", "-", "how the planners predict the other cars: "
+    prediction: str = unit_field("braking", "-", "how the planners predict the other cars: "
                                  "'constant-velocity', 'lane-following' (no lateral velocity), 'braking' (a "
                                  "braking car at its mean velocity over braking_horizon) or 'braking-lane' (both)")
     braking_threshold: float = unit_field(0.5, "m/s^2", "deceleration above which a car counts as braking")
@@ -83,7 +86,7 @@ class SimConfig(ConfigMixin):
         require(isinstance(self.brake_when_safer, bool), cls, "brake_when_safer",
                  f"must be true or false, got {self.brake_when_safer!r}")
         for name in ("ego_initial_speed", "v_des", "collision_margin", "lane_margin", "off_road_tolerance",
-                     "min_spawn_gap", "longitudinal_margin", "braking_threshold"):
+                     "min_spawn_gap", "longitudinal_margin", "braking_threshold", "headway"):
             require_finite(cls, name, getattr(self, name))
             require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
 
@@ -106,7 +109,7 @@ def collision_ellipse(length: float, width: float, margin: float, longitudinal: 
     that box scales both half-sizes by sqrt(2). For highway-env's 5 m x 2 m vehicles and a
     0.3 m margin this gives a = 7.50 m, b = 3.25 m: below the 4 m lane width, so a car in
     the next lane does not block the ego's lane. ``longitudinal`` m is added to the length
-    half-size only.
+    half-size only (``SimConfig.longitudinal_margin``, 2 m when driving: a = 10.32 m).
     """
     return math.sqrt(2.0) * (length + margin + longitudinal), math.sqrt(2.0) * (width + margin)
 
@@ -146,7 +149,7 @@ class Preset(ConfigMixin):
 
 PRESETS = {
     "cpu": Preset(name="cpu", sim=SimConfig(duration=15.0, simulation_frequency=10, policy_frequency=5),
-                  batch=4000, iterations=100, mppi_iterations=30, episodes=10),
+                  batch=250, iterations=50, mppi_iterations=30, episodes=50),
     "paper": Preset(name="paper", sim=SimConfig(duration=50.0, simulation_frequency=100, policy_frequency=25),
                     batch=1000, iterations=100, mppi_iterations=30, episodes=50),
 }

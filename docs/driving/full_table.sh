@@ -1,27 +1,46 @@
 #!/bin/sh
-# The full driving table of docs/driving.md: grid, batch, mppi and idm; four lanes;
-# densities 1.5 / 2.5 / 3.0; 50 episodes per cell (seeds 0-49, the same for every planner).
+# The driving tables of docs/driving.md and docs/results.md: every planner on both roads,
+# densities 1.5 / 2.5 / 3.0, 50 episodes per cell (seeds 0-49, the same for every planner), at
+# the cpu preset's own sizes (250 samples x 50 iterations), with the safe planning step; and
+# grid and batch again with the published planning step (--step published), for the paired
+# comparison on the same seeds.
 #
-# Resumable: each call of `diffproj bench` skips the episodes already in $OUT/episodes.jsonl,
-# so an interrupted run is continued by running this script again. The idm episodes are
-# already in docs/driving/cpu-four-lane-50 (run on 2026-12-16); the JAX planners are appended.
+# Resumable: each `diffproj bench` skips the episodes already in its --out, so an interrupted run
+# is continued by running this script again. The two roads run as two processes, one core each
+# (taskset, when it exists), so the "plan ms" columns are single-core times.
 #
-#   sh docs/driving/full_table.sh                   # one process, episodes one after another
-#   RAY=local sh docs/driving/full_table.sh         # one Ray task per episode (all local cores)
-#   OUT=results/table PRESET=paper sh docs/driving/full_table.sh
-#   LANES=2 OUT=docs/driving/cpu-two-lane-50 sh docs/driving/full_table.sh   # the two-lane road
+#   sh docs/driving/full_table.sh
+#   OUT=results/tables sh docs/driving/full_table.sh
 #
-# Cost on the 2-core VM at the cpu preset (from a 2-episode grid probe, see docs/driving.md):
-# about 12 s per grid or batch episode, 4 s per mppi episode, 2 s per idm episode, i.e. roughly
-# 150 x (12 + 12 + 4 + 2) s = 75 min in one process.
+# Cost on the 2-core development machine (AMD EPYC, one core per road): about 8 s per grid,
+# batch or learned episode, 4 s per mppi episode and 2 s per idm episode.
 set -e
 PYTHON=${PYTHON:-python}
-LANES=${LANES:-4}
-OUT=${OUT:-docs/driving/cpu-four-lane-50}
-PRESET=${PRESET:-cpu}
-EPISODES=${EPISODES:-50}
-for planner in idm mppi grid batch; do
-    $PYTHON -m diffproj bench --planner "$planner" --lanes "$LANES" --density 1.5 2.5 3.0 --episodes "$EPISODES" \
-        --seed 0 --preset "$PRESET" --out "$OUT" --quiet ${RAY:+--ray "$RAY"}
+OUT=${OUT:-docs/driving}
+PLANNERS=${PLANNERS:-"idm mppi grid batch supervised self-supervised"}
+
+road() {
+    lanes=$1
+    core=$2
+    pin=""
+    if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then pin="taskset -c $core"; fi
+    for planner in $PLANNERS; do
+        $pin $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 \
+            --seed 0 --preset cpu --out "$OUT/cpu-$lanes-lane" --quiet
+    done
+    for planner in grid batch; do
+        $pin $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 \
+            --seed 0 --preset cpu --step published --out "$OUT/cpu-$lanes-lane-published" --quiet
+    done
+}
+
+road 4 0 &
+four=$!
+road 2 1
+wait $four
+for lanes in 4 2; do
+    $PYTHON -m diffproj report "$OUT/cpu-$lanes-lane"
+    $PYTHON -m diffproj report --collisions "$OUT/cpu-$lanes-lane" > /dev/null
+    $PYTHON -m diffproj report --collisions "$OUT/cpu-$lanes-lane-published" > /dev/null
+    $PYTHON -m diffproj report "$OUT/cpu-$lanes-lane" "$OUT/cpu-$lanes-lane-published"
 done
-$PYTHON -m diffproj report "$OUT"
