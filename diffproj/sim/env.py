@@ -68,6 +68,15 @@ class ContactHighwayEnv(HighwayEnv):
     def _lane_speed_limit(self) -> float:
         return UPSTREAM_SPEED_LIMIT
 
+    def define_spaces(self) -> None:
+        """Upstream's spaces, with an observation that is all zeros: diffproj reads the road
+        itself (``sim.observe``), and highway-env's Kinematics observation, which sorts every
+        vehicle by distance at each step, took about a fifth of an episode's time. The traffic,
+        the rewards and the termination do not depend on it."""
+        super().define_spaces()
+        blank = np.zeros(self.observation_space.shape, dtype=self.observation_space.dtype)
+        self.observation_type.observe = lambda: blank.copy()
+
     def _create_road(self) -> None:
         network = RoadNetwork.straight_road_network(self.config["lanes_count"],
                                                     speed_limit=self._lane_speed_limit())
