@@ -1,0 +1,38 @@
+#!/bin/sh
+# The planning-step study of docs/driving.md: grid at density 3.0 on both roads, seeds 0-19, the
+# cpu preset, each setting of the safe step changed one at a time (obstacle prediction, the
+# ellipse's longitudinal margin, the headway, the obstacle slots). The shipped setting itself is
+# the first 20 episodes of the density-3.0 cells of full_table.sh. Resumable like every bench run.
+#
+#   sh docs/driving/step_study.sh
+set -e
+PYTHON=${PYTHON:-python}
+OUT=${OUT:-docs/driving/step-study}
+
+variant() {
+    name=$1
+    lanes=$2
+    core=$3
+    shift 3
+    pin=""
+    if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then pin="taskset -c $core"; fi
+    $pin $PYTHON -m diffproj bench --planner grid --lanes "$lanes" --density 3.0 --episodes 20 --seed 0 \
+        --preset cpu --out "$OUT/$name-$lanes-lane" --quiet "$@"
+}
+
+study() {
+    lanes=$1
+    core=$2
+    variant constant-velocity "$lanes" "$core" --sim prediction=constant-velocity
+    variant lane-following "$lanes" "$core" --sim prediction=lane-following
+    variant braking-lane "$lanes" "$core" --sim prediction=braking-lane
+    variant margin-0 "$lanes" "$core" --sim longitudinal_margin=0
+    variant margin-4 "$lanes" "$core" --sim longitudinal_margin=4
+    variant headway-0 "$lanes" "$core" --sim headway=0
+    variant distance-slots "$lanes" "$core" --sim obstacle_ranking=distance
+}
+
+study 4 0 &
+four=$!
+study 2 1
+wait $four

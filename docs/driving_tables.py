@@ -1,0 +1,278 @@
+"""Print the markdown tables of docs/driving.md and docs/results.md from the stored records.
+
+    python docs/driving_tables.py [--section NAME]     # print
+    python docs/driving_tables.py --write              # into docs/driving.md and docs/results.md
+
+Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane and
+cpu-{4,2}-lane-published), docs/driving/step_study.sh (docs/driving/step-study) and the preset
+sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
+Rates are counts with 95 % Wilson intervals, speeds collision-free means with 95 % t intervals
+(``diffproj.bench.summary``); paired comparisons use the same seeds and the exact McNemar test
+of ``diffproj report A B``; the collision categories are those of ``diffproj report --collisions``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import io
+from pathlib import Path
+
+from diffproj.bench.forensic_report import collision_report  # noqa: F401  (the same categories)
+from diffproj.bench.records import read_records
+from diffproj.bench.report import paired_rows
+from diffproj.bench.summary import summarise
+from diffproj.sim.forensic import CATEGORIES, collision_rows
+
+ROOT = Path(__file__).resolve().parent / "driving"
+ORDER = ["grid", "batch", "mppi", "supervised", "self-supervised", "idm"]
+SHORT = {"drove_known_collision_with_feasible_alternative": "drove a known collision", "hit_car_seen_late": "seen late",
+         "prediction_wrong": "prediction wrong", "no_feasible_sample": "no feasible sample",
+         "infeasible_start": "infeasible start", "feasible_plans_only": "feasible plans only"}
+CAUSE = {"rear_ended_by_traffic": "rear-ended", "ego_into_car_ahead": "into car ahead",
+         "side_ego_lane_change": "side, ego's lane change", "side_other_lane_change": "side, other's lane change",
+         "into_crashed_or_stopped": "into stopped car", "unknown": "?"}
+#: collisions per 50 episodes that the safe step must not exceed, for grid and batch
+MAX_COLLISIONS = 2
+
+
+def records(name: str) -> list[dict]:
+    path = ROOT / name / "episodes.jsonl"
+    return read_records(path) if path.exists() else []
+
+
+def _rate(k: int, n: int, low, high) -> str:
+    return f"{k}/{n} [{100 * low:.0f}, {100 * high:.0f}] %" if n else "-"
+
+
+def _speed(r: dict) -> str:
+    if r["mean_speed"] is None:
+        return "-"
+    if r["speed_ci_low"] is None:
+        return f"{r['mean_speed']:.2f} ({r['speed_episodes']})"
+    return f"{r['mean_speed']:.2f} [{r['speed_ci_low']:.2f}, {r['speed_ci_high']:.2f}] ({r['speed_episodes']})"
+
+
+def _steps(r: dict) -> str:
+    n = r["planned_steps"]
+    if not n:
+        return "-"
+    feasible = r["driven_infeasible_with_feasible_sample"]
+    return (f"{100 * r['driven_infeasible_steps'] / n:.1f} / {100 * r['driven_infeasible_outside_starts'] / n:.1f} / "
+            f"{'-' if feasible is None else f'{100 * feasible / n:.2f}'}")
+
+
+def _causes(r: dict) -> str:
+    parts = [f"{label} {r[f'cause_{c}']}" for c, label in CAUSE.items() if r.get(f"cause_{c}")]
+    return ", ".join(parts) or "-"
+
+
+def _categories(rs: list[dict]) -> dict[tuple, collections.Counter]:
+    out: dict[tuple, collections.Counter] = collections.defaultdict(collections.Counter)
+    for r in rs:
+        f = collision_rows(r)
+        if f is not None:
+            out[(r["planner"], float(r["density"]))][f["summary"]["category"]] += 1
+    return out
+
+
+def main_table(lanes: int) -> None:
+    rs = records(f"cpu-{lanes}-lane")
+    rows = summarise(rs)
+    cats = _categories(rs)
+    print(f"| planner | density | collisions [95 % CI] | off-road [95 % CI] | speed m/s [95 % CI] (n) | "
+          f"steps driving c_res > 0.01: all / outside infeasible starts / with a feasible sample (%) | "
+          f"collision causes | what preceded them | plan ms median |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in ORDER:
+        for r in sorted((r for r in rows if r["planner"] == name), key=lambda r: r["density"]):
+            cat = cats.get((name, r["density"]), {})
+            what = ", ".join(f"{SHORT[c]} {cat[c]}" for c in CATEGORIES if cat.get(c)) or "-"
+            ms = "-" if name == "idm" else f"{r['plan_ms_median']:.0f}"
+            print(f"| {name} | {r['density']} | "
+                  f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+                  f"{_rate(r['off_road_episodes'], r['episodes'], r['off_road_ci_low'], r['off_road_ci_high'])} | "
+                  f"{_speed(r)} | {_steps(r) if name != 'idm' else '-'} | {_causes(r)} | {what} | {ms} |")
+
+
+def criteria(lanes: int) -> None:
+    rows = summarise(records(f"cpu-{lanes}-lane"))
+    idm = {r["density"]: r for r in rows if r["planner"] == "idm"}
+    print("| planner | density | collisions (<= 2 of 50) | speed / idm speed (>= 1) | steps with c_res > 0.01 "
+          "outside infeasible starts while a feasible sample existed (<= 1 %) |")
+    print("|---|---|---|---|---|")
+    for name in ("grid", "batch"):
+        for r in sorted((r for r in rows if r["planner"] == name), key=lambda r: r["density"]):
+            ref = idm.get(r["density"])
+            ratio = "-" if ref is None or r["mean_speed"] is None else f"{r['mean_speed'] / ref['mean_speed']:.2f}"
+            ok_c = "met" if r["collisions"] <= MAX_COLLISIONS and r["episodes"] >= 50 else "not met"
+            ok_s = "-" if ratio == "-" else ("met" if float(ratio) >= 1.0 else "not met")
+            n = r["planned_steps"]
+            share = r["driven_infeasible_with_feasible_sample"]
+            ok_f = "-" if share is None or not n else f"{100 * share / n:.2f} % " + ("met" if share <= 0.01 * n else "not met")
+            print(f"| {name} | {r['density']} | {r['collisions']}/{r['episodes']} {ok_c} | {ratio} {ok_s} | {ok_f} |")
+
+
+def paired(lanes: int) -> None:
+    safe, published = records(f"cpu-{lanes}-lane"), records(f"cpu-{lanes}-lane-published")
+    print("| planner | density | pairs | collided: safe / published | only safe | only published | McNemar p | "
+          "speed safe - published m/s [95 % CI] (n) |")
+    print("|---|---|---|---|---|---|---|---|")
+    mine = [r for r in safe if r["planner"] in ("grid", "batch")]
+    for p in (paired_rows(mine, published) if mine and published else []):
+        if not p["paired_episodes"]:
+            continue
+        speed = "-" if p["speed_diff_mean"] is None else (
+            f"{p['speed_diff_mean']:+.2f}" + ("" if p["speed_diff_ci"][0] is None else
+                                              f" [{p['speed_diff_ci'][0]:+.2f}, {p['speed_diff_ci'][1]:+.2f}]")
+            + f" ({p['speed_pairs']})")
+        print(f"| {p['a']} | {p['density']} | {p['paired_episodes']} | {p['collided_a']} / {p['collided_b']} | "
+              f"{p['only_a']} | {p['only_b']} | {p['mcnemar_exact_p']:.3g} | {speed} |")
+    rows = summarise(published)
+    print()
+    print("| planner (published step) | density | collisions [95 % CI] | speed m/s [95 % CI] (n) | steps driving "
+          "c_res > 0.01 (%): all / outside infeasible starts / with a feasible sample |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['planner']} | {r['density']} | "
+              f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+              f"{_speed(r)} | {_steps(r)} |")
+
+
+def learned_vs_grid(lanes: int) -> None:
+    rs = records(f"cpu-{lanes}-lane")
+    grid = [r for r in rs if r["planner"] == "grid"]
+    print("| planner | density | pairs | collided: planner / grid | only planner | only grid | McNemar p | "
+          "speed planner - grid m/s [95 % CI] (n) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name in ("supervised", "self-supervised", "batch", "mppi"):
+        mine = [r for r in rs if r["planner"] == name]
+        for p in (paired_rows(mine, grid) if mine and grid else []):
+            if not p["paired_episodes"]:
+                continue
+            speed = "-" if p["speed_diff_mean"] is None or p["speed_diff_ci"][0] is None else (
+                f"{p['speed_diff_mean']:+.2f} [{p['speed_diff_ci'][0]:+.2f}, {p['speed_diff_ci'][1]:+.2f}] "
+                f"({p['speed_pairs']})")
+            print(f"| {name} | {p['density']} | {p['paired_episodes']} | {p['collided_a']} / {p['collided_b']} | "
+                  f"{p['only_a']} | {p['only_b']} | {p['mcnemar_exact_p']:.3g} | {speed} |")
+
+
+def study() -> None:
+    variants = [("shipped (braking, margin 2 m, headway 1 s, approach slots)", None),
+                ("prediction: constant velocity", "constant-velocity"), ("prediction: lane-following", "lane-following"),
+                ("prediction: braking + lane-following", "braking-lane"), ("longitudinal margin 0 m", "margin-0"),
+                ("longitudinal margin 4 m", "margin-4"), ("no headway", "headway-0"),
+                ("obstacle slots: nearest now", "distance-slots")]
+    print("| setting (one change from the shipped step) | four lanes: collisions, speed m/s | "
+          "two lanes: collisions, speed m/s |")
+    print("|---|---|---|")
+    for label, name in variants:
+        cells = []
+        for lanes in (4, 2):
+            if name is None:
+                rs = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == "grid" and r["density"] == 3.0
+                      and r["seed"] < 20]
+            else:
+                rs = records(f"step-study/{name}-{lanes}-lane")
+            row = summarise(rs)
+            if not row:
+                cells.append("-")
+                continue
+            (r,) = row
+            cells.append(f"{r['collisions']}/{r['episodes']}, {_speed(r)}")
+        print(f"| {label} | {cells[0]} | {cells[1]} |")
+
+
+def sweep() -> None:
+    print("| batch x iterations | collisions [95 % CI] | speed m/s [95 % CI] (n) | steps driving c_res > 0.01 (%) | "
+          "plan ms median / p95 (one core) | episode wall s (75 steps) |")
+    print("|---|---|---|---|---|---|")
+    sources = [("250 x 50", [r for r in records("cpu-2-lane") if r["planner"] == "grid" and r["density"] == 3.0]),
+               ("1000 x 50", records("preset-sweep/grid-1000x50")), ("1000 x 100", records("preset-sweep/grid-1000x100"))]
+    for label, rs in sources:
+        row = summarise(rs)
+        if not row:
+            print(f"| {label} | - | - | - | - | - |")
+            continue
+        (r,) = row
+        full = [x for x in rs if x["steps"] == x["planned_steps"]]
+        wall = sum(sum(x["timing"]["plan_ms"]) for x in full) / max(1, len(full)) / 1000.0
+        print(f"| {label} | {_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+              f"{_speed(r)} | {_steps(r)} | {r['plan_ms_median']:.0f} / {r['plan_ms_p95']:.0f} | {wall:.0f} |")
+
+
+def forensic(suffix: str, planners=("grid", "batch", "supervised", "self-supervised", "mppi")) -> None:
+    """Collisions by category per road and planner (all densities), and the planning steps that
+    drove a plan known to collide, of the runs ``cpu-{4,2}-lane{suffix}``."""
+    print("| road | planner | collisions | " + " | ".join(SHORT[c] for c in CATEGORIES) +
+          " | steps driving c_res > 0.01: all / outside infeasible starts / with a feasible sample |")
+    print("|---|---|---|" + "---|" * len(CATEGORIES) + "---|")
+    for lanes in (4, 2):
+        rs = records(f"cpu-{lanes}-lane{suffix}")
+        for name in planners:
+            mine = [r for r in rs if r["planner"] == name]
+            if not mine:
+                continue
+            cats = collections.Counter()
+            for c in _categories(mine).values():
+                cats.update(c)
+            steps = summarise([r | {"density": 0.0} for r in mine])[0]
+            n = steps["planned_steps"]
+            feasible = steps["driven_infeasible_with_feasible_sample"]
+            share = (f"{steps['driven_infeasible_steps']} / {steps['driven_infeasible_outside_starts']} / "
+                     f"{'-' if feasible is None else feasible} of {n}")
+            print(f"| {lanes} lanes | {name} | {sum(r['collided'] for r in mine)} of {len(mine)} | "
+                  + " | ".join(str(cats.get(c, 0)) for c in CATEGORIES) + f" | {share} |")
+
+
+SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe": lambda: forensic(""),"main-4": lambda: main_table(4), "main-2": lambda: main_table(2), "criteria-4": lambda: criteria(4),
+            "criteria-2": lambda: criteria(2), "paired-4": lambda: paired(4), "paired-2": lambda: paired(2),
+            "learned-4": lambda: learned_vs_grid(4), "learned-2": lambda: learned_vs_grid(2), "study": study,
+            "sweep": sweep}
+
+
+DOCS = (Path(__file__).resolve().parent / "driving.md", Path(__file__).resolve().parent / "results.md")
+
+
+def render(name: str) -> str:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        SECTIONS[name]()
+    return buf.getvalue()
+
+
+def write(paths=DOCS) -> list[str]:
+    """Replace the block between ``<!-- BEGIN name -->`` and ``<!-- END name -->`` in the docs
+    with the section ``name`` (each section at most once per file); returns those written."""
+    done = []
+    for path in paths:
+        text = path.read_text()
+        for name in SECTIONS:
+            begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
+            if begin not in text:
+                continue
+            head, rest = text.split(begin, 1)
+            _, tail = rest.split(end, 1)
+            text = head + begin + "\n" + render(name) + end + tail
+            done.append(f"{path.name}:{name}")
+        path.write_text(text)
+    return done
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--section", choices=sorted(SECTIONS), action="append")
+    ap.add_argument("--write", action="store_true", help="write the tables into docs/driving.md and docs/results.md "
+                                                         "between their BEGIN / END markers")
+    args = ap.parse_args()
+    if args.write:
+        print("\n".join(write()))
+        return
+    for name in args.section or list(SECTIONS):
+        print(f"<!-- {name} -->")
+        print(render(name))
+
+
+if __name__ == "__main__":
+    main()
