@@ -9,7 +9,7 @@ ego's view after reset in four-lane protocol traffic at density 2.5 (seed 0). Ea
 ``batch x iterations`` (projection iterations; MPPI uses the preset's distribution updates:
 30). Compilation happens in a warm-up call and is not timed. Results are written after each
 configuration; a re-run skips what is already in --out unless --fresh is given. The target
-in issue 4 is about 200 ms per step at 1000 x 100 on a 2-core CPU; the ratio to it is printed.
+is about 200 ms per step at 1000 x 100 on a 2-core CPU; the ratio to it is printed.
 """
 
 from __future__ import annotations

@@ -19,8 +19,8 @@ one single-threaded program. Otherwise XLA splits every fused loop of every iter
 the cores and joins them again, about 25 joins per iteration. The answers agree up to
 rounding (``benchmarks/batch_split.py``). Computations that are not split still run on
 device 0 with all cores, as before. Measured on the 2-core development machine (batch
-1000 x 100, float32, planner mode, a quiet host): 164.6-169.6 ms on one device, 128-134 ms
-on two (benchmarks/README.md, session 8).
+1000 x 100, float32, planner mode, a quiet Intel AVX-512 host): 164.6-169.6 ms on one
+device, 128-134 ms on two (benchmarks/README.md).
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ drop out).
 
 The scene (obstacles, ego state, lanes) is treated as a constant: its cotangent is zero.
 Cost: one 1400 x 16 SVD and a 16 x 16 solve per sample, independent of the iterations,
-so gradients through long runs neither explode nor cost memory (issue 15).
+so gradients through long runs neither explode nor cost memory.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ The coefficient-space multiplier ``lam = -F^T y`` (2n,) is returned and accepted
 start (lifted to duals by a least-squares map), as the learned planners need; ``dual`` is
 the exact state.
 
-**The loop's layout (issue 12).** On a CPU the iteration is bound by its passes over the
+**The loop's layout.** On a CPU the iteration is bound by its passes over the
 B x K x N obstacle duals and by the number of separate loops XLA makes of it, so the loop
 carries the duals packed (``_Carry``; ``Duals`` stays the public form):
 - the obstacle duals as one complex array u + i v, scaled to the ellipse's normalised
@@ -61,9 +61,9 @@ carries the duals packed (``_Carry``; ``Duals`` stays the public form):
 - F^T y, so that the gradient's F^T (2 y_{k+1} - y_k) never re-reads the previous duals
   (XLA can then update them in place instead of copying them every iteration);
 - and the xi-step of both axes as three products with block matrices.
-Measured on the 2-core development VM (float32, batch 1000 x 100 iterations, planner mode):
-about 345 ms before, 176-190 ms after (benchmarks/README.md). ``project_batch`` then splits
-the batch across one host CPU device per core (session 8): 128-134 ms.
+Measured on a 2-core Intel AVX-512 machine (float32, batch 1000 x 100 iterations, planner
+mode): about 345 ms with the duals unpacked, 176-190 ms packed (benchmarks/README.md);
+``project_batch`` splitting the batch across one host CPU device per core: 128-134 ms.
 
 Two modes of one iteration: ``run`` (a fixed number of iterations, ``lax.scan``: planners
 and training; jit, vmap, grad, checkpointing) and ``solve`` (``lax.while_loop`` until the
@@ -446,7 +446,7 @@ class ProjectionSolver(eqx.Module):
     def _iterate(self, prob: _Problem, c, y: _Carry, s):
         """One ADMM iteration at penalty factor s: returns (xi_{k+1}, y_{k+1}, violation of xi_k).
 
-        Laid out for few, large fused loops (issue 12, benchmarks/README.md): one B x K x N
+        Laid out for few, large fused loops (benchmarks/README.md): one B x K x N
         pass over the scaled complex obstacle duals, one pass over the other rows in the
         layout of F xi, one product with F for the duals' pull, and the xi-step of both axes
         as three block products."""

@@ -1,6 +1,7 @@
-"""Batch restarts of a planning step (diffproj/restarts.py, ``Planner.project``) and issue 10's
-planner-mode criterion: float32, batch 1000, 100 iterations, four-lane-dense, default grid;
-the share of samples with c_res <= 1e-2 at least twice v1's 3.7 %."""
+"""Batch restarts of a planning step (diffproj/restarts.py, ``Planner.project``) and the
+planner-mode criterion: float32, batch 1000, 100 iterations, four-lane-dense, the published
+grid; the share of samples with c_res <= 1e-2 at least twice the 3.7 % that an ADMM with a
+fixed penalty and a Euclidean obstacle penalty reached (docs/convergence.md)."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ from diffproj.projection import ProjectionSolver, SolverState, project_batch
 from diffproj.restarts import restart_states
 from diffproj.scene_json import builtin_scenes
 
-V1_SHARE = 0.037  # v1's planner-mode share, measured in the session that built solver v2
-ISSUE_GOAL = 2 * V1_SHARE
+FIXED_PENALTY_SHARE = 0.037  # the fixed-penalty, Euclidean-metric ADMM in planner mode
+PLANNER_MODE_GOAL = 2 * FIXED_PENALTY_SHARE
 SHARE_ALONE_FLOOR = 0.035  # each sample on its own: measured 3.9 %
 
 
@@ -37,7 +38,7 @@ def with_restarts():
 
 def test_planner_mode_share_meets_the_issue_goal(with_restarts):
     res, _, restarted = with_restarts
-    assert np.mean(res <= 1e-2) >= ISSUE_GOAL  # measured 68.1 %
+    assert np.mean(res <= 1e-2) >= PLANNER_MODE_GOAL  # measured 68.1 %
     assert restarted.sum() > 0
 
 
