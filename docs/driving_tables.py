@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parent / "driving"
 ORDER = ["grid", "batch", "mppi", "supervised", "self-supervised", "idm"]
 SHORT = {"drove_known_collision_with_feasible_alternative": "drove a known collision", "hit_car_seen_late": "seen late",
          "prediction_wrong": "prediction wrong", "no_feasible_sample": "no feasible sample",
-         "infeasible_start": "infeasible start", "feasible_plans_only": "feasible plans only"}
+         "infeasible_start": "infeasible start", "tracking_error": "tracking error",
+         "feasible_plans_only": "feasible plans only"}
 CAUSE = {"rear_ended_by_traffic": "rear-ended", "ego_into_car_ahead": "into car ahead",
          "side_ego_lane_change": "side, ego's lane change", "side_other_lane_change": "side, other's lane change",
          "into_crashed_or_stopped": "into stopped car", "unknown": "?"}

@@ -199,7 +199,10 @@ EARLY_S = 1.0
 
 #: the categories of ``category``, in the order they are tried
 CATEGORIES = ("drove_known_collision_with_feasible_alternative", "hit_car_seen_late",
-              "prediction_wrong", "no_feasible_sample", "infeasible_start", "feasible_plans_only")
+              "prediction_wrong", "no_feasible_sample", "infeasible_start", "tracking_error",
+              "feasible_plans_only")
+#: m: a driven plan missed by more than this one step later is a tracking error
+TRACKING_ERROR_M = 0.3
 
 
 def category(summary: dict[str, Any]) -> str:
@@ -209,8 +212,10 @@ def category(summary: dict[str, Any]) -> str:
     late); the constant-velocity prediction made
     ``EARLY_S`` s or more before the contact missed the hit car by more than
     ``PREDICTION_ERROR_M`` (it braked or changed lanes); a step had no feasible sample; a step
-    started infeasible (a car already inside the collision ellipse); none of these (every
-    driven plan feasible and the prediction right: tracking, the ellipse or the contact test)."""
+    started infeasible (a car already inside the collision ellipse); the ego ended more than
+    ``TRACKING_ERROR_M`` from where a driven plan put it one step later; none of these (every
+    driven plan feasible, the prediction and the tracking right: the collision ellipse did not
+    keep the bodies apart)."""
     if summary["driven_infeasible_with_feasible_sample"]:
         return CATEGORIES[0]
     if summary["hit_car_seen_early"] is False:
@@ -221,4 +226,6 @@ def category(summary: dict[str, Any]) -> str:
         return CATEGORIES[3]
     if summary["infeasible_start_steps"]:
         return CATEGORIES[4]
-    return CATEGORIES[5]
+    if (summary["max_tracking_error"] or 0.0) > TRACKING_ERROR_M:
+        return CATEGORIES[5]
+    return CATEGORIES[6]
