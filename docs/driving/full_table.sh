@@ -17,20 +17,22 @@
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving}
-PLANNERS=${PLANNERS:-"idm mppi grid batch supervised self-supervised"}
+# Runs in this order, so that an interrupted run has the safe step's grid and batch first, then
+# their paired runs with the published step, then the other planners.
+RUNS=${RUNS:-"grid:safe batch:safe grid:published batch:published idm:safe mppi:safe supervised:safe self-supervised:safe"}
 
 road() {
     lanes=$1
     core=$2
     pin=""
     if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then pin="taskset -c $core"; fi
-    for planner in $PLANNERS; do
+    for run in $RUNS; do
+        planner=${run%%:*}
+        step=${run##*:}
+        out="$OUT/cpu-$lanes-lane"
+        if [ "$step" = published ]; then out="$OUT/cpu-$lanes-lane-published"; fi
         $pin $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 \
-            --seed 0 --preset cpu --out "$OUT/cpu-$lanes-lane" --quiet
-    done
-    for planner in grid batch; do
-        $pin $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 \
-            --seed 0 --preset cpu --step published --out "$OUT/cpu-$lanes-lane-published" --quiet
+            --seed 0 --preset cpu --step "$step" --out "$out" --quiet
     done
 }
 
