@@ -335,6 +335,7 @@ def test_bench_settings_give_the_safe_or_the_published_step(capsys):
     assert config.projection.ellipse_a == pytest.approx(math.sqrt(2) * 5.3)
     sim = published.sim(2, 3.0)
     assert (sim.obstacle_ranking, sim.prediction) == ("distance", "constant-velocity")
+    assert (BenchSettings(preset=get_preset("cpu")).sampler, published.sampler) == ("road", "published")
     changed = BenchSettings(preset=get_preset("cpu"), sim_changes=(("prediction", "lane-following"),))
     assert changed.sim(4, 1.5).prediction == "lane-following"
     assert changed.fingerprint() != BenchSettings(preset=get_preset("cpu")).fingerprint() != published.fingerprint()

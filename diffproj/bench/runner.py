@@ -58,7 +58,7 @@ def build_planner(name: str, settings: BenchSettings, lanes: int, density: float
         model = load_planner_model(name)
     planner = make_planner(name, planner_config(settings, lanes, density, history=False), settings.planner_batch,
                            mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model,
-                           sampler="published" if settings.step == "published" else "road")
+                           sampler=settings.sampler)
     planner.warm_up()  # compile now, so that planning times are not dominated by it
     return planner
 

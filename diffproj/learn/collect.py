@@ -48,7 +48,7 @@ def collect_episode(lanes: int, density: float, seed: int, settings: BenchSettin
                     planner: CEMPlanner | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(rows, episode record) of one CEM-driven episode; a pure function of its arguments."""
     planner = planner or CEMPlanner(planner_config(settings, lanes, density), settings.planner_batch,
-                                    dtype=settings.dtype, cem=cem)
+                                    dtype=settings.dtype, cem=cem, sampler=settings.sampler)
     rows: dict[str, list] = {k: [] for k in ROW_FIELDS}
     fields = dataset_fields(planner.config)
 
@@ -118,7 +118,7 @@ def _collect_locked(out: Path, settings: BenchSettings, *, lanes, densities, epi
     def local(l, d, s, settings, cem):
         if (l, d) not in planners:
             planners[(l, d)] = CEMPlanner(planner_config(settings, l, d), settings.planner_batch,
-                                          dtype=settings.dtype, cem=cem)
+                                          dtype=settings.dtype, cem=cem, sampler=settings.sampler)
         return collect_episode(l, d, s, settings, cem, planners[(l, d)])
 
     source = ((item[:3], result) for item, result in

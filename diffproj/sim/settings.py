@@ -58,6 +58,12 @@ class BenchSettings:
         return self.preset.sim.replace(**changes)
 
     @property
+    def sampler(self) -> str:
+        """The grid of ``grid``, ``batch`` and ``cem``: ``road`` for the safe step, ``published``
+        for the published one."""
+        return "published" if self.step == "published" else "road"
+
+    @property
     def planner_batch(self) -> int:
         return self.batch or self.preset.batch
 

@@ -17,9 +17,9 @@
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving}
-# Runs in this order, so that an interrupted run has the safe step's grid and batch first, then
-# their paired runs with the published step, then the other planners.
-RUNS=${RUNS:-"grid:safe batch:safe grid:published batch:published idm:safe mppi:safe supervised:safe self-supervised:safe"}
+# Runs in this order, so that an interrupted run has the safe step's grid and batch first, then the
+# IDM anchor and MPPI, then grid and batch with the published step, then the learned planners.
+RUNS=${RUNS:-"grid:safe batch:safe idm:safe mppi:safe grid:published batch:published supervised:safe self-supervised:safe"}
 
 road() {
     lanes=$1
