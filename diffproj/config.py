@@ -190,7 +190,9 @@ class SelectionConfig(ConfigMixin):
     """How one sample is chosen among the projected ones (``diffproj.selection``).
 
     ``safe``: if any sample is feasible (c_res <= ``feasible_residual``), the feasible sample of
-    lowest meta-cost, among those that keep ``headway`` to the cars ahead when any does; otherwise the sample whose first predicted contact with a car (the two
+    lowest meta-cost, among those that keep ``headway`` to the cars ahead when any does (and
+    among those, the ones that keep ``clearance`` to every car, when any does); otherwise the
+    sample whose first predicted contact with a car (the two
     bodies' boxes, grown by ``contact_margin``) comes latest, ties broken by the lower c_res.
     Speed never offsets a violation. ``meta-cost``: the published rule, the lowest meta-cost
     among the ``top_k`` lowest residuals and the feasible samples."""
@@ -212,13 +214,16 @@ class SelectionConfig(ConfigMixin):
                                 "predicted car ahead in their path stays at least this times their speed "
                                 "(over headway_horizon) are preferred; 0: off")
     headway_horizon: float = unit_field(3.0, "s", "how far ahead the headway is checked")
+    clearance: float = unit_field(0.0, "m", "safe rule: among the feasible samples that keep the headway, "
+                                  "those whose bodies stay at least this far from every predicted car over "
+                                  "the first 2 s are preferred; 0: off")
 
     def __post_init__(self) -> None:
         cls = type(self)
         require(self.rule in SELECTION_RULES, cls, "rule", f"must be one of {SELECTION_RULES}, got {self.rule!r}")
         require(isinstance(self.top_k, int) and self.top_k >= 1, cls, "top_k",
                  f"must be an integer >= 1, got {self.top_k!r}")
-        for name in ("speed_weight", "v_des", "feasible_residual", "contact_margin", "headway"):
+        for name in ("speed_weight", "v_des", "feasible_residual", "contact_margin", "headway", "clearance"):
             require_finite(cls, name, getattr(self, name))
             require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
         for name in ("contact_length", "contact_width", "headway_horizon", "contact_horizon"):

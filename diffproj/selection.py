@@ -3,7 +3,8 @@
 c_m(xi) = c_res(xi) + w ||Wd c_x - v_des||. Two rules (``SelectionConfig.rule``):
 
 - ``safe`` (the default): a plan known to violate a constraint is never chosen while a feasible
-  one (c_res <= ``feasible_residual``) is at hand; among the feasible samples the meta-cost
+  one (c_res <= ``feasible_residual``) is at hand; among the feasible samples (those keeping the
+  headway first, and among them those keeping the clearance, when any does) the meta-cost
   decides. With none feasible, the sample whose first predicted contact with a car comes latest
   wins (ties: the lower c_res), so speed can never offset a collision.
 - ``meta-cost`` (the published rule): among the ``top_k`` lowest residuals and every feasible
@@ -48,7 +49,8 @@ def select(xi, residual_total, v_des, config: SelectionConfig = SelectionConfig(
     """Choose one of B samples xi (B, 2n) with residuals (B,) by ``config.rule``. jit/vmap-friendly.
 
     ``safe`` (needs ``scene``): the feasible sample of lowest meta-cost when there is one (those
-    that keep ``config.headway`` to the cars ahead first, when any does); otherwise the sample whose first predicted contact (``safety.danger``) comes latest; among
+    that keep ``config.headway`` to the cars ahead first, when any does, and among them those
+    that keep ``config.clearance`` to every car over the first 2 s); otherwise the sample whose first predicted contact (``safety.danger``) comes latest; among
     equal ones, the lowest residual when none makes contact, else the largest clearance over
     the first 2 s, then the lowest residual. ``meta-cost``: the lowest meta-cost among the
     top-k residuals and the feasible samples."""
@@ -71,6 +73,9 @@ def select(xi, residual_total, v_des, config: SelectionConfig = SelectionConfig(
         if config.headway > 0:  # among the feasible samples, those that keep the headway first
             kept = feasible & headways(xi, scene, config, basis_config)
             feasible = jnp.where(jnp.any(kept), kept, feasible)
+        if config.clearance > 0:  # and among those, the ones that keep the clearance
+            clear = feasible & (near >= config.clearance)
+            feasible = jnp.where(jnp.any(clear), clear, feasible)
         cost = jnp.where(jnp.any(feasible), jnp.where(feasible, cost_all, jnp.inf), fallback)
         return Selection(index=jnp.argmin(cost), top=top, cost=cost)
     in_top = jnp.zeros(xi.shape[0], bool).at[top].set(True) | feasible

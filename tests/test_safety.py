@@ -18,7 +18,7 @@ from diffproj.config import PlannerConfig, ProjectionConfig, SafetyConfig, Selec
 from diffproj.planner import Planner
 from diffproj.safety import SAFETY_KINDS, first_contact_time, lane_centres, lead_vehicle, safety_behaviours
 from diffproj.scene import make_scene
-from diffproj.selection import select
+from diffproj.selection import dangers, select
 
 HORIZON = 15.0
 
@@ -112,6 +112,28 @@ def test_safe_rule_never_trades_a_violation_for_speed():
     assert int(pick.index) == 1
     with pytest.raises(ValueError, match="needs the scene"):
         select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0), SelectionConfig())
+
+
+def test_safe_rule_prefers_feasible_plans_that_keep_the_clearance():
+    # a car keeping pace 2.9 m to the left: both plans are feasible and equally fast; the one
+    # 1 m further right keeps 1.9 m between the bodies, the other 0.9 m
+    scene = make_scene(lanes=(-3.0, 5.0), ego=(10.0, 0.0, 0.0, 0.0), v_des=20.0,
+                       obstacles=[(0.0, 2.9, 10.0, 0.0)])
+    xi = _straight([10.0, 10.0])
+    xi[1, 11:] = -1.0
+    residual = jnp.zeros(2)
+    _, near = dangers(jnp.asarray(xi), scene, SelectionConfig())
+    np.testing.assert_allclose(np.asarray(near), [0.9, 1.9], atol=1e-5)
+    plain = select(jnp.asarray(xi), residual, jnp.asarray(20.0), SelectionConfig(), scene=scene)
+    assert int(plain.index) == 0  # equal meta-costs: the first
+    clear = select(jnp.asarray(xi), residual, jnp.asarray(20.0), SelectionConfig(clearance=1.5), scene=scene)
+    assert int(clear.index) == 1
+    # when no feasible plan keeps it, the preference is dropped, not the feasibility
+    far = select(jnp.asarray(xi), residual, jnp.asarray(20.0), SelectionConfig(clearance=5.0), scene=scene)
+    assert int(far.index) == 0
+    infeasible = select(jnp.asarray(xi), jnp.asarray([0.0, 0.5]), jnp.asarray(20.0), SelectionConfig(clearance=1.5),
+                        scene=scene)
+    assert int(infeasible.index) == 0
 
 
 def test_place_rows_puts_the_safety_candidates_before_the_warm_start():

@@ -50,6 +50,9 @@ class SimConfig(ConfigMixin):
                                             "neighbouring lanes, unchanged)")
     headway: float = unit_field(1.0, "s", "time headway the safe selection prefers among feasible plans "
                                 "(SelectionConfig.headway; 0: off)")
+    clearance: float = unit_field(1.5, "m", "clearance to every car over the first 2 s that the safe selection "
+                                  "prefers among feasible plans keeping the headway (SelectionConfig.clearance; "
+                                  "0: off)")
     obstacle_ranking: str = unit_field("approach", "-", "which cars fill the obstacle slots: 'approach' (least "
                                        "distance over the next ranking_horizon s) or 'distance' (distance now, "
                                        "the published code)")
@@ -86,7 +89,7 @@ class SimConfig(ConfigMixin):
         require(isinstance(self.brake_when_safer, bool), cls, "brake_when_safer",
                  f"must be true or false, got {self.brake_when_safer!r}")
         for name in ("ego_initial_speed", "v_des", "collision_margin", "lane_margin", "off_road_tolerance",
-                     "min_spawn_gap", "longitudinal_margin", "braking_threshold", "headway"):
+                     "min_spawn_gap", "longitudinal_margin", "braking_threshold", "headway", "clearance"):
             require_finite(cls, name, getattr(self, name))
             require(getattr(self, name) >= 0, cls, name, f"must be >= 0, got {getattr(self, name)!r}")
 

@@ -20,8 +20,9 @@ STEPS = ("safe", "published")
 
 #: what ``--step published`` changes in the simulation settings: the published code's obstacle
 #: slots (the nearest cars now), constant-velocity prediction, the unpadded ellipse, no headway
+#: and no clearance preference
 PUBLISHED_SIM = {"obstacle_ranking": "distance", "prediction": "constant-velocity", "longitudinal_margin": 0.0,
-                 "headway": 0.0}
+                 "headway": 0.0, "clearance": 0.0}
 
 
 @dataclass(frozen=True)
@@ -92,7 +93,8 @@ def planner_config(settings: BenchSettings, lanes: int, density: float, *, histo
     length, width = vehicle_dimensions()
     safe = settings.step == "safe"
     selection = SelectionConfig(v_des=sim.v_des, rule="safe" if safe else "meta-cost",
-                                contact_length=length, contact_width=width, headway=sim.headway)
+                                contact_length=length, contact_width=width, headway=sim.headway,
+                                clearance=sim.clearance)
     safety = SafetyConfig(candidates=safe, lane_width=lane_width(), bound_inset=0.5 * width + sim.lane_margin)
     return PlannerConfig(projection=projection_for(sim, iterations=settings.planner_iterations, history=history),
                          selection=selection, safety=safety)
