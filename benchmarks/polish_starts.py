@@ -59,7 +59,7 @@ def main(argv=None) -> int:
                 stack = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[polished[c] for c in subset])
                 pick = jax.vmap(lambda r: best_start(r, tol), in_axes=1)(stack)
                 best = jax.tree_util.tree_map(lambda a: a[pick, jnp.arange(pick.shape[0])], stack)
-                sc = scores(suite, np.asarray(best.objective), np.asarray(best.residual.total), tol)
+                sc = scores(suite, np.asarray(best.xi), np.asarray(xs))
                 rows.append({"cuts": list(subset), **sc,
                              "headline_count": int(round(sc["headline_fraction"] * sc["obstacle_samples_with_reference"]))})
     atomic_write_json(args.out, {"iterations": args.iterations, "rows": rows})

@@ -18,11 +18,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from diffproj.config import ProjectionConfig
     from diffproj.io import atomic_write_json
-    from diffproj.tolerances import tolerances_for
     from reference.suite_scores import load_stored, project_suite, scores
 
     suite = load_stored()
-    tol = tolerances_for("float64").projection_residual
     variants = {
         "fixed rho (metric step)": (ProjectionConfig(iterations=1000, rho_growth=(1.0, 1.0)), "run"),
         "fixed rho, 5000 it": (ProjectionConfig(iterations=5000, rho_growth=(1.0, 1.0)), "run"),
@@ -34,9 +32,9 @@ def main(argv=None) -> int:
     }
     rows = {}
     for name, (cfg, mode) in variants.items():
-        obj, res, its = project_suite(suite, cfg, mode=mode)
-        row = scores(suite, obj, res, tol)
-        row["median_iterations"] = float(__import__("numpy").median(its))
+        out = project_suite(suite, cfg, mode=mode)
+        row = scores(suite, out.xi, out.xi_star, config=cfg)
+        row["median_iterations"] = float(__import__("numpy").median(out.iterations))
         rows[name] = row
         print(f"{name:32s} headline {100 * row['headline_fraction']:5.1f} %  converged "
               f"{100 * row['converged_fraction']:5.1f} %  within|conv "

@@ -5,27 +5,40 @@ each of its behavioural inputs:
   * QP: JAX against the independent QP built from its definition (reference.qp_independent:
     a wrong cost is caught), and against OSQP and Clarabel on the JAX QP's own matrices
     (reference.qp: the solution map, a second line);
-  * obstacle-free scenes: the solver under test against the Clarabel SOCP (certified
-    global optimum): objective gap and violation on every sample;
-  * scenes with obstacles: Ipopt cold-started at the QP output xi* and warm-started at the
-    solver's answer. The "multi-start reference" objective is the lower of the two
-    successful solves; cold-only numbers are reported too.
+  * the *reference* of the projection, from the problem alone (reference/multistart.py):
+    obstacle-free, the Clarabel SOCP (certified global optimum); with obstacles, Ipopt from
+    starts built from the problem (reference/starts.py: xi*, a braking profile, each lane
+    centre with three longitudinal plans), then from the references of the scene's other
+    samples (the same feasible set), the best solve the independent judge accepts.
+    A reference solver that fails is retried with other settings; a problem still without
+    one is listed as "no reference" and left out of the solver's criteria;
+  * the *solver table*: the solver under test, judged by verify/judge.py (the constraints
+    from their definitions; what the solver reports about itself is recorded, not used),
+    against the reference, and Ipopt warm-started at its answer (a local-optimality check,
+    never the reference);
+  * the *production table*: ``diffproj.planner.Planner.project`` as the planners run it
+    (float32, planner mode, the planning step's iterations, batch restarts), judged the
+    same way against the same references.
 
+``--mode both`` (default) prints both tables, ``--mode solver`` or ``--mode planner`` one.
 The solver under test is ``--solver NAME`` (``diffproj-polish``, the default: the fixed
 ADMM iterations then ``ProjectionSolver.polish``; ``diffproj``, ADMM only; ``diffproj-solve``;
-``paper``) or
-``--solver module:function`` following the protocol of reference/solvers.py
+``paper``) or ``--solver module:function`` following the protocol of reference/solvers.py
 (docs/solver-plugins.md). Criteria (verify/tolerances_reference.py, diffproj/tolerances.py):
-  * headline: among the obstacle samples Ipopt solved, the fraction where the solver
-    converged (c_res <= projection_residual) with an objective <= IPOPT_OBJECTIVE_RATIO x
-    the multi-start reference must be >= IPOPT_PASS_FRACTION; Ipopt solving none of them
-    is a failure;
-  * obstacle-free: SOCP objective gap <= SOCP_OBJECTIVE_GAP and violation <=
-    PROJECTION_VIOLATION on every sample;
+  * references: >= REFERENCE_COVERAGE of the obstacle samples have one;
+  * solver headline: among the obstacle samples with a reference, the share where the
+    answer is converged (judged feasible) with an objective <= IPOPT_OBJECTIVE_RATIO x the
+    reference must be >= IPOPT_PASS_FRACTION;
+  * obstacle-free: SOCP objective gap <= SOCP_OBJECTIVE_GAP and judged feasible on every
+    sample with a reference;
   * warm start: Ipopt moves converged answers by <= IPOPT_WARM_START_MOVE on at least
     IPOPT_WARM_START_FRACTION of them;
+  * production: the share judged feasible >= PRODUCTION_FEASIBLE (the share within
+    IPOPT_OBJECTIVE_RATIO and the objective ratio are printed, with no goal);
   * QP: distances within the dtype's qp_solution tolerance.
 A scene infeasible at t = 0 is listed as such and left out of the criteria.
+``--references FILE`` keeps the references in a JSON Lines file (reused by later runs on
+the same problems, and by a resumed one).
 
 Exit status: 0 at least one scene was compared and every criterion held; 1 a criterion
 failed; 2 bad input (flags, files, scenes: one line on stderr each) or nothing compared;
@@ -43,324 +56,16 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 import traceback
-from collections import Counter
-from typing import Any, Callable
-
-import numpy as np
+from typing import Callable
 
 from verify import tolerances_reference as TOL
 
 SCENE_DOC = "docs/scene-format.md"
 
 
-def _rel(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.max(np.abs(a - b)) / max(1.0, float(np.max(np.abs(b)))))
-
-
-def _stats(values: list) -> dict[str, float | int]:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return {"count": 0}
-    return {"count": int(v.size), "median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
-            "max": float(np.max(v))}
-
-
-def _behaviours_for(spec, samples: int, seed: int) -> np.ndarray:
-    if spec.behaviour is not None:
-        return spec.behaviour
-    from diffproj.behaviour import default_grid
-
-    grid = default_grid(spec.scene, 200)
-    rng = np.random.default_rng(seed)
-    return grid[rng.choice(grid.shape[0], size=min(samples, grid.shape[0]), replace=False)]
-
-
-def _ipopt_record(res, verdict: str) -> dict[str, Any]:
-    return {"objective": res.objective, "success": res.success, "verdict": verdict, "status": res.status,
-            "iterations": res.iterations, "time_s": res.wall_time_s, "violation": res.max_violation}
-
-
-def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
-                  max_wall_time_s: float = TOL.IPOPT_MAX_WALL_TIME_S, max_iter: int = TOL.IPOPT_MAX_ITER,
-                  config=None, solver: Callable | None = None) -> dict[str, Any]:
-    """All comparisons for one scene; returns a JSON-ready record (``failures`` lists the
-    per-scene criteria that failed). ``solver`` follows reference/solvers.py's protocol."""
-    import jax
-    import jax.numpy as jnp
-
-    from diffproj.config import ProjectionConfig
-    from diffproj.feasibility import start_conflicts
-    from diffproj.qp import BehaviouralQP
-    from diffproj.tolerances import tolerances_for
-    from verify.kkt import projection_constraints
-
-    from .ipopt import ipopt_verdict, solve_projection_ipopt
-    from .qp import solve_qp_reference
-    from .qp_independent import qp_cost, solve_qp_independent
-    from .socp import solve_projection_socp
-    from .solvers import diffproj_polish_solver
-
-    config = config or ProjectionConfig(iterations=iterations)
-    solver = solver or diffproj_polish_solver
-    tol = tolerances_for(dtype)
-    qp = BehaviouralQP()
-    p_np = _behaviours_for(spec, samples, seed)
-    p = jnp.asarray(p_np, dtype)
-    scene = spec.scene
-
-    qp_fn = jax.jit(lambda pp: qp.solve(pp, jnp.asarray(scene.ego, dtype)))
-    xi_star = np.asarray(jax.block_until_ready(qp_fn(p)))
-    t0 = time.perf_counter()
-    jax.block_until_ready(qp_fn(p))
-    jax_qp_time = (time.perf_counter() - t0) / p.shape[0]
-    solver(xi_star, scene, iterations, config)  # warm-up: compilation is not timed
-    t0 = time.perf_counter()
-    xi_out, residual = solver(xi_star, scene, iterations, config)
-    proj_time = (time.perf_counter() - t0) / p.shape[0]
-    xi_out = np.asarray(xi_out, np.float64)
-    residual = np.asarray(residual, np.float64).reshape(-1)
-    if xi_out.shape != xi_star.shape or residual.shape != (xi_star.shape[0],):
-        raise TypeError(f"solver returned xi {xi_out.shape} and residual {residual.shape}, "
-                        f"expected {xi_star.shape} and ({xi_star.shape[0]},)")
-
-    xi_star64 = xi_star.astype(np.float64)
-    num_obstacles = int(np.sum(scene.mask))
-    obstacle_free = num_obstacles == 0
-    conflicts = start_conflicts(scene, config)
-    rec: dict[str, Any] = {"batch": int(p.shape[0]), "obstacles": num_obstacles, "obstacle_free": obstacle_free,
-                           "infeasible_start": conflicts or None, "jax_qp_time_s": jax_qp_time,
-                           "jax_projection_time_s": proj_time, "samples": [], "failures": []}
-    for j in range(p.shape[0]):
-        finite = bool(np.all(np.isfinite(xi_out[j])) and np.isfinite(residual[j]))
-        s: dict[str, Any] = {"index": j, "behaviour": [float(v) for v in p_np[j]],
-                             "jax_residual": float(residual[j]), "jax_finite": finite}
-        obj_jax = 0.5 * float(np.sum((xi_out[j] - xi_star64[j]) ** 2)) if finite else float("nan")
-        s["jax_objective"] = obj_jax
-        s["jax_violation"] = (projection_constraints(xi_out[j], scene, config).max_violation if finite
-                              else float("nan"))
-        jax_ok = finite and s["jax_residual"] <= tol.projection_residual
-        s["jax_converged"] = jax_ok
-        # ---- QP: independent definition, then the shared-matrix cross-check
-        ind = solve_qp_independent(p_np[j], np.asarray(scene.ego))
-        if ind.success:
-            dist = _rel(xi_star64[j], ind.xi)
-            gap = (qp_cost(xi_star64[j], p_np[j]) - ind.objective) / max(1.0, ind.objective)
-            s["qp_independent"] = {"distance": dist, "objective_gap": gap, "time_s": ind.solve_time_s,
-                                   "status": ind.status}
-            bound = max(tol.qp_solution, TOL.QP_INDEPENDENT_AGREEMENT)
-            if dist > bound:
-                rec["failures"].append(f"QP vs its independent definition: sample {j} distance {dist:.2e} > {bound:.0e}")
-        else:
-            s["qp_independent"] = {"status": ind.status}
-            rec["failures"].append(f"independent QP reference failed: {ind.status}")
-        for name in ("OSQP", "CLARABEL"):
-            ref = solve_qp_reference(p_np[j], np.asarray(scene.ego), name)
-            key = name.lower()
-            if not ref.success:
-                s[f"qp_{key}"] = {"status": ref.status}
-                rec["failures"].append(f"QP {name} failed: {ref.status}")
-                continue
-            dist = _rel(xi_star64[j], ref.xi)
-            s[f"qp_{key}"] = {"distance": dist, "time_s": ref.solve_time_s, "status": ref.status}
-            if dist > tol.qp_solution:
-                rec["failures"].append(f"QP vs {name}: sample {j} distance {dist:.2e} > {tol.qp_solution:.0e}")
-        if conflicts:  # nothing to compare the projection with: listed, not judged
-            rec["samples"].append(s)
-            continue
-        # ---- obstacle-free: certified optimum, every sample
-        if obstacle_free and config.v_min == 0:
-            soc = solve_projection_socp(xi_star64[j], scene, config)
-            if soc.success:
-                gap = (obj_jax - soc.objective) / max(soc.objective, 1e-9)
-                s["socp"] = {"distance": _rel(xi_out[j], soc.xi) if finite else float("nan"),
-                             "objective_gap": gap, "objective": soc.objective, "time_s": soc.solve_time_s}
-                if not (gap <= TOL.SOCP_OBJECTIVE_GAP and s["jax_violation"] <= TOL.PROJECTION_VIOLATION):
-                    rec["failures"].append(f"obstacle-free sample {j}: objective gap {gap:.2e}, "
-                                           f"violation {s['jax_violation']:.2e}")
-            else:
-                s["socp"] = {"status": soc.status}
-                rec["failures"].append(f"Clarabel SOCP failed: {soc.status}")
-        # ---- Ipopt cold (at xi*) and warm (at the answer); iteration cap and wall clock
-        opts = {"max_iter": int(max_iter)}
-        cold = solve_projection_ipopt(xi_star64[j], scene, config, max_wall_time_s=max_wall_time_s, options=opts)
-        s["ipopt_cold"] = _ipopt_record(cold, ipopt_verdict(cold))
-        s["ipopt_cold"]["distance"] = _rel(xi_out[j], cold.xi) if finite else float("nan")
-        if finite:
-            warm = solve_projection_ipopt(xi_star64[j], scene, config, xi0=xi_out[j],
-                                          max_wall_time_s=max_wall_time_s, options=opts)
-            s["ipopt_warm"] = _ipopt_record(warm, ipopt_verdict(warm))
-            s["ipopt_warm"]["move"] = _rel(warm.xi, xi_out[j])
-        else:
-            s["ipopt_warm"] = {"success": False, "verdict": "not_run", "status": "answer not finite"}
-        refs = [(r["objective"], name) for name, r in (("cold", s["ipopt_cold"]), ("warm", s["ipopt_warm"]))
-                if r["success"]]
-        if refs:
-            ref_obj, source = min(refs)
-            s["reference_objective"], s["reference_source"] = ref_obj, source
-            s["objective_ratio"] = obj_jax / max(ref_obj, 1e-9)
-            s["better"] = ("jax" if jax_ok and obj_jax < ref_obj - 1e-9 else
-                           "ipopt" if not jax_ok or obj_jax > ref_obj + 1e-9 else "tie")
-        if cold.success:
-            s["objective_ratio_cold"] = obj_jax / max(cold.objective, 1e-9)
-        if not obstacle_free:
-            s["passes"] = bool(refs) and jax_ok and s["objective_ratio"] <= TOL.IPOPT_OBJECTIVE_RATIO
-            s["passes_cold"] = cold.success and jax_ok and s["objective_ratio_cold"] <= TOL.IPOPT_OBJECTIVE_RATIO
-        rec["samples"].append(s)
-    return rec
-
-
-def _fraction(num: int, den: int) -> float | None:
-    return num / den if den else None
-
-
-def summarise(records: dict[str, dict], skipped: list[tuple[str, str]] | None = None) -> dict[str, Any]:
-    """Statistics and criteria over all samples of all compared scenes.
-
-    ``criteria`` lists {"name", "held", "detail"}; ``failing`` maps scene names (or
-    "(all scenes)") to messages; a run passes when ``failing`` is empty.
-    """
-    skipped = list(skipped or [])
-    infeasible = {n: r["infeasible_start"] for n, r in records.items() if r["infeasible_start"]}
-    judged = {n: r for n, r in records.items() if not r["infeasible_start"]}
-    samples = [s for r in judged.values() for s in r["samples"]]
-    every = [s for r in records.values() for s in r["samples"]]
-    out: dict[str, Any] = {"scenes": len(records), "scenes_judged": len(judged), "samples": len(samples),
-                           "skipped": [{"scene": n, "error": m} for n, m in skipped],
-                           "infeasible_start": [{"scene": n, "conflicts": c} for n, c in infeasible.items()]}
-    jax_qp = float(np.median([r["jax_qp_time_s"] for r in records.values()])) if records else None
-    jax_pr = float(np.median([r["jax_projection_time_s"] for r in judged.values()])) if judged else None
-
-    def ratio(t):
-        return t["median"] / jax_pr if t.get("count") and jax_pr else None
-
-    for key in ("qp_independent", "qp_osqp", "qp_clarabel"):
-        rows = [s[key] for s in every if "distance" in s.get(key, {})]
-        t = _stats([x["time_s"] for x in rows])
-        out[key] = {"distance": _stats([x["distance"] for x in rows]), "time_s": t, "jax_time_s": jax_qp,
-                    "throughput_ratio": t["median"] / jax_qp if t.get("count") and jax_qp else None}
-    out["qp_independent"]["objective_gap"] = _stats([s["qp_independent"]["objective_gap"] for s in every
-                                                     if "objective_gap" in s.get("qp_independent", {})])
-    soc = [s for s in samples if "objective_gap" in s.get("socp", {})]
-    t = _stats([s["socp"]["time_s"] for s in soc])
-    out["socp"] = {"samples": len(soc), "distance": _stats([s["socp"]["distance"] for s in soc]),
-                   "objective_gap": _stats([s["socp"]["objective_gap"] for s in soc]),
-                   "jax_violation": _stats([s["jax_violation"] for s in soc]),
-                   "time_s": t, "jax_time_s": jax_pr, "throughput_ratio": ratio(t)}
-    obst = [s for r in judged.values() if not r["obstacle_free"] for s in r["samples"]]
-    solved = [s for s in obst if "reference_objective" in s]
-    solved_cold = [s for s in obst if s["ipopt_cold"]["success"]]
-    converged = [s for s in samples if s["jax_converged"]]
-    warm_judged = [s for s in converged if s["ipopt_warm"].get("success")]
-    warm_ok = [s for s in warm_judged if s["ipopt_warm"]["move"] <= TOL.IPOPT_WARM_START_MOVE]
-    t = _stats([s["ipopt_cold"]["time_s"] for s in samples])
-    conv_solved = [s for s in solved if s["jax_converged"]]
-    conv_cold = [s for s in solved_cold if s["jax_converged"]]
-    out["ipopt"] = {
-        "obstacle_samples": len(obst),
-        "cold_verdicts": dict(Counter(s["ipopt_cold"]["verdict"] for s in samples)),
-        "warm_verdicts": dict(Counter(s["ipopt_warm"]["verdict"] for s in samples)),
-        "reference_solved": len(solved), "cold_solved": len(solved_cold),
-        "reference_from_warm": sum(s["reference_source"] == "warm" for s in solved),
-        "jax_converged": len(converged),
-        "fraction_passing": _fraction(sum(s["passes"] for s in solved), len(solved)),
-        "fraction_passing_cold": _fraction(sum(s["passes_cold"] for s in solved_cold), len(solved_cold)),
-        "objective_ratio": _stats([s["objective_ratio"] for s in conv_solved]),
-        "objective_ratio_cold": _stats([s["objective_ratio_cold"] for s in conv_cold]),
-        "objective_gap_percent": _stats([100 * (s["objective_ratio"] - 1) for s in conv_solved]),
-        "jax_better": sum(s.get("better") == "jax" for s in solved),
-        "ipopt_better": sum(s.get("better") == "ipopt" for s in solved),
-        "ipopt_cold_violation": _stats([s["ipopt_cold"]["violation"] for s in solved_cold]),
-        "ipopt_iterations": _stats([s["ipopt_cold"]["iterations"] for s in samples]),
-        "jax_violation": _stats([s["jax_violation"] for s in samples]),
-        "warm_move": _stats([s["ipopt_warm"]["move"] for s in warm_judged]),
-        "warm_move_fraction": _fraction(len(warm_ok), len(warm_judged)),
-        "time_s": t, "jax_time_s": jax_pr, "throughput_ratio": ratio(t),
-    }
-    failing: dict[str, list[str]] = {n: list(r["failures"]) for n, r in records.items() if r["failures"]}
-    criteria = []
-    ip = out["ipopt"]
-    if obst:
-        if not solved:
-            verdicts = ", ".join(f"{k} {v}" for k, v in sorted(ip["cold_verdicts"].items()))
-            criteria.append({"name": "ipopt", "held": False,
-                             "detail": f"Ipopt solved none of the {len(obst)} obstacle samples (cold: {verdicts})"})
-        else:
-            frac = ip["fraction_passing"]
-            criteria.append({"name": "headline", "held": frac >= TOL.IPOPT_PASS_FRACTION,
-                             "detail": f"{100 * frac:.1f} % of {len(solved)} Ipopt-solved obstacle samples converged "
-                                       f"and within {TOL.IPOPT_OBJECTIVE_RATIO:g} x the multi-start reference "
-                                       f"(needs {100 * TOL.IPOPT_PASS_FRACTION:.0f} %)"})
-    if warm_judged:
-        frac = ip["warm_move_fraction"]
-        criteria.append({"name": "warm_start", "held": frac >= TOL.IPOPT_WARM_START_FRACTION,
-                         "detail": f"Ipopt moved {100 * frac:.1f} % of {len(warm_judged)} converged answers by <= "
-                                   f"{TOL.IPOPT_WARM_START_MOVE:g} (needs {100 * TOL.IPOPT_WARM_START_FRACTION:.0f} %)"})
-    for c in criteria:
-        if not c["held"]:
-            failing.setdefault("(all scenes)", []).append(c["detail"])
-    out["criteria"] = criteria
-    out["failing"] = failing
-    return out
-
-
-def _print_summary(summary: dict[str, Any], solver_label: str) -> None:
-    def row(name, stats, unit=""):
-        if not stats.get("count"):
-            return f"  {name:30s} (none)"
-        return (f"  {name:30s} median {stats['median']:10.3e}  p95 {stats['p95']:10.3e}  "
-                f"max {stats['max']:10.3e} {unit}")
-
-    def throughput(s, what):
-        if s["throughput_ratio"] is not None:
-            print(f"  JAX batched time per {what} {s['jax_time_s']:.3e} s -> throughput ratio "
-                  f"{s['throughput_ratio']:.0f}x")
-
-    def pct(x):
-        return "n/a" if x is None else f"{100 * x:.1f} %"
-
-    print(f"solver: {solver_label}; scenes compared: {summary['scenes_judged']}, samples: {summary['samples']}; "
-          f"infeasible at t = 0: {len(summary['infeasible_start'])}; skipped: {len(summary['skipped'])}")
-    for key, title in (("qp_independent", "QP: JAX vs its independent definition (Clarabel)"),
-                       ("qp_osqp", "QP: JAX vs OSQP (same matrices)"),
-                       ("qp_clarabel", "QP: JAX vs Clarabel (same matrices)")):
-        s = summary[key]
-        print(title)
-        print(row("solution distance (rel)", s["distance"]))
-        if "objective_gap" in s:
-            print(row("objective gap (rel)", s["objective_gap"]))
-        print(row("reference time per QP", s["time_s"], "s"))
-        throughput(s, "QP")
-    s = summary["socp"]
-    print(f"Obstacle-free projection: {solver_label} vs Clarabel SOCP (global optimum), {s['samples']} samples")
-    for label, key in (("solution distance (rel)", "distance"), ("objective gap (rel)", "objective_gap"),
-                       ("constraint violation", "jax_violation")):
-        print(row(label, s[key]))
-    print(row("reference time per problem", s["time_s"], "s"))
-    throughput(s, "projection")
-    s = summary["ipopt"]
-    print(f"Projection with obstacles: {solver_label} vs Ipopt ({s['obstacle_samples']} obstacle samples)")
-    print(f"  Ipopt cold verdicts: {s['cold_verdicts']}; warm verdicts: {s['warm_verdicts']}")
-    print(f"  multi-start reference (best of cold at xi* and warm at the answer) on {s['reference_solved']} "
-          f"obstacle samples ({s['reference_from_warm']} from the warm start); cold alone on {s['cold_solved']}")
-    print(f"  converged (c_res <= tol) on {s['jax_converged']} of {summary['samples']}")
-    print(row("objective ratio (converged)", s["objective_ratio"]))
-    print(row("objective ratio, cold only", s["objective_ratio_cold"]))
-    print(f"  converged and within {TOL.IPOPT_OBJECTIVE_RATIO:g} x the multi-start reference: "
-          f"{pct(s['fraction_passing'])} (cold only: {pct(s['fraction_passing_cold'])}); "
-          f"solver better on {s['jax_better']}, Ipopt better on {s['ipopt_better']}")
-    print(row("constraint violation", s["jax_violation"]))
-    print(row("Ipopt constraint violation", s["ipopt_cold_violation"]))
-    print(row("Ipopt iterations (cold)", s["ipopt_iterations"]))
-    print(row("Ipopt warm-start move (rel)", s["warm_move"]))
-    print(f"  warm-start move <= {TOL.IPOPT_WARM_START_MOVE:g}: {pct(s['warm_move_fraction'])} of converged answers")
-    print(row("Ipopt time per problem", s["time_s"], "s"))
-    if s["throughput_ratio"] is not None:
-        print(f"  throughput ratio (Ipopt one at a time / solver batched): {s['throughput_ratio']:.0f}x")
-    for item in summary["infeasible_start"]:
-        print(f"infeasible at t = 0 (not judged): {item['scene']}: "
-              + "; ".join(c["message"] for c in item["conflicts"]))
+# the scores, the references and the printed tables: reference/scoring.py
+from .scoring import ReferenceStore, compare_scene, print_summary, summarise  # noqa: E402,F401
 
 
 # ------------------------------------------------------------------------------------ CLI
@@ -420,6 +125,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--limit", type=int_at_least(1), default=None, help="only the first N scenes")
     ap.add_argument("--seed", type=int_at_least(0), default=0)
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--mode", choices=("both", "solver", "planner"), default="both",
+                    help="tables: both (default), solver (the --solver table) or planner (the production "
+                         "projection: Planner.project, float32, planner mode, restarts)")
+    ap.add_argument("--references", metavar="FILE",
+                    help="keep the references in this JSON Lines file: reused when a later run meets the same "
+                         "problem (resume, another solver), new ones appended")
     return ap
 
 
@@ -479,6 +190,8 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     records: dict[str, dict] = {}
+    tables = {"both": ("solver", "production"), "solver": ("solver",), "planner": ("production",)}[args.mode]
+    store = ReferenceStore(args.references)
     try:
         if writer:
             for name, msg in skipped:
@@ -487,7 +200,7 @@ def _run(args: argparse.Namespace) -> int:
             try:
                 rec = compare_scene(spec, iterations=args.iterations, dtype=args.dtype, samples=args.samples,
                                     seed=args.seed, max_wall_time_s=args.max_wall_time,
-                                    max_iter=args.ipopt_max_iter, solver=solver)
+                                    max_iter=args.ipopt_max_iter, solver=solver, store=store, tables=tables)
             except SceneError as exc:  # only scene validation makes a scene "skipped"
                 skipped.append((spec.name, str(exc)))
                 print(f"error: {source}: skipped scene {spec.name!r}: {exc}", file=sys.stderr)
@@ -498,9 +211,10 @@ def _run(args: argparse.Namespace) -> int:
             if writer:
                 status = "infeasible_start" if rec["infeasible_start"] else ("failed" if rec["failures"] else "ok")
                 writer.append({"scene": spec.name, "status": status} | rec)
-        summary = summarise(records, skipped)
+        summary = summarise(records, skipped, dtype=args.dtype)
         nothing = summary["scenes_judged"] == 0
-        summary.update(solver=label, iterations=args.iterations, dtype=args.dtype,
+        summary.update(solver=label, iterations=args.iterations, dtype=args.dtype, mode=args.mode,
+                       references_reused=store.reused,
                        ipopt_max_iter=args.ipopt_max_iter, ipopt_max_wall_time_s=args.max_wall_time,
                        exit_status=1 if summary["failing"] else 2 if (skipped or nothing) else 0)
         if writer:
@@ -508,7 +222,7 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         if writer:
             writer.close()
-    _print_summary(summary, label)
+    print_summary(summary, label, args.dtype)
     if skipped:
         print(f"{len(skipped)} scene(s) skipped: " + ", ".join(n for n, _ in skipped))
     failing = summary["failing"]

@@ -1,13 +1,15 @@
-"""Score the JAX projection on the built-in suite against *stored* Ipopt references.
+"""Score the JAX projection on the built-in suite against *stored* references.
 
 ``python -m reference.compare --json docs/figures/compare_full.jsonl`` records, per suite
-sample, the behavioural input and Ipopt's multi-start reference objective (the lower of
-the successful cold start at xi* and warm start at the JAX answer), and the SOCP optimum
-of obstacle-free samples. Re-solving Ipopt takes minutes; the JAX side takes seconds. This
-module re-runs only the JAX side, so that a solver variant (or a regression) can be judged
-on the same 216 problems in seconds: by the default test suite, and by
-``benchmarks/rho_growth.py``.
-"""
+sample, the behavioural input and its reference objective: the independent reference
+(reference/multistart.py: Ipopt from starts built from the problem alone, the best judged
+feasible; the SOCP optimum for obstacle-free samples). A file written before that design
+holds the lower of Ipopt's cold start at xi* and its warm start at the answer of the run
+that wrote it (and the SOCP optimum): ``StoredSuite.independent`` says which. Re-solving
+the references takes minutes to hours; the JAX side takes seconds to minutes. This module
+re-runs only the JAX side, so that a solver variant (or a regression) can be judged on the
+same 216 problems: by the default test suite, and by ``benchmarks/rho_growth.py``. Answers
+are judged by verify/judge.py, never by the solver's own residual."""
 
 from __future__ import annotations
 
@@ -27,9 +29,10 @@ class StoredSuite(NamedTuple):
     behaviour: np.ndarray  # (S, 8)
     scene_index: np.ndarray  # (S,) index into ``specs``
     specs: list  # the suite's SceneSpecs, in file order
-    reference: np.ndarray  # (S,) multi-start Ipopt objective, NaN where Ipopt solved neither
-    socp: np.ndarray  # (S,) SOCP optimum of obstacle-free samples, else NaN
+    reference: np.ndarray  # (S,) reference objective (obstacle samples), NaN where there is none
+    socp: np.ndarray  # (S,) the same for obstacle-free samples (the SOCP optimum), else NaN
     obstacle_free: np.ndarray  # (S,) bool
+    independent: bool  # references of reference/multistart.py (False: the file's are cold + warm starts)
 
 
 def load_stored(path: Path | str = STORED) -> StoredSuite:
@@ -39,7 +42,7 @@ def load_stored(path: Path | str = STORED) -> StoredSuite:
     records = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
     samples = max(len(r.get("samples", [])) for r in records)
     specs = {s.name: s for s in builtin_suite(samples_per_scene=samples)}
-    names, beh, idx, ref, soc, free, used = [], [], [], [], [], [], []
+    names, beh, idx, ref, soc, free, used, independent = [], [], [], [], [], [], [], []
     for rec in records:
         if not rec.get("samples"):
             continue
@@ -53,12 +56,17 @@ def load_stored(path: Path | str = STORED) -> StoredSuite:
             beh.append(p)
             idx.append(len(used) - 1)
             r = s.get("reference_objective")
-            ref.append(np.nan if r is None else float(r))
-            so = s.get("socp", {}).get("objective")
-            soc.append(np.nan if so is None else float(so))
+            r = np.nan if r is None else float(r)
             free.append(bool(rec["obstacle_free"]))
+            independent.append("reference" in s)
+            if free[-1] and not independent[-1]:  # a file of the earlier design: its SOCP optimum
+                r = float(s.get("socp", {}).get("objective", np.nan) or np.nan)
+            ref.append(np.nan if free[-1] else r)
+            soc.append(r if free[-1] else np.nan)
+    if len(set(independent)) > 1:
+        raise ValueError(f"{path}: records of two reference designs")
     return StoredSuite(names, np.stack(beh), np.asarray(idx), used, np.asarray(ref), np.asarray(soc),
-                       np.asarray(free))
+                       np.asarray(free), bool(independent[0]))
 
 
 def suite_inputs(suite: StoredSuite):
@@ -75,10 +83,19 @@ def suite_inputs(suite: StoredSuite):
     return xs, scenes
 
 
-def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(objective (S,), c_res (S,), iterations (S,)) of the JAX projection, float64.
-    ``mode``: "run" (config.iterations fixed), "polish" (``run_polished``: compare's
-    default solver) or "solve" (stops on tolerance, cap 3x)."""
+class Projected(NamedTuple):
+    """The JAX side on the stored suite: xi (S, 2n) float64 answers, xi_star (S, 2n) their
+    anchors, iterations (S,) used."""
+
+    xi: np.ndarray
+    xi_star: np.ndarray
+    iterations: np.ndarray
+
+
+def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected:
+    """The JAX projection of every stored sample, float64, one vmapped batch. ``mode``: "run"
+    (config.iterations fixed), "polish" (``run_polished``: compare's default solver) or
+    "solve" (stops on tolerance, cap 3x)."""
     import jax
 
     from diffproj.projection import ProjectionSolver
@@ -94,26 +111,41 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> tuple[np.
         else:
             out = jax.jit(jax.vmap(lambda x, s: solver.solve(x, s)))(xs, scenes)
             its = np.asarray(out.iterations)
-        xi = np.asarray(out.xi)
-        obj = 0.5 * np.sum((xi - np.asarray(xs)) ** 2, axis=1)
-        return obj, np.asarray(out.residual.total), its
+        return Projected(np.asarray(out.xi, np.float64), np.asarray(xs, np.float64), its)
 
 
-def scores(suite: StoredSuite, objective: np.ndarray, residual: np.ndarray, tol: float) -> dict[str, Any]:
-    """compare's criteria on stored references: headline share (obstacle samples with a
-    reference: converged and within IPOPT_OBJECTIVE_RATIO), converged share, and the
-    obstacle-free share meeting the SOCP objective gap with c_res <= tol."""
-    conv = residual <= tol
+def scores(suite: StoredSuite, xi, xi_star, *, config=None, dtype: str = "float64") -> dict[str, Any]:
+    """compare's criteria on stored references, as counts (and shares): an answer is
+    converged when the judge (verify/judge.py, ``dtype`` bounds) finds it feasible; headline:
+    obstacle samples with a reference, converged and within IPOPT_OBJECTIVE_RATIO of it;
+    obstacle-free: converged and within SOCP_OBJECTIVE_GAP of the SOCP optimum."""
+    from diffproj.config import ProjectionConfig
+
+    from verify.judge import judge
+
+    from .scoring import within_ratio
+
+    config = config or ProjectionConfig()
+    xi, xi_star = np.asarray(xi, np.float64), np.asarray(xi_star, np.float64)
+    verdicts = [judge(x, suite.specs[k].scene, config, dtype=dtype, xi_star=s)
+                for x, s, k in zip(xi, xi_star, suite.scene_index)]
+    conv = np.array([v.feasible for v in verdicts])
+    objective = np.array([v.objective for v in verdicts])
     solved = ~suite.obstacle_free & np.isfinite(suite.reference)
-    within = objective <= TOL.IPOPT_OBJECTIVE_RATIO * suite.reference
+    within = np.array([within_ratio(o, r) for o, r in zip(objective, suite.reference)])
     free = suite.obstacle_free & np.isfinite(suite.socp)
     gap = (objective - suite.socp) / np.maximum(1.0, suite.socp)
     free_ok = conv & (gap <= TOL.SOCP_OBJECTIVE_GAP)
+    headline = int(np.sum((conv & within)[solved]))
     return {
         "obstacle_samples_with_reference": int(solved.sum()),
-        "headline_fraction": float(np.mean((conv & within)[solved])),
+        "headline": headline,
+        "headline_fraction": headline / max(1, int(solved.sum())),
+        "converged": int(np.sum(conv[solved])),
         "converged_fraction": float(np.mean(conv[solved])),
         "within_given_converged": float(np.mean(within[solved & conv])) if (solved & conv).any() else None,
         "obstacle_free_samples": int(free.sum()),
+        "obstacle_free_passing": int(np.sum(free_ok[free])),
         "obstacle_free_pass_fraction": float(np.mean(free_ok[free])) if free.any() else None,
+        "failing": [suite.names[i] for i in np.flatnonzero(solved & ~(conv & within))],
     }

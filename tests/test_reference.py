@@ -1,8 +1,10 @@
 """The JAX QP and projection against independent reference solvers (reference/, verify/).
 
 Unmarked tests are fast smoke/hand-checked tests of the reference and KKT code. Tests
-marked ``verification`` compare the JAX solvers with OSQP, Clarabel and Ipopt on random
-inputs: ``pytest -m verification tests/test_reference.py`` (about 20 s on 2 cores).
+marked ``verification`` compare the JAX solvers with OSQP, Clarabel and the independent
+multi-start Ipopt references on random inputs, judged by verify.judge:
+``pytest -m verification tests/test_reference.py`` (6.5 min on the 2 shared cores under a
+load of about 8, most of it the 20 multi-start references).
 """
 
 from __future__ import annotations
@@ -23,9 +25,12 @@ from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
 from verify.common import equality_rhs_np
 from reference.ipopt import solve_projection_ipopt
+from reference.multistart import nonconvex_reference
+from reference.scoring import within_ratio
 from reference.qp import qp_problem, solve_qp_reference
 from reference.socp import solve_projection_socp
 from verify import tolerances_reference as tol
+from verify.judge import judge
 from verify.kkt import projection_constraints, projection_kkt_residual, qp_kkt_residual
 
 TOL64 = tolerances_for("float64")
@@ -33,20 +38,22 @@ TOL32 = tolerances_for("float32")
 CFG = ProjectionConfig()
 BASIS = make_basis(BasisConfig())
 
-# JAX iterations for the obstacle-free comparison. Measured max violation over the 15
-# anchors below: 100 it 0.55, 500 it 9.0e-3, 1000 it 1.8e-3, 1500 it 3.2e-4, 2000 it 5.1e-5,
-# 3000 it 9.8e-6; so 1500 meet tol.PROJECTION_VIOLATION and 3000 leave margin.
+# JAX iterations for the obstacle-free comparison. Max violation (verify.judge) over the 15
+# anchors below at 3000 iterations: 1.0e-4, a factor 10 under tol.PROJECTION_VIOLATION (an
+# earlier build of the loop measured 100 it 0.55, 500 it 9.0e-3, 1000 it 1.8e-3, 1500 it
+# 3.2e-4, 2000 it 5.1e-5, 3000 it 9.8e-6).
 OBSTACLE_FREE_ITERATIONS = 3000
 # JAX iterations for the non-convex comparison (most samples reach c_res < 1e-2 by then).
 NONCONVEX_ITERATIONS = 1000
 IPOPT_WALL_TIME_S = 5.0
+# The unmarked Ipopt checks below are decided by Ipopt's iteration limit; their wall clock is
+# only a guard against a hung solve (5 s was exceeded on the 2 shared cores under a load of 10).
+GUARD_WALL_TIME_S = 120.0
 
-# The paper's iteration stopped at *a* feasible point (JAX cost 6x-1100x Ipopt's). Solver
-# v1 (Euclidean obstacle penalty, fixed rho) reached the SOCP optimum on obstacle-free
-# scenes but slowly, and 35 % of these non-convex cases within 5 %. Solver v2 (ellipse
-# metric, growing penalty), measured here at 1000 iterations: 90 % converged, 85 % within
-# 5 % of the multi-start reference, warm-start move <= 1e-2 on 94 % of converged answers.
-# The criteria are kept as specified; strict xfail, so an XPASS fails and the marker must go.
+# The ADMM iterations alone, measured here at 1000 iterations against the independent
+# references (judged by verify.judge): 18 of 20 converged, 17 within 5 %, warm-start move
+# <= 1e-2 on 17 of 18 converged answers (test_nonconvex_levels_reached). Criteria that stay
+# clearly unmet are strict xfails, so an XPASS fails and the marker must go.
 NOT_CONVERGED = pytest.mark.xfail(
     strict=True, raises=AssertionError,
     reason="the ADMM iterations alone have not met this criterion at the documented iterations "
@@ -123,7 +130,7 @@ def test_socp_small_against_ipopt(x64):
     scene = make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0))
     xi_star = _anchors(scene, np.array([[20.0, 38.0, 6.0, 38.0, -3.4, -1.4, 5.9, -1.6]]))[0]
     socp = solve_projection_socp(xi_star, scene, CFG)
-    ipopt = solve_projection_ipopt(xi_star, scene, CFG, max_wall_time_s=IPOPT_WALL_TIME_S)
+    ipopt = solve_projection_ipopt(xi_star, scene, CFG, max_wall_time_s=GUARD_WALL_TIME_S)
     assert socp.success and ipopt.success, (socp.status, ipopt.status)
     assert projection_constraints(xi_star, scene, CFG).max_violation > 1.0  # really projects
     assert projection_constraints(socp.xi, scene, CFG).max_violation <= tol.IPOPT_VIOLATION
@@ -145,7 +152,7 @@ def test_ipopt_solve_returns_a_kkt_point(x64):
     scene = make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)])
     xi_star = _anchors(scene, np.array([[14.0, 14.0, 14.0, 14.0, 0.0, 0.0, 0.0, 0.0]]))[0]
     assert projection_constraints(xi_star, scene, CFG).obstacle.max() > 0  # anchor collides
-    res = solve_projection_ipopt(xi_star, scene, CFG, max_wall_time_s=IPOPT_WALL_TIME_S)
+    res = solve_projection_ipopt(xi_star, scene, CFG, max_wall_time_s=GUARD_WALL_TIME_S)
     assert res.success, res.status
     assert res.max_violation <= tol.IPOPT_VIOLATION
     assert res.lam_g.shape == (sum(s.stop - s.start for s in res.layout.values()),)
@@ -163,7 +170,7 @@ def test_ipopt_infeasible_scene_reports_failure_without_raising(x64):
     # ellipse (g = 1 - 2^2/6^2 > 0 at t = 0), so no trajectory is feasible.
     scene = make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(2.0, 0.0, 0.0, 0.0)])
     xi_star = _anchors(scene, np.array([[12.0] * 4 + [0.0] * 4]))[0]
-    res = solve_projection_ipopt(xi_star, scene, CFG, max_wall_time_s=IPOPT_WALL_TIME_S)
+    res = solve_projection_ipopt(xi_star, scene, CFG, max_wall_time_s=GUARD_WALL_TIME_S)
     assert not res.success
     assert isinstance(res.status, str) and "Infeasible" in res.status
     assert res.max_violation >= 1 - 2.0**2 / 6.0**2 - 1e-6
@@ -336,15 +343,21 @@ def obstacle_free_cases(x64_module):
 
 
 @pytest.mark.verification
-@NOT_CONVERGED
 def test_obstacle_free_jax_projection_is_feasible(obstacle_free_cases):
+    """The ADMM alone at OBSTACLE_FREE_ITERATIONS: feasible to PROJECTION_VIOLATION (measured max
+    1.0e-4 over the 15 anchors, a factor 10 of margin) and not below the certified optimum by
+    more than that violation allows (measured min gap -1.7e-5 relative, a factor 60)."""
     for c in obstacle_free_cases:
         assert c["socp"].success, c["socp"].status
     viol = [projection_constraints(c["jax"], c["scene"], CFG).max_violation for c in obstacle_free_cases]
     assert max(viol) <= tol.PROJECTION_VIOLATION, viol
-    # The SOCP optimum is a lower bound of every feasible point's objective.
-    for c in obstacle_free_cases:
-        assert c["socp"].objective <= _objective(c["jax"], c["xi_star"]) * (1 + 1e-6) + 1e-6
+    # The SOCP optimum is a lower bound of every feasible point's objective; an answer that
+    # violates a bound by up to PROJECTION_VIOLATION may lie below it, by as much as the
+    # objective gap allowed for it (SOCP_OBJECTIVE_GAP, relative to max(1, optimum)).
+    gaps = [(_objective(c["jax"], c["xi_star"]) - c["socp"].objective) / max(1.0, c["socp"].objective)
+            for c in obstacle_free_cases]
+    print("obstacle-free, ADMM alone: max violation", max(viol), "gaps", np.round(gaps, 7).tolist())
+    assert min(gaps) >= -tol.SOCP_OBJECTIVE_GAP, gaps
 
 
 @pytest.mark.verification
@@ -388,18 +401,18 @@ NONCONVEX_SCENES = [
 
 @pytest.fixture(scope="module")
 def nonconvex_cases(x64_module):
-    """Per scene 5 anchors: JAX answer, Ipopt cold start (from xi*), Ipopt warm (from JAX)."""
+    """Per scene 5 anchors: the JAX answer (ADMM alone) and its polish, the independent
+    reference (multi-start Ipopt from the problem alone, reference/multistart.py) and Ipopt
+    warm-started at each answer (the local-optimality check, never the reference)."""
     rng = np.random.default_rng(3)
     cases = []
     for scene in NONCONVEX_SCENES:
         xs, xj = _draw_and_project(scene, rng, (5.0, 25.0), (-6.0, 6.0), NONCONVEX_ITERATIONS)
         xp = np.asarray(_polish(ProjectionSolver(CFG), jnp.asarray(xs), scene, jnp.asarray(xj)))
-        residual = jax.vmap(lambda x: ProjectionSolver(CFG).residuals(x, scene).total)
-        res, res_p = np.asarray(residual(jnp.asarray(xj))), np.asarray(residual(jnp.asarray(xp)))
-        for x, j, r, q, rq in zip(xs, xj, res, xp, res_p):
+        for x, j, q in zip(xs, xj, xp):
             cases.append(dict(
-                scene=scene, xi_star=x, jax=j, jax_residual=float(r), polished=q, polished_residual=float(rq),
-                cold=solve_projection_ipopt(x, scene, CFG, max_wall_time_s=IPOPT_WALL_TIME_S),
+                scene=scene, xi_star=x, jax=j, polished=q,
+                reference=nonconvex_reference(x, scene, CFG, max_wall_time_s=IPOPT_WALL_TIME_S),
                 warm=solve_projection_ipopt(x, scene, CFG, xi0=j, max_wall_time_s=IPOPT_WALL_TIME_S),
                 warm_polished=solve_projection_ipopt(x, scene, CFG, xi0=q, max_wall_time_s=IPOPT_WALL_TIME_S)))
     return cases
@@ -407,85 +420,71 @@ def nonconvex_cases(x64_module):
 
 @pytest.mark.verification
 def test_nonconvex_ipopt_references_are_kkt_points(nonconvex_cases):
-    ok = [c for c in nonconvex_cases if c["cold"].success and c["warm"].success]
-    assert len(ok) >= tol.IPOPT_PASS_FRACTION * len(nonconvex_cases), \
-        [(c["cold"].status, c["warm"].status) for c in nonconvex_cases]
-    for c in ok:
-        for res in (c["cold"], c["warm"]):
-            assert res.max_violation <= tol.IPOPT_VIOLATION
-            kkt = projection_kkt_residual(res.xi, c["xi_star"], c["scene"], CFG)
-            assert kkt["stationarity"] <= tol.IPOPT_KKT_STATIONARITY, kkt
-            assert kkt["complementarity"] <= tol.IPOPT_KKT_COMPLEMENTARITY, kkt
+    """Every case has an independent reference, and it is a KKT point by verify.kkt."""
+    missing = [i for i, c in enumerate(nonconvex_cases) if not c["reference"].solved]
+    assert not missing, [nonconvex_cases[i]["reference"].attempts for i in missing]
+    for c in nonconvex_cases:
+        ref = c["reference"]
+        assert judge(ref.xi, c["scene"], CFG).violation <= tol.REFERENCE_VIOLATION
+        kkt = projection_kkt_residual(ref.xi, c["xi_star"], c["scene"], CFG)
+        assert kkt["stationarity"] <= tol.IPOPT_KKT_STATIONARITY, kkt
+        assert kkt["complementarity"] <= tol.IPOPT_KKT_COMPLEMENTARITY, kkt
 
 
 # The answers judged: "jax" (ADMM iterations only) or "polished" (then the polish, compare's
-# default); each has its residual and its Ipopt warm start.
-ADMM, POLISHED = ("jax", "jax_residual", "warm"), ("polished", "polished_residual", "warm_polished")
+# default), each with its Ipopt warm start.
+ADMM, POLISHED = ("jax", "warm"), ("polished", "warm_polished")
 
 
 def _converged(c, which=ADMM):
-    return c[which[1]] <= TOL64.projection_residual
+    """Feasible by the independent judge (float64 bounds), not by the solver's residual."""
+    return judge(c[which[0]], c["scene"], CFG).feasible
 
 
-def _reference_objective(c, which=ADMM):
-    """Multi-start reference: the lower of the successful Ipopt cold and warm objectives."""
-    objs = [r.objective for r in (c["cold"], c[which[2]]) if r.success]
-    return min(objs) if objs else None
+def _headline(cases, which=ADMM):
+    """compare's criterion as a count: converged and within 5 % of the reference."""
+    return sum(_converged(c, which) and within_ratio(_objective(c[which[0]], c["xi_star"]), c["reference"].objective)
+               for c in cases)
 
 
-def _headline_fraction(cases, which=ADMM):
-    """compare's criterion: among samples with a reference, converged and within 5 %."""
-    solved = [c for c in cases if _reference_objective(c, which) is not None]
-    good = [c for c in solved if _converged(c, which)
-            and _objective(c[which[0]], c["xi_star"]) <= tol.IPOPT_OBJECTIVE_RATIO * _reference_objective(c, which)]
-    return len(good) / len(solved)
+def _warm_moves(cases, which=ADMM):
+    """(moved <= 1e-2, judged): converged answers whose warm start Ipopt solved."""
+    conv = [c for c in cases if _converged(c, which) and c[which[1]].success]
+    return sum(_rel(c[which[1]].xi, c[which[0]]) <= tol.IPOPT_WARM_START_MOVE for c in conv), len(conv)
 
 
-def _warm_move_fraction(cases, which=ADMM):
-    """Share of converged JAX answers that Ipopt's warm start moves by <= 1e-2."""
-    conv = [c for c in cases if _converged(c, which) and c[which[2]].success]
-    return np.mean([_rel(c[which[2]].xi, c[which[0]]) <= tol.IPOPT_WARM_START_MOVE for c in conv]), len(conv)
-
-
-# Measured levels (solver v2, these 20 cases, 1000 iterations, float64); the floors below
-# sit at the level reached, so a regression fails, and the goals stay as strict xfails.
-# Measured: converged 0.90, headline 0.85, warm move <= 1e-2 on 0.94 of 18 converged.
-HEADLINE_FLOOR = 0.80
-WARM_MOVE_FLOOR = 0.88
-CONVERGED_FLOOR = 0.85
+# Levels of the ADMM alone (1000 iterations, float64) on these 20 cases, as counts, measured
+# on the 2-core AMD EPYC VM (no AVX-512) against the independent references: converged 18,
+# headline (converged and within 5 %) 17, warm start moves <= 1e-2 on 17 of the 18 converged
+# answers. Floors sit MARGIN = 2 samples below: the ADMM's last bits differ between CPUs, and
+# with them single samples (the same cases, judged by the solver's residual against the
+# earlier cold/warm reference, gave 17 of 18 warm moves on an AVX-512 machine and 18 of 18
+# here). The goals (18 of 20 within 5 %; 95 % of the warm moves, 18 of 18) are one sample
+# away, inside that rounding, so they are not kept as strict xfails (either would pass or fail
+# by one sample): the floors are the tests, and the goals are met by the polished answers
+# (test_polished_answers_meet_the_nonconvex_criteria).
+CONVERGED_LEVEL, HEADLINE_LEVEL, WARM_MOVE_LEVEL = 18, 17, 17
+MARGIN = 2
 
 
 @pytest.mark.verification
 def test_nonconvex_levels_reached(nonconvex_cases):
-    """Floors at the level solver v2 reaches (a regression breaks them)."""
-    conv = np.mean([_converged(c) for c in nonconvex_cases])
-    head = _headline_fraction(nonconvex_cases)
-    move, n_conv = _warm_move_fraction(nonconvex_cases)
-    print(f"converged {conv:.2f}, headline {head:.2f}, warm move ok {move:.2f} of {n_conv}")
-    assert conv >= CONVERGED_FLOOR
-    assert head >= HEADLINE_FLOOR
-    assert move >= WARM_MOVE_FLOOR
-
-
-@pytest.mark.verification
-@NOT_CONVERGED
-def test_nonconvex_warm_started_ipopt_barely_moves_jax_answer(nonconvex_cases):
-    move, n_conv = _warm_move_fraction(nonconvex_cases)
-    assert n_conv > 0 and move >= tol.IPOPT_WARM_START_FRACTION, move
-
-
-@pytest.mark.verification
-@NOT_CONVERGED
-def test_nonconvex_jax_objective_close_to_ipopt(nonconvex_cases):
-    assert _headline_fraction(nonconvex_cases) >= tol.IPOPT_PASS_FRACTION
+    """Floors at the level the ADMM alone reaches (a regression breaks them)."""
+    conv = sum(_converged(c) for c in nonconvex_cases)
+    head = _headline(nonconvex_cases)
+    moved, judged = _warm_moves(nonconvex_cases)
+    print(f"ADMM alone: converged {conv} of {len(nonconvex_cases)}, headline {head}, warm move ok {moved} of {judged}")
+    assert conv >= CONVERGED_LEVEL - MARGIN
+    assert head >= HEADLINE_LEVEL - MARGIN
+    assert moved >= WARM_MOVE_LEVEL - MARGIN
 
 
 # KKT of converged JAX answers (verify.kkt, multipliers estimated by NNLS over the rows
 # within active_tol of active): stationarity relative to max(1, ||xi - xi*||). The goal is
-# CONVERGED_KKT_STATIONARITY on every converged answer. Measured (v2, 1000 iterations, the
-# 18 converged cases above): median 0.016, max 0.55; the dual-sign part <= 0.014. c_res <=
-# 1e-3 is reached before the duals settle, so the goal stays a strict xfail and the level
-# reached is asserted below.
+# CONVERGED_KKT_STATIONARITY on every converged answer. Measured (1000 iterations, the 18
+# answers the judge finds feasible): median 0.015, max 0.32 (32x the goal: the strict xfail
+# below sits clearly on its failing side); the dual-sign part <= 0.014. Feasibility is
+# reached before the duals settle, so the level reached is asserted below.
 CONVERGED_KKT_STATIONARITY = 1e-2
 CONVERGED_KKT_MEDIAN_LEVEL = 0.02
 CONVERGED_KKT_MAX_LEVEL = 0.6
@@ -505,15 +504,16 @@ def test_polished_answers_meet_the_nonconvex_criteria(nonconvex_cases):
     warm start moves <= 1e-2 on >= IPOPT_WARM_START_FRACTION of the converged answers, and
     every converged answer is a KKT point (stationarity <= CONVERGED_KKT_STATIONARITY with
     right-signed multipliers, active set taken at 1e-6)."""
-    conv = np.mean([_converged(c, POLISHED) for c in nonconvex_cases])
-    head = _headline_fraction(nonconvex_cases, POLISHED)
-    move, n_conv = _warm_move_fraction(nonconvex_cases, POLISHED)
+    n = len(nonconvex_cases)
+    conv = sum(_converged(c, POLISHED) for c in nonconvex_cases)
+    head = _headline(nonconvex_cases, POLISHED)
+    moved, judged = _warm_moves(nonconvex_cases, POLISHED)
     stat, dual = _converged_kkt(nonconvex_cases, POLISHED, active_tol=1e-6)
-    print(f"polished: converged {conv:.2f}, headline {head:.2f}, warm move ok {move:.2f} of {n_conv}, "
+    print(f"polished: converged {conv} of {n}, headline {head}, warm move ok {moved} of {judged}, "
           f"KKT stationarity max {stat.max():.1e}")
-    assert conv >= tol.IPOPT_PASS_FRACTION
-    assert head >= tol.IPOPT_PASS_FRACTION
-    assert n_conv > 0 and move >= tol.IPOPT_WARM_START_FRACTION
+    assert conv >= tol.IPOPT_PASS_FRACTION * n
+    assert head >= tol.IPOPT_PASS_FRACTION * n
+    assert judged > 0 and moved >= tol.IPOPT_WARM_START_FRACTION * judged
     assert np.max(stat) <= CONVERGED_KKT_STATIONARITY, stat
     assert np.max(dual) <= CONVERGED_KKT_STATIONARITY, dual
 

@@ -1,77 +1,115 @@
-"""The solver's suite criteria, judged against stored Ipopt/SOCP references (fast: JAX only).
+"""The solver's suite criteria, judged against stored references (fast: JAX only, no Ipopt).
 
-docs/figures/compare_full.jsonl holds, per built-in suite sample, Ipopt's multi-start
-reference objective and the SOCP optimum, from ``python -m reference.compare`` (its
-command is in docs/convergence.md). Here only the JAX side is re-run, at the defaults
-(1000 iterations, float64), for the ADMM iterations alone and for compare's default
-solver (the same iterations, then ``ProjectionSolver.polish`` from several of their
-iterates: ``run_polished``). Floors are the levels
-reached (a regression breaks them); goals that are not met stay strict xfails.
+docs/figures/compare_full.jsonl holds, per built-in suite sample, the reference objective a
+``python -m reference.compare`` run found (its command is in docs/convergence.md). The file
+in the repository was written before the independent references of reference/multistart.py:
+its obstacle references are the lower of Ipopt's cold start at xi* and its warm start at the
+answer of the run that wrote it, on 139 of the 192 obstacle samples (Ipopt solved neither on
+the other 53); the obstacle-free ones are the SOCP optimum, on all 24.
+``test_stored_references_are_independent`` is a strict xfail on that file: it fails once a
+file of the independent design is in place, and then the levels below are measured anew.
+
+Here only the JAX side is re-run, at the defaults (1000 iterations, float64), for the ADMM
+iterations alone and for compare's default solver (the same iterations, then
+``ProjectionSolver.polish`` from several of their iterates: ``run_polished``), and judged by
+verify/judge.py, never by the solver's own residual. Floors are counts: the level reached
+minus MARGIN samples (a regression breaks them); goals that are not met stay strict xfails.
 """
 
+import numpy as np
 import pytest
 
 from diffproj.config import ProjectionConfig
-from diffproj.tolerances import tolerances_for
 from verify import tolerances_reference as TOL
 from reference.suite_scores import load_stored, project_suite, scores
 
-# Measured with solver v2 at the defaults (docs/convergence.md, "Solver v2"), ADMM alone,
-# against the references of the polished run (138 obstacle samples).
-HEADLINE_FLOOR = 0.58  # measured 0.604; v1 reached 0.36
-CONVERGED_FLOOR = 0.74  # measured 0.770
-OBSTACLE_FREE_FLOOR = 0.875  # measured 0.917 (22 of 24)
-# compare's default solver (run_polished: the polish from the ADMM iterates at POLISH_STARTS,
-# the best kept): measured headline 0.942 (131 of 139, against the references of compare's run
-# with it; 132 against the previous run's), converged 0.971, obstacle-free 24 of 24.
-# Polishing only the final iterate gave 126 of 139 (0.906, no margin over the goal: one sample
-# flips with the last bits of the ADMM's rounding).
-POLISHED_HEADLINE_FLOOR = 0.93
-POLISHED_CONVERGED_FLOOR = 0.95
+# The stored file: obstacle samples with a reference, and obstacle-free samples with the
+# SOCP optimum (a file: exact counts, no margin).
+STORED_OBSTACLE_REFERENCES = 139
+STORED_OBSTACLE_SAMPLES = 192
+STORED_OBSTACLE_FREE = 24
+# Levels measured on the 2-core AMD EPYC VM against the stored file, as counts of the 139
+# obstacle samples with a reference (converged: judged feasible, float64 bounds; headline:
+# converged and within IPOPT_OBJECTIVE_RATIO of the reference) and of the 24 obstacle-free
+# samples meeting the SOCP criteria. The solver's own residual gave the same counts (131, 84,
+# 22 of 24).
+POLISHED = {"headline": 131, "converged": 135, "obstacle_free": 24}  # run_polished
+ADMM = {"headline": 84, "converged": 107, "obstacle_free": 22}  # the ADMM iterations alone
+# MARGIN: this score (one vmapped batch of all 216 samples) and compare's (a batch of 4 per
+# scene) round the ADMM's last bits differently, and so do CPUs with and without AVX-512; the
+# polish from the final iterate alone moved by one sample (4-lane-dense-04 #3) with the last
+# bits of that rounding, and compare's and this score have differed by one sample. Three
+# samples of margin cover that with room.
+MARGIN = 3
 
 
 @pytest.fixture(scope="module")
-def polished_scores():
-    suite = load_stored()
-    obj, res, _ = project_suite(suite, ProjectionConfig(iterations=1000), mode="polish")
-    out = scores(suite, obj, res, tolerances_for("float64").projection_residual)
-    print(out)
-    return out
-
-
-def test_polished_suite_meets_the_goals(polished_scores):
-    """compare's default solver: the 90 % headline and every obstacle-free sample."""
-    assert polished_scores["obstacle_samples_with_reference"] >= 100
-    assert polished_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
-    assert polished_scores["headline_fraction"] >= POLISHED_HEADLINE_FLOOR
-    assert polished_scores["converged_fraction"] >= POLISHED_CONVERGED_FLOOR
-    assert polished_scores["obstacle_free_pass_fraction"] == 1.0
+def suite():
+    return load_stored()
 
 
 @pytest.fixture(scope="module")
-def suite_scores():
-    suite = load_stored()
-    obj, res, _ = project_suite(suite, ProjectionConfig(iterations=1000))
-    out = scores(suite, obj, res, tolerances_for("float64").projection_residual)
-    print(out)
-    return out
+def polished_scores(suite):
+    out = project_suite(suite, ProjectionConfig(iterations=1000), mode="polish")
+    sc = scores(suite, out.xi, out.xi_star)
+    print(sc)
+    return sc
 
 
-def test_suite_levels_reached(suite_scores):
-    assert suite_scores["obstacle_samples_with_reference"] >= 100
-    assert suite_scores["headline_fraction"] >= HEADLINE_FLOOR
-    assert suite_scores["converged_fraction"] >= CONVERGED_FLOOR
-    assert suite_scores["obstacle_free_pass_fraction"] >= OBSTACLE_FREE_FLOOR
+@pytest.fixture(scope="module")
+def admm_scores(suite):
+    out = project_suite(suite, ProjectionConfig(iterations=1000))
+    sc = scores(suite, out.xi, out.xi_star)
+    print(sc)
+    return sc
+
+
+def _obstacle_references(suite) -> int:
+    return int(np.sum(np.isfinite(suite.reference[~suite.obstacle_free])))
+
+
+def test_stored_references_cover_what_they_covered(suite):
+    assert int(np.sum(~suite.obstacle_free)) == STORED_OBSTACLE_SAMPLES
+    assert _obstacle_references(suite) >= STORED_OBSTACLE_REFERENCES
+    assert int(np.sum(np.isfinite(suite.socp[suite.obstacle_free]))) == STORED_OBSTACLE_FREE
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="the ADMM iterations alone reach the HEADLINE_FLOOR level, not 90 %; "
-                          "with the polish the goal is met (test_polished_suite_meets_the_goals)")
-def test_suite_headline_goal(suite_scores):
-    assert suite_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
+                   reason="docs/figures/compare_full.jsonl predates the independent references: 139 of 192 "
+                          "obstacle samples (72 %) have a reference, partly from Ipopt warm-started at the "
+                          "answer judged")
+def test_stored_references_are_independent(suite):
+    assert suite.independent
+    assert _obstacle_references(suite) >= TOL.REFERENCE_COVERAGE * STORED_OBSTACLE_SAMPLES
+
+
+def test_polished_suite_levels_reached(polished_scores):
+    """compare's default solver: floors at the levels reached, and the goals (90 % headline,
+    every obstacle-free sample) against the stored references."""
+    assert polished_scores["obstacle_samples_with_reference"] >= STORED_OBSTACLE_REFERENCES
+    assert polished_scores["headline"] >= POLISHED["headline"] - MARGIN
+    assert polished_scores["converged"] >= POLISHED["converged"] - MARGIN
+    assert polished_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION  # 131 of 139: 10 samples of room
+    assert polished_scores["obstacle_free_passing"] >= POLISHED["obstacle_free"]  # all of them: no margin
+
+
+def test_suite_levels_reached(admm_scores):
+    """The ADMM iterations alone: floors at the levels reached."""
+    assert admm_scores["headline"] >= ADMM["headline"] - MARGIN
+    assert admm_scores["converged"] >= ADMM["converged"] - MARGIN
+    # obstacle-free-05 (a standing start): 2 of its 4 samples violate a bound by 1.7e-3 and
+    # 5.5e-3 (limit 1e-3); one more sample of margin
+    assert admm_scores["obstacle_free_passing"] >= ADMM["obstacle_free"] - 1
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="at 1000 iterations some obstacle-free samples are not yet converged")
-def test_suite_obstacle_free_goal(suite_scores):
-    assert suite_scores["obstacle_free_pass_fraction"] == 1.0
+                   reason="the ADMM iterations alone reach 84 of 139 (60 %), far from 90 %")
+def test_suite_headline_goal(admm_scores):
+    assert admm_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="at 1000 iterations 2 obstacle-free samples (obstacle-free-05, a standing start) "
+                          "violate a bound by 1.7e-3 and 5.5e-3 (limit 1e-3)")
+def test_suite_obstacle_free_goal(admm_scores):
+    assert admm_scores["obstacle_free_pass_fraction"] == 1.0

@@ -103,3 +103,28 @@ OBJECTIVE_FLOOR = 1e-6
 # max-norm distance of xi, float64 (the QP is well conditioned once built in float64;
 # the float32 bound is diffproj.tolerances' qp_solution).
 QP_INDEPENDENT_AGREEMENT = 1e-7
+
+# Share of the obstacle samples that must have an independent reference
+# (reference/multistart.py) for a compare run to count: below it the criteria would rest on
+# too few samples. The samples without one are named and left out of the criteria.
+REFERENCE_COVERAGE = 0.95
+
+# The production projection (reference.compare's production table): Planner.project as the
+# planners run it, float32, planner mode (ProjectionConfig(history=False)), batch restarts,
+# at the paper preset's planning step (diffproj/sim/config.py: 100 iterations, batches of
+# 1000; the cpu preset runs 250 x 50): each scene's judged samples in one batch of
+# PRODUCTION_BATCH rows filled up with the default grid.
+PRODUCTION_ITERATIONS = 100
+PRODUCTION_BATCH = 1000
+# Goals of the production table. A planner needs feasible samples among which to choose;
+# it selects by its own cost, so how close a feasible sample is to the nearest feasible
+# point of its anchor (the objective ratio, "within 5 %") is reported with no goal (None).
+# PRODUCTION_FEASIBLE: share of the obstacle samples with a reference judged feasible with
+# float32 bounds. Measured on the built-in suite (2-core AMD EPYC VM, all 192 obstacle
+# samples, references aside): 160 feasible (83.3 %); 132 of the 192 were restarted. Of the
+# 32 infeasible, 9 miss the 1e-2 bound by less than 1.8x (1.06e-2 to 1.72e-2), so rounding
+# on another CPU may move about as many across it either way: the goal is 150 of 192 (78 %),
+# 10 samples under the level reached.
+PRODUCTION_FEASIBLE = 0.78
+PRODUCTION_WITHIN = None
+PRODUCTION_RATIO_MEDIAN = None
