@@ -4,7 +4,8 @@ Unmarked tests are fast smoke/hand-checked tests of the reference and KKT code. 
 marked ``verification`` compare the JAX solvers with OSQP, Clarabel and the independent
 multi-start Ipopt references on random inputs, judged by verify.judge:
 ``pytest -m verification tests/test_reference.py`` (6.5 min on the 2 shared cores under a
-load of about 8, most of it the 20 multi-start references).
+load of about 8, 18 min 40 s under a load of about 10; most of it the 20 multi-start
+references).
 """
 
 from __future__ import annotations
