@@ -368,3 +368,16 @@ def test_bench_settings_give_the_safe_or_the_published_step(capsys):
             main(["bench", "--planner", "grid", *bad])
         assert exc.value.code == 2
     capsys.readouterr()
+
+
+def test_driven_steps_count_known_collisions_only_where_the_batch_says():
+    from diffproj.bench.summary import driven_steps
+
+    grid = {"residual": [0.0, 0.5, 0.5, 0.5, 2.0], "choice": ["plan", "plan", "plan", "brake", "plan"],
+            "feasible_samples": [3, 4, 0, 0, 0], "infeasible_steps": [{"step": 4}]}
+    assert driven_steps([grid]) == {"planned_steps": 5, "driven_infeasible_steps": 3,
+                                    "driven_infeasible_outside_starts": 2, "driven_infeasible_with_feasible_sample": 1}
+    mppi = {"residual": [0.5, 0.5], "choice": ["plan", "plan"], "feasible_samples": [None, None]}
+    assert driven_steps([grid, mppi])["driven_infeasible_with_feasible_sample"] is None
+    idm = {"residual": [None], "choice": ["self"], "feasible_samples": [None]}
+    assert driven_steps([idm])["planned_steps"] == 0

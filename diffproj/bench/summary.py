@@ -40,7 +40,8 @@ FEASIBLE_RESIDUAL = 0.01
 def driven_steps(rs: Iterable[dict[str, Any]]) -> dict[str, int | None]:
     """Planning steps of a group of records, the steps that drove a plan with residual above
     ``FEASIBLE_RESIDUAL``, those outside infeasible starts, and those of them at which the batch
-    held a feasible sample (None when a record does not say: made before it was recorded)."""
+    held a feasible sample (None when a record does not say: a planner without a batch of
+    samples, such as MPPI, or a record made before it was recorded)."""
     out: dict[str, Any] = {"planned_steps": 0, "driven_infeasible_steps": 0, "driven_infeasible_outside_starts": 0,
                            "driven_infeasible_with_feasible_sample": 0}
     known = True
@@ -58,7 +59,9 @@ def driven_steps(rs: Iterable[dict[str, Any]]) -> dict[str, int | None]:
             if i in infeasible:
                 continue
             out["driven_infeasible_outside_starts"] += 1
-            if feasible is not None and (feasible[i] or 0) > 0:
+            if feasible is None or i >= len(feasible) or feasible[i] is None:
+                known = False  # a planner without a batch of samples (MPPI) does not say
+            elif feasible[i] > 0:
                 out["driven_infeasible_with_feasible_sample"] += 1
     if not known:
         out["driven_infeasible_with_feasible_sample"] = None

@@ -12,8 +12,9 @@
 #   sh docs/driving/full_table.sh
 #   OUT=results/tables sh docs/driving/full_table.sh
 #
-# Cost on the 2-core development machine (AMD EPYC, one core per road): about 8 s per grid,
-# batch or learned episode, 4 s per mppi episode and 2 s per idm episode.
+# Cost on the 2-core development machine (AMD EPYC, one core per road, the other road's run on the
+# other core): about 13 s per grid or Batch-MPC episode (150 episodes, the three densities of a
+# road, in about 33 min).
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving}
