@@ -287,12 +287,12 @@ def test_compare_ipopt_solving_nothing_fails(tmp_path, capsys):
     rc, out, err = _compare(["--scenes", _write(tmp_path, [GOOD]), "--iterations", "5", "--max-wall-time", "1e-6",
                              "--json", str(out_path)], capsys)
     assert rc == 1
-    assert "Ipopt solved none of the 1 obstacle samples" in out and "time_limit" in out
+    assert "no reference for any of the 1 obstacle samples" in out
     text = summary_path(out_path).read_text()
     summary = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON {c}"))
-    assert summary["ipopt"]["cold_verdicts"] == {"time_limit": 1}
+    assert summary["references"]["with_reference"] == 0 and set(summary["references"]["verdicts"]) == {"time_limit"}
     rec = json.loads(out_path.read_text().splitlines()[0], parse_constant=lambda c: pytest.fail(c))
-    assert rec["samples"][0]["ipopt_cold"]["verdict"] == "time_limit"
+    assert {a["verdict"] for a in rec["samples"][0]["reference"]["attempts"]} == {"time_limit"}
 
 
 def test_compare_infeasible_start_is_listed_not_passed(tmp_path, capsys):
@@ -311,25 +311,25 @@ def test_compare_plugin_and_criteria(tmp_path, capsys):
     blocked = _with(lanes={"lower": -7.0, "upper": 7.0}, obstacles=[{"x": 40.0, "y": 0.0, "vx": 5.0, "vy": 0.0}])
     rc, out, err = _compare(["--scenes", _write(tmp_path, [blocked], "b.json"), "--solver",
                              f"{__name__}:identity_solver"], capsys)
-    assert rc == 1 and "0.0 % of 1 Ipopt-solved obstacle samples" in out
+    assert rc == 1 and "0 of 1 obstacle samples with a reference (0.0 %) converged" in out
 
 
 def test_summary_criteria_use_the_shared_constants(monkeypatch):
     from verify import tolerances_reference as T
 
-    def sample(ratio, converged, move):
-        return {"jax_converged": converged, "reference_objective": 1.0, "reference_source": "cold",
-                "objective_ratio": ratio, "objective_ratio_cold": ratio, "jax_violation": 0.0,
-                "passes": converged and ratio <= T.IPOPT_OBJECTIVE_RATIO,
-                "passes_cold": converged and ratio <= T.IPOPT_OBJECTIVE_RATIO,
-                "ipopt_cold": {"success": True, "verdict": "solved", "time_s": 0.1, "violation": 0.0, "iterations": 3},
-                "ipopt_warm": {"success": True, "verdict": "solved", "move": move}}
+    def sample(ratio, converged, move, index=0):
+        attempt = {"label": "xi_star", "accepted": True, "retry": False, "verdict": "solved", "violation": 0.0}
+        return {"index": index, "reference_objective": 1.0, "converged": converged, "objective_ratio": ratio,
+                "within": converged and ratio <= T.IPOPT_OBJECTIVE_RATIO, "distance": 0.0, "better": False,
+                "judge": {"violation": 0.0 if converged else 0.5, "equality": 0.0}, "reported_residual": 0.0,
+                "reference": {"attempts": [attempt], "source": "xi_star", "solves": 1, "accepted": 1, "time_s": 0.1},
+                "ipopt_warm": {"accepted": True, "verdict": "solved", "move": move, "below_reference": False}}
 
     rec = {"infeasible_start": None, "obstacle_free": False, "jax_qp_time_s": 1e-5, "jax_projection_time_s": 1e-4,
-           "failures": [], "samples": [sample(1.0, True, 0.0)] * 9 + [sample(2.0, False, 0.5)]}
+           "tables": ["solver"], "failures": [], "samples": [sample(1.0, True, 0.0, i) for i in range(9)] + [sample(2.0, False, 0.5, 9)]}
     s = compare.summarise({"a": rec})
-    assert s["ipopt"]["fraction_passing"] == pytest.approx(0.9) and not s["failing"]
-    assert s["ipopt"]["objective_ratio"]["max"] == 1.0  # over converged answers only
+    assert s["solver_table"]["fraction_passing"] == pytest.approx(0.9) and not s["failing"]
+    assert s["solver_table"]["objective_ratio"]["max"] == 1.0  # over converged answers only
     monkeypatch.setattr(T, "IPOPT_PASS_FRACTION", 0.95)
     assert "(all scenes)" in compare.summarise({"a": rec})["failing"]
 

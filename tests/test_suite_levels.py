@@ -83,6 +83,7 @@ def test_stored_references_are_independent(suite):
     assert _obstacle_references(suite) >= TOL.REFERENCE_COVERAGE * STORED_OBSTACLE_SAMPLES
 
 
+@pytest.mark.slow  # the polish of all 216 samples: about 3 min on 2 cores; test_polish checks it on one case per scene
 def test_polished_suite_levels_reached(polished_scores):
     """compare's default solver: floors at the levels reached, and the goals (90 % headline,
     every obstacle-free sample) against the stored references."""
