@@ -160,10 +160,10 @@ def learned_vs_grid(lanes: int) -> None:
 
 
 def study() -> None:
-    variants = [("shipped (braking, margin 2 m, headway 1 s, approach slots)", None),
+    variants = [("shipped (braking, margin 2 m, headway 1 s, clearance 1.5 m, approach slots)", None),
                 ("prediction: constant velocity", "constant-velocity"), ("prediction: lane-following", "lane-following"),
                 ("prediction: braking + lane-following", "braking-lane"), ("longitudinal margin 0 m", "margin-0"),
-                ("longitudinal margin 4 m", "margin-4"), ("no headway", "headway-0"),
+                ("longitudinal margin 4 m", "margin-4"), ("no headway", "headway-0"), ("no clearance preference", "clearance-0"),
                 ("obstacle slots: nearest now", "distance-slots")]
     print("| setting (one change from the shipped step) | four lanes: collisions, speed m/s | "
           "two lanes: collisions, speed m/s |")
@@ -187,7 +187,7 @@ def study() -> None:
 
 def sweep() -> None:
     print("| batch x iterations | collisions [95 % CI] | speed m/s [95 % CI] (n) | steps driving c_res > 0.01 (%) | "
-          "plan ms median / p95 (one core) | episode wall s (75 steps) |")
+          "plan ms median / p95 (one core) | planning s per episode (75 steps) |")
     print("|---|---|---|---|---|---|")
     sources = [("250 x 50", [r for r in records("cpu-2-lane") if r["planner"] == "grid" and r["density"] == 3.0]),
                ("1000 x 50", records("preset-sweep/grid-1000x50")), ("1000 x 100", records("preset-sweep/grid-1000x100"))]

@@ -29,6 +29,7 @@ study() {
     variant margin-0 "$lanes" "$core" --sim longitudinal_margin=0
     variant margin-4 "$lanes" "$core" --sim longitudinal_margin=4
     variant headway-0 "$lanes" "$core" --sim headway=0
+    variant clearance-0 "$lanes" "$core" --sim clearance=0
     variant distance-slots "$lanes" "$core" --sim obstacle_ranking=distance
 }
 
