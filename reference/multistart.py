@@ -98,13 +98,8 @@ def nonconvex_reference(xi_star, scene, config: ProjectionConfig = ProjectionCon
 
     def run(label, xi0, wall, options, retry):
         nonlocal best
-        res = solve_projection_ipopt(xi_star, scene, config, xi0=xi0, max_wall_time_s=wall, options=options,
-                                     basis_config=basis_config, behaviour_config=behaviour_config)
-        verdict = ipopt_verdict(res)
-        ok, viol = accept(res.xi, scene, config, basis_config, behaviour_config) if res.success else (False, float("nan"))
-        if res.success and not ok:
-            verdict = "inaccurate"
-        attempts.append(_attempt(label, res, verdict, ok, viol, retry))
+        res, ok = _judged_ipopt(xi_star, scene, config, label, xi0, wall, options, retry, attempts,
+                                basis_config, behaviour_config)
         if ok and (best is None or res.objective < best[1]):
             best = (res.xi, float(res.objective), label)
 
@@ -119,6 +114,20 @@ def nonconvex_reference(xi_star, scene, config: ProjectionConfig = ProjectionCon
     if best is None:
         return Reference("no_reference", None, float("nan"), None, attempts, elapsed)
     return Reference("solved", best[0], best[1], best[2], attempts, elapsed)
+
+
+def _judged_ipopt(xi_star, scene, config, label, xi0, wall, options, retry, attempts, basis_config,
+                  behaviour_config):
+    """One Ipopt solve from ``xi0``, judged (``accept``) and appended to ``attempts``; returns
+    (result, accepted)."""
+    res = solve_projection_ipopt(xi_star, scene, config, xi0=xi0, max_wall_time_s=wall, options=options,
+                                 basis_config=basis_config, behaviour_config=behaviour_config)
+    verdict = ipopt_verdict(res)
+    ok, viol = accept(res.xi, scene, config, basis_config, behaviour_config) if res.success else (False, float("nan"))
+    if res.success and not ok:
+        verdict = "inaccurate"
+    attempts.append(_attempt(label, res, verdict, ok, viol, retry))
+    return res, ok
 
 
 def obstacle_free_reference(xi_star, scene, config: ProjectionConfig = ProjectionConfig(), *,
@@ -169,14 +178,8 @@ def sibling_reference(xi_star, scene, config: ProjectionConfig, base: Reference,
     attempts = list(base.attempts)
     best = (base.xi, base.objective, base.source) if base.solved else None
     for label, xi0 in siblings:
-        res = solve_projection_ipopt(xi_star, scene, config, xi0=np.asarray(xi0, np.float64),
-                                     max_wall_time_s=max_wall_time_s, options={"max_iter": int(max_iter)},
-                                     basis_config=basis_config, behaviour_config=behaviour_config)
-        verdict = ipopt_verdict(res)
-        ok, viol = accept(res.xi, scene, config, basis_config, behaviour_config) if res.success else (False, float("nan"))
-        if res.success and not ok:
-            verdict = "inaccurate"
-        attempts.append(_attempt(label, res, verdict, ok, viol, False))
+        res, ok = _judged_ipopt(xi_star, scene, config, label, np.asarray(xi0, np.float64), max_wall_time_s,
+                                {"max_iter": int(max_iter)}, False, attempts, basis_config, behaviour_config)
         if ok and (best is None or res.objective < best[1]):
             best = (res.xi, float(res.objective), label)
     elapsed = base.time_s + time.perf_counter() - start_time
