@@ -22,7 +22,9 @@ each of its behavioural inputs:
 
 ``--mode both`` (default) prints both tables, ``--mode solver`` or ``--mode planner`` one.
 The solver under test is ``--solver NAME`` (``diffproj-polish``, the default: the fixed
-ADMM iterations then ``ProjectionSolver.polish``; ``diffproj``, ADMM only; ``diffproj-solve``;
+ADMM iterations then ``ProjectionSolver.polish`` per sample, then every sample polished again
+from its siblings' answers and a plan grid, ``diffproj.multistart.polish_batch``;
+``diffproj-polish-local``, the per-sample part alone; ``diffproj``, ADMM only; ``diffproj-solve``;
 ``paper``) or ``--solver module:function`` following the protocol of reference/solvers.py
 (docs/solver-plugins.md). Criteria (verify/tolerances_reference.py, diffproj/tolerances.py):
   * references: >= REFERENCE_COVERAGE of the obstacle samples have one;
@@ -38,7 +40,10 @@ ADMM iterations then ``ProjectionSolver.polish``; ``diffproj``, ADMM only; ``dif
   * QP: distances within the dtype's qp_solution tolerance.
 A scene infeasible at t = 0 is listed as such and left out of the criteria.
 ``--references FILE`` keeps the references in a JSON Lines file (reused by later runs on
-the same problems, and by a resumed one).
+the same problems, and by a resumed one). The built-in suite's references ship in
+reference/data/suite_references.jsonl and are reused unless ``--solve-references``; a stored
+reference counts only if the judge accepts it for the problem at hand (feasible, its
+objective recomputed), so the store saves time and cannot change a verdict.
 
 Exit status: 0 at least one scene was compared and every criterion held; 1 a criterion
 failed; 2 bad input (flags, files, scenes: one line on stderr each) or nothing compared;
@@ -84,6 +89,7 @@ def _guard_plugin(label: str, solver: Callable) -> Callable:
             raise PluginError(f"solver plug-in {label!r} called sys.exit({exc.code!r}) instead of returning "
                               "(xi, residual): a bug in the plug-in") from None
 
+    guarded.warm_up = getattr(solver, "warm_up", True)
     return guarded
 
 
@@ -110,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", help="append one JSON Lines record per scene to this file, and write the "
                                    "summary to FILE.summary.json at the end")
     ap.add_argument("--solver", default="diffproj-polish",
-                    help="solver under test: diffproj-polish (default: ADMM then polish), diffproj (ADMM only), "
+                    help="solver under test: diffproj-polish (default: ADMM then polish, from many starts), "
+                         "diffproj-polish-local (ADMM then polish, each sample on its own), diffproj (ADMM only), "
                          "diffproj-solve, paper, or module:function (docs/solver-plugins.md)")
     ap.add_argument("--iterations", type=iterations_int, default=1000,
                     help="projection iterations, >= 1 (default 1000: the obstacle-free tolerance needs them)")
@@ -131,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--references", metavar="FILE",
                     help="keep the references in this JSON Lines file: reused when a later run meets the same "
                          "problem (resume, another solver), new ones appended")
+    ap.add_argument("--solve-references", action="store_true",
+                    help="solve every reference again instead of reusing the shipped ones of the built-in suite "
+                         "(reference/data/suite_references.jsonl; reused only where the judge accepts them)")
     return ap
 
 
@@ -191,7 +201,9 @@ def _run(args: argparse.Namespace) -> int:
 
     records: dict[str, dict] = {}
     tables = {"both": ("solver", "production"), "solver": ("solver",), "planner": ("production",)}[args.mode]
-    store = ReferenceStore(args.references)
+    from .scoring import SUITE_REFERENCES
+
+    store = ReferenceStore(args.references, seeds=() if args.solve_references else (SUITE_REFERENCES,))
     try:
         if writer:
             for name, msg in skipped:
@@ -214,7 +226,7 @@ def _run(args: argparse.Namespace) -> int:
         summary = summarise(records, skipped, dtype=args.dtype)
         nothing = summary["scenes_judged"] == 0
         summary.update(solver=label, iterations=args.iterations, dtype=args.dtype, mode=args.mode,
-                       references_reused=store.reused,
+                       references_reused=store.reused, references_rejected=store.rejected,
                        ipopt_max_iter=args.ipopt_max_iter, ipopt_max_wall_time_s=args.max_wall_time,
                        exit_status=1 if summary["failing"] else 2 if (skipped or nothing) else 0)
         if writer:

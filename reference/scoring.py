@@ -40,6 +40,11 @@ from verify import tolerances_reference as TOL
 #: version of the reference design (starts, settings, acceptance): part of every stored key
 REFERENCE_DESIGN = "multistart-1"
 SIBLING_DESIGN = "siblings-1"
+#: decimals (m, m/s, m/s^2 and coefficients) to which problem data are rounded in the keys
+KEY_DECIMALS = 6
+#: the built-in suite's references (python -m reference.compare --references this file
+#: regenerates missing ones; ``reference.store_suite`` rebuilds it from scratch)
+SUITE_REFERENCES = Path(__file__).parent / "data" / "suite_references.jsonl"
 
 
 def _rel(a, b) -> float:
@@ -80,14 +85,24 @@ class ReferenceStore:
     """References kept in a JSON Lines file (``--references FILE``): one line per problem,
     keyed by the problem's data (anchor, scene, limits, basis and behaviour configs, Ipopt
     limits) and REFERENCE_DESIGN, so a rerun (resumed, another solver, another table) reuses
-    what was solved and never mixes problems. Without a file the store lives in memory."""
+    what was solved and never mixes problems. Without a file the store lives in memory.
 
-    def __init__(self, path: str | Path | None = None):
+    ``seeds``: further files read but never written, e.g. ``SUITE_REFERENCES`` (the built-in
+    suite's references, shipped with the package so that the default run need not solve them
+    again). Wherever it comes from, a stored reference is used only if the independent judge
+    accepts its xi for the problem at hand (``reference_for``): a store can save time, never
+    change a verdict. Array data enter the key rounded to KEY_DECIMALS, so that last-bit
+    differences between machines (the anchors come from a float64 matmul) find the same key."""
+
+    def __init__(self, path: str | Path | None = None, seeds: tuple = ()):
         self.path = Path(path) if path else None
         self.entries: dict[str, dict] = {}
         self.reused = 0
-        if self.path and self.path.exists():
-            for line in self.path.read_text().splitlines():
+        self.rejected = 0
+        for source in (*seeds, self.path):
+            if source is None or not Path(source).exists():
+                continue
+            for line in Path(source).read_text().splitlines():
                 if line.strip():
                     try:
                         rec = json.loads(line)
@@ -96,31 +111,49 @@ class ReferenceStore:
                     self.entries[rec["key"]] = rec
 
     @staticmethod
+    def digest(h, arr) -> None:
+        """Feed ``arr`` to hash ``h`` rounded to KEY_DECIMALS (negative zero folded to zero)."""
+        a = np.round(np.asarray(arr, np.float64), KEY_DECIMALS) + 0.0
+        h.update(np.ascontiguousarray(a).tobytes())
+
+    @staticmethod
     def key(xi_star, scene, config, kind: str, limits: tuple) -> str:
         from diffproj.config import BasisConfig, BehaviourConfig
 
         h = hashlib.sha256()
-        h.update(np.ascontiguousarray(np.asarray(xi_star, np.float64)).tobytes())
+        ReferenceStore.digest(h, xi_star)
         mask = np.asarray(scene.mask, np.float64) > 0.5
         for arr in (scene.ego, scene.lanes, np.asarray(scene.obstacles, np.float64)[mask]):
-            h.update(np.ascontiguousarray(np.asarray(arr, np.float64)).tobytes())
+            ReferenceStore.digest(h, arr)
         text = repr((kind, REFERENCE_DESIGN, float(config.ellipse_a), float(config.ellipse_b), float(config.v_min),
                      float(config.v_max), float(config.a_max), BasisConfig(), BehaviourConfig(), limits))
         h.update(text.encode())
         return h.hexdigest()[:32]
 
-    def get(self, key: str):
-        from .multistart import Reference
+    def get(self, key: str, xi_star=None, scene=None, config=None):
+        """The stored reference of ``key``, or None. With the problem (``xi_star``, ``scene``,
+        ``config``) given, a solved reference is returned only if the judge accepts its xi
+        (``multistart.accept``) and its objective is 1/2 ||xi - xi*||^2 to 1e-9 relative;
+        otherwise it counts as ``rejected`` and None is returned (the caller solves again)."""
+        from .multistart import Reference, accept
 
         rec = self.entries.get(key)
         if rec is None:
             return None
-        self.reused += 1
         xi = None if rec["xi"] is None else np.asarray(rec["xi"], np.float64)
+        objective = float("nan") if rec["objective"] is None else float(rec["objective"])
+        if xi_star is not None and rec["status"] == "solved":
+            ok = xi is not None and accept(xi, scene, config)[0]
+            if ok:
+                own = 0.5 * float(np.sum((xi - np.asarray(xi_star, np.float64).reshape(-1)) ** 2))
+                ok = abs(own - objective) <= 1e-9 * max(1.0, abs(own))
+            if not ok:
+                self.rejected += 1
+                return None
+        self.reused += 1
         attempts = [{k: (float("nan") if v is None and k in ("objective", "violation", "time_s") else v)
                      for k, v in a.items()} for a in rec["attempts"]]
-        return Reference(rec["status"], xi, float("nan") if rec["objective"] is None else rec["objective"],
-                         rec["source"], attempts, rec["time_s"])
+        return Reference(rec["status"], xi, objective, rec["source"], attempts, rec["time_s"])
 
     def put(self, key: str, ref) -> None:
         rec = {"key": key, "status": ref.status, "objective": ref.objective if np.isfinite(ref.objective) else None,
@@ -152,7 +185,7 @@ def reference_for(xi_star, scene, config, *, obstacle_free: bool, store: Referen
 
     kind = "obstacle_free" if obstacle_free else "nonconvex"
     key = ReferenceStore.key(xi_star, scene, config, kind, (float(max_wall_time_s), int(max_iter)))
-    ref = store.get(key)
+    ref = store.get(key, xi_star, scene, config)
     if ref is None:
         solve = obstacle_free_reference if obstacle_free else nonconvex_reference
         ref = solve(xi_star, scene, config, max_wall_time_s=max_wall_time_s, max_iter=max_iter)
@@ -183,9 +216,9 @@ def scene_references(xi_stars, scene, config, *, obstacle_free: bool, store: Ref
         h.update(ReferenceStore.key(x, scene, config, "nonconvex", (float(max_wall_time_s), int(max_iter))).encode())
         for label, xi in siblings:
             h.update(label.encode())
-            h.update(np.ascontiguousarray(np.asarray(xi, np.float64)).tobytes())
+            ReferenceStore.digest(h, xi)
         key = h.hexdigest()[:32]
-        ref = store.get(key)
+        ref = store.get(key, x, scene, config)
         if ref is None:
             ref = sibling_reference(x, scene, config, base, siblings, max_wall_time_s=max_wall_time_s,
                                     max_iter=max_iter)
@@ -313,7 +346,8 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
     rec["jax_qp_time_s"] = (time.perf_counter() - t0) / p.shape[0]
 
     if "solver" in tables:
-        solver(xi_star, scene, iterations, config)  # warm-up: compilation is not timed
+        if getattr(solver, "warm_up", True):  # compilation is not timed
+            solver(xi_star, scene, iterations, config)
         t0 = time.perf_counter()
         xi_out, reported = solver(xi_star, scene, iterations, config)
         rec["jax_projection_time_s"] = (time.perf_counter() - t0) / p.shape[0]
@@ -619,6 +653,9 @@ def print_summary(summary: dict[str, Any], solver_label: str, dtype: str = "floa
     print(f"  obstacle samples with a reference: {r['with_reference']} of {r['obstacle_samples']} ({cov}); "
           f"obstacle-free: {r['obstacle_free_with_reference']} of {r['obstacle_free_samples']}")
     print(f"  no reference: {_names(r['no_reference'] + r['obstacle_free_no_reference'])}")
+    if "references_reused" in summary:
+        print(f"  stored references reused (judge-accepted): {summary['references_reused']}; "
+              f"rejected by the judge and solved again: {summary.get('references_rejected', 0)}")
     print(f"  best start: {r['sources']}; from a retry: {r['from_retry']}")
     print(f"  solve verdicts: {r['verdicts']}")
     print(_row("solves per sample", r["solves_per_sample"]))

@@ -123,16 +123,42 @@ def _diffproj_polish_fn(config, iterations: int):
     return jax.jit(run)
 
 
-def diffproj_polish_solver(xi_star, scene, iterations, config):
+def diffproj_polish_local_solver(xi_star, scene, iterations, config):
     """The batched projection (``iterations`` fixed ADMM iterations, as ``diffproj``) followed
     by ``ProjectionSolver.polish`` (``run_polished``): sequential convex steps with exact
     interior-point QPs from the ADMM iterates at ``POLISH_STARTS`` of the run, each ending at a
-    KKT point near its start; the best is kept. The default of ``reference.compare``."""
+    KKT point near its start; the best is kept. Each sample on its own."""
     import jax.numpy as jnp
 
     xi_star = jnp.asarray(xi_star)
     xi, res = _diffproj_polish_fn(config, int(iterations))(xi_star, scene.astype(xi_star.dtype))
     return np.asarray(xi), np.asarray(res)
+
+
+def diffproj_polish_solver(xi_star, scene, iterations, config):
+    """``diffproj.multistart.polish_batch``: ``diffproj-polish-local`` for every sample, then
+    each sample polished again from its siblings' answers and from a small plan grid (braking,
+    slowing, keeping speed; in lane and towards each lane centre), the best answer kept. The
+    default of ``reference.compare``."""
+    import jax.numpy as jnp
+
+    from diffproj.multistart import polish_batch
+
+    xi_star = jnp.asarray(xi_star)
+    out = polish_batch(_solver(config), xi_star, scene, iterations=int(iterations))
+    return np.asarray(out.xi), np.asarray(out.residual.total)
+
+
+# its stages compile once per batch shape and road (cached), and a call costs tens of seconds:
+# compare times its first call of each shape with the compilation in it rather than call it twice
+diffproj_polish_solver.warm_up = False
+
+
+@functools.lru_cache(maxsize=16)
+def _solver(config):
+    from diffproj.projection import ProjectionSolver
+
+    return ProjectionSolver(config)
 
 
 def paper_solver(xi_star, scene, iterations, config):
@@ -146,6 +172,7 @@ def paper_solver(xi_star, scene, iterations, config):
 #: name -> solver; adding a built-in plug-in is one line here
 SOLVERS: dict[str, Solver] = {
     "diffproj-polish": diffproj_polish_solver,
+    "diffproj-polish-local": diffproj_polish_local_solver,
     "diffproj": diffproj_solver,
     "diffproj-solve": diffproj_solve_solver,
     "paper": paper_solver,

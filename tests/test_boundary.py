@@ -284,8 +284,9 @@ def test_compare_bug_is_exit_3_not_skipped(tmp_path, capsys):
 
 def test_compare_ipopt_solving_nothing_fails(tmp_path, capsys):
     out_path = tmp_path / "c.jsonl"
+    # (the solver under test does not matter here: the ADMM alone, which compiles fastest)
     rc, out, err = _compare(["--scenes", _write(tmp_path, [GOOD]), "--iterations", "5", "--max-wall-time", "1e-6",
-                             "--json", str(out_path)], capsys)
+                             "--solver", "diffproj", "--json", str(out_path)], capsys)
     assert rc == 1
     assert "no reference for any of the 1 obstacle samples" in out
     text = summary_path(out_path).read_text()
@@ -296,7 +297,8 @@ def test_compare_ipopt_solving_nothing_fails(tmp_path, capsys):
 
 
 def test_compare_infeasible_start_is_listed_not_passed(tmp_path, capsys):
-    rc, out, err = _compare(["--scenes", _write(tmp_path, [ON_EGO]), "--iterations", "5"], capsys)
+    rc, out, err = _compare(["--scenes", _write(tmp_path, [ON_EGO]), "--iterations", "5", "--solver", "diffproj"],
+                            capsys)
     assert rc == 2 and "infeasible at t = 0" in out and "crash" in out and "all criteria met" not in out
     assert "nothing compared" in err
 

@@ -205,6 +205,53 @@ def test_reference_store_round_trip(tmp_path, x64):
     again = ReferenceStore(path).get(key)
     assert again.status == ref.status and again.objective == ref.objective
     np.testing.assert_array_equal(again.xi, ref.xi)
+    # last-bit differences of the anchor (another machine's matmul) find the same key
+    nudged = np.nextafter(xi_star, np.inf)
+    assert ReferenceStore.key(nudged, scene, CFG, "obstacle_free", (10.0, 3000)) == key
+
+
+def test_a_stored_reference_is_used_only_if_the_judge_accepts_it(tmp_path, x64):
+    """A store saves time and cannot change a verdict: a reference whose xi breaks a bound, or
+    whose objective is not 1/2 ||xi - xi*||^2, is rejected (and the caller solves again)."""
+    scene = make_scene(lanes=(-3.0, 3.0), ego=(12.0, 0.0, 0.0, 0.0))
+    xi_star = _anchors(scene, np.array([[20.0] * 4 + [0.0] * 4]))[0]
+    ref = obstacle_free_reference(xi_star, scene, CFG)
+    key = ReferenceStore.key(xi_star, scene, CFG, "obstacle_free", (10.0, 3000))
+    for tamper in ("xi", "objective"):
+        store = ReferenceStore(tmp_path / f"{tamper}.jsonl")
+        store.put(key, ref)
+        rec = store.entries[key]
+        if tamper == "xi":  # the lateral coefficients moved 5 m: off the road
+            rec["xi"] = [v + (5.0 if i >= len(rec["xi"]) // 2 else 0.0) for i, v in enumerate(rec["xi"])]
+        else:
+            rec["objective"] = 0.5 * rec["objective"]
+        assert store.get(key, xi_star, scene, CFG) is None
+        assert store.rejected == 1 and store.reused == 0
+    good = ReferenceStore()
+    good.put(key, ref)
+    assert good.get(key, xi_star, scene, CFG).objective == ref.objective and good.rejected == 0
+
+
+def test_shipped_suite_references_are_found_and_judge_accepted(x64):
+    """The built-in suite's anchors, made here as compare makes them, find their shipped
+    references (reference/data/suite_references.jsonl) by key, and the judge accepts every
+    one of them for its problem (``ReferenceStore.get`` with the problem: feasible, objective
+    1/2 ||xi - xi*||^2)."""
+    from reference.scoring import SUITE_REFERENCES, _behaviours_for
+
+    store = ReferenceStore(None, seeds=(SUITE_REFERENCES,))
+    limits = (float(TOL.IPOPT_MAX_WALL_TIME_S), int(TOL.IPOPT_MAX_ITER))
+    config = ProjectionConfig(iterations=1000)
+    found = 0
+    for spec in builtin_suite(samples_per_scene=4):
+        scene = spec.scene
+        kind = "nonconvex" if np.sum(scene.mask) > 0 else "obstacle_free"
+        for x in _anchors(scene, _behaviours_for(spec, 4, 0)):
+            key = ReferenceStore.key(x, scene, config, kind, limits)
+            if key in store.entries:
+                found += store.get(key, x, scene, config) is not None
+    assert store.rejected == 0
+    assert found >= 100, found  # the shipped file covers the first 26 scenes' obstacle samples (104)
 
 
 # ---------------------------------------------------------------- compare never trusts a solver's word
