@@ -129,7 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"Ipopt wall-clock limit per solve in s, > 0 (default {TOL.IPOPT_MAX_WALL_TIME_S:g})")
     ap.add_argument("--ipopt-max-iter", type=int_at_least(1), default=TOL.IPOPT_MAX_ITER,
                     help=f"Ipopt iteration limit per solve, >= 1 (default {TOL.IPOPT_MAX_ITER})")
-    ap.add_argument("--limit", type=int_at_least(1), default=None, help="only the first N scenes")
+    ap.add_argument("--limit", type=int_at_least(1), default=None, help="only the first N scenes (after --skip)")
+    ap.add_argument("--skip", type=int_at_least(0), default=0,
+                    help="leave out the first N scenes (with --limit, runs can split the suite between processes, "
+                         "each with its own --references file)")
     ap.add_argument("--seed", type=int_at_least(0), default=0)
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--mode", choices=("both", "solver", "planner"), default="both",
@@ -174,6 +177,7 @@ def _run(args: argparse.Namespace) -> int:
         specs, skipped = loaded.specs, list(loaded.errors)
     else:
         specs = builtin_suite(samples_per_scene=args.samples)
+    specs = specs[args.skip:]
     if args.limit is not None:
         specs = specs[: args.limit]
     for name, msg in skipped:

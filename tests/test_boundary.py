@@ -126,12 +126,17 @@ def test_empty_or_all_invalid_is_nothing_to_do(tmp_path, capsys):
     assert "skipped scene a" in err and "skipped scene b" in err
 
 
+def test_compare_skip_past_the_suite_is_nothing_to_compare(capsys):
+    rc, out, err = _compare(["--skip", "54"], capsys)
+    assert rc == 2 and "nothing to compare" in err and len(err.strip().splitlines()) == 1, err
+
+
 @pytest.mark.parametrize("argv, word", [
     (["--iterations", "-5"], "--iterations"), (["--iterations", "0"], "--iterations"),
     (["--samples", "0"], "--samples"), (["--samples", "-1"], "--samples"),
     (["--max-wall-time", "-1"], "--max-wall-time"), (["--max-wall-time", "0"], "--max-wall-time"),
     (["--max-wall-time", "nan"], "--max-wall-time"), (["--ipopt-max-iter", "0"], "--ipopt-max-iter"),
-    (["--limit", "0"], "--limit"),
+    (["--limit", "0"], "--limit"), (["--skip", "-1"], "--skip"),
 ])
 def test_compare_flag_ranges(capsys, argv, word):
     with pytest.raises(SystemExit) as exc:

@@ -39,6 +39,7 @@ def _sorted(records):
     return sorted(without_timing(records), key=lambda r: (r["planner"], r["seed"]))
 
 
+@pytest.mark.slow  # 48 s on the 2-core VM; Ray against a local run is in the default run through collect
 def test_ray_local_gives_the_records_of_a_local_run(ray_local, tmp_path):
     settings = BenchSettings(preset=TINY)
     jobs = jobs_for(["grid", "mppi"], [4], [2.0], 2, 7)

@@ -42,7 +42,8 @@ def _anchor(scene, rng):
     return BehaviouralQP().solve(jnp.asarray(p), jnp.asarray(scene.ego))
 
 
-@pytest.mark.parametrize("scene_index", [0, 1])
+# scene 0 (56 s on the 2-core VM) runs with -m slow; scene 1 (27 s) in the default run
+@pytest.mark.parametrize("scene_index", [pytest.param(0, marks=pytest.mark.slow), 1])
 def test_implicit_gradient_matches_finite_differences(x64, scene_index):
     """Directional derivatives of w . xi(xi*) for random w and directions. The finite
     differences re-polish from the base solution, so they see the same KKT point."""
@@ -83,6 +84,7 @@ def test_implicit_gradient_is_a_projection_onto_the_active_tangent_space(x64):
     assert np.sum(eig > 1e-6) < xs.shape[0]  # some directions are pinned
 
 
+@pytest.mark.slow  # 39 s on the 2-core VM; the composition with jit/vmap/grad is also in test_transforms
 def test_implicit_gradient_vmaps(x64):
     scene = SCENES[1]
     rng = np.random.default_rng(7)

@@ -89,8 +89,10 @@ def _batch(dataset, n=4):
     return {k: jnp.asarray(v[:n]) for k, v in data.items() if k not in ("seed", "step")}
 
 
-@pytest.mark.parametrize("kind", ["cvae", "mlp"])
-@pytest.mark.parametrize("projection", [True, False])
+# the CVAE through the projection (52 s on the 2-core VM) runs with -m slow; the MLP through the
+# projection and both without it in the default run
+@pytest.mark.parametrize("kind,projection", [pytest.param("cvae", True, marks=pytest.mark.slow), ("cvae", False),
+                                             ("mlp", True), ("mlp", False)])
 def test_one_step_lowers_the_loss_and_gradients_flow_through_the_projection(dataset, kind, projection):
     cfg = TrainConfig(kind=kind, projection=projection, learning_rate=3e-3, **SMALL_MODEL)
     planner = Planner(_pconf())

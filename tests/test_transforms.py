@@ -25,7 +25,8 @@ def _loss(solver, scene):
     return loss
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
+# float64 (26 s on the 2-core VM) runs with -m slow; float32 in the default run
+@pytest.mark.parametrize("dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)])
 def test_dtype_preserved(dtype, easy_scene):
     with jax.enable_x64(dtype == "float64"):
         p = jnp.asarray(P, dtype)
