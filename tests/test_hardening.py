@@ -98,7 +98,7 @@ def test_a_second_bench_into_a_locked_directory_exits_2_naming_the_holder(tmp_pa
 
 
 def test_two_bench_processes_cannot_share_a_directory(tmp_path):
-    """The issue's case: two `diffproj bench` into one --out at once. The first holds the lock
+    """Two `diffproj bench` into one --out at once. The first holds the lock
     (here this test process); the second, a real process, exits 2 and names the first."""
     out = tmp_path / "run"
     out.mkdir()
@@ -148,7 +148,7 @@ def test_records_of_other_settings_or_without_run_json_are_refused(tmp_path):
     jobs = jobs_for(["grid"], [4], [1.5], 2, 0)
     run_bench(jobs, settings, tmp_path, progress=False, executor=_fake_executor)
     assert json.loads((tmp_path / "run.json").read_text())["seeds"] == [0, 1]
-    # the issue's case: run.json deleted, then a resume at other iterations
+    # run.json deleted, then a resume at other iterations
     (tmp_path / "run.json").unlink()
     with pytest.raises(RunDirectoryError, match=r"holds 2 record\(s\) but .*run.json is missing"):
         run_bench(jobs, other, tmp_path, progress=False, executor=_fake_executor)
@@ -253,7 +253,7 @@ def test_collect_resume_names_a_damaged_shard_and_collects_it_again(two_shards, 
     data = _copy(two_shards, tmp_path / "data")
     before = {s["file"]: s["sha256"] for s in read_manifest(data)["shards"]}
     first, second = sorted(before)
-    if damage == "truncate":  # the issue's case: truncate -s 100
+    if damage == "truncate":  # as by truncate -s 100
         os.truncate(data / first, 100)
     elif damage == "foreign":
         (data / first).write_bytes((data / second).read_bytes())

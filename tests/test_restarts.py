@@ -36,7 +36,7 @@ def with_restarts():
     return _planner_mode(RestartConfig())
 
 
-def test_planner_mode_share_meets_the_issue_goal(with_restarts):
+def test_planner_mode_share_meets_its_goal(with_restarts):
     res, _, restarted = with_restarts
     assert np.mean(res <= 1e-2) >= PLANNER_MODE_GOAL  # measured 68.1 %
     assert restarted.sum() > 0
