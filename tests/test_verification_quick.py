@@ -251,7 +251,9 @@ def test_shipped_suite_references_are_found_and_judge_accepted(x64):
             if key in store.entries:
                 found += store.get(key, x, scene, config) is not None
     assert store.rejected == 0
-    assert found >= 100, found  # the shipped file covers the first 26 scenes' obstacle samples (104)
+    # the shipped file holds the first-pass references of 213 of the suite's 216 problems (measured);
+    # the margin of 8 allows for keys that round differently on another machine
+    assert found >= 205, found
 
 
 # ---------------------------------------------------------------- compare never trusts a solver's word
