@@ -74,4 +74,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from diffproj import configure_cpu
+
+    configure_cpu()  # before the first JAX computation
     sys.exit(main())

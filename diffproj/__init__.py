@@ -1,12 +1,9 @@
 """diffproj: learned behavioural inputs through a batched, differentiable projection."""
 
-from ._xla import apply_cpu_flags as _apply_cpu_flags
-
-_apply_cpu_flags()
-
+from ._xla import configure_cpu
 from .behaviour import constant_behaviour, default_grid
 from .config import (BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig,
-                     SelectionConfig, VehicleConfig)
+                     SelectionConfig)
 from .feasibility import InfeasibleSceneError, check_feasible, infeasibility_reasons
 from .planner import Planner, PlanResult, positions
 from .projection import ProjectionSolver, ProjectionState, Residuals, project_batch
@@ -15,8 +12,9 @@ from .scene import Scene, SceneError, make_scene
 from .scene_json import SceneSpec, load_scenes
 
 __all__ = [
+    "configure_cpu",
     "BasisConfig", "BehaviourConfig", "PlannerConfig", "ProjectionConfig", "SelectionConfig",
-    "VehicleConfig", "Planner", "PlanResult", "ProjectionSolver", "ProjectionState", "Residuals",
+    "Planner", "PlanResult", "ProjectionSolver", "ProjectionState", "Residuals",
     "project_batch", "BehaviouralQP", "Scene", "SceneError", "SceneSpec", "load_scenes",
     "make_scene", "default_grid", "constant_behaviour", "InfeasibleSceneError", "check_feasible",
     "infeasibility_reasons", "positions",

@@ -1,4 +1,4 @@
-"""XLA CPU settings that make the projection faster, applied before JAX starts its backend.
+"""XLA CPU settings that make the projection faster, asked for before JAX starts its backend.
 
 Measured on the 2-core development machine (batch 1000, 50 iterations, float32): the
 XNNPACK/YNNPACK fusions that jaxlib 0.10 enables by default took 615 ms wall (848 ms CPU
@@ -31,8 +31,13 @@ CPU_FLAGS = ("--xla_cpu_use_xnnpack=false", "--xla_cpu_experimental_ynn_fusion_t
              "--xla_cpu_prefer_vector_width=512")
 
 
-def cpu_device_count() -> int:
-    """Host CPU devices to ask XLA for: ``DIFFPROJ_CPU_DEVICES`` if set, else the usable cores."""
+def cpu_device_count(devices: int | None = None) -> int:
+    """Host CPU devices to ask XLA for: ``devices`` if given, else ``DIFFPROJ_CPU_DEVICES`` if
+    set, else the usable cores."""
+    if devices is not None:
+        if not isinstance(devices, int) or isinstance(devices, bool) or devices < 1:
+            raise ValueError(f"devices must be a positive integer, got {devices!r}")
+        return devices
     override = os.environ.get("DIFFPROJ_CPU_DEVICES", "").strip()
     if override:
         try:
@@ -48,15 +53,19 @@ def cpu_device_count() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def cpu_flags() -> tuple[str, ...]:
-    """``CPU_FLAGS`` plus the host device count."""
-    return (*CPU_FLAGS, f"--xla_force_host_platform_device_count={cpu_device_count()}")
+def cpu_flags(devices: int | None = None) -> tuple[str, ...]:
+    """``CPU_FLAGS`` plus the host device count (``cpu_device_count(devices)``)."""
+    return (*CPU_FLAGS, f"--xla_force_host_platform_device_count={cpu_device_count(devices)}")
 
 
-def apply_cpu_flags() -> bool:
-    """Append ``cpu_flags()`` to XLA_FLAGS if that can still take effect; True if applied.
+def configure_cpu(devices: int | None = None) -> bool:
+    """Append ``cpu_flags(devices)`` to XLA_FLAGS if that can still take effect; True if applied.
 
-    A flag already in XLA_FLAGS (by name) is left as the user set it."""
+    Nothing is changed at ``import diffproj``: the command-line tools, the benchmarks and the
+    tests call this first thing; a library user who wants the split and the faster CPU
+    settings calls ``diffproj.configure_cpu()`` before the first JAX computation (or sets
+    XLA_FLAGS by hand). A flag already in XLA_FLAGS (by name) is left as the user set it;
+    ``DIFFPROJ_KEEP_XLA_FLAGS=1`` turns the call into a no-op."""
     if os.environ.get("DIFFPROJ_KEEP_XLA_FLAGS"):
         return False
     try:
@@ -66,8 +75,9 @@ def apply_cpu_flags() -> bool:
         return False
     if not jaxlib.__version__.startswith("0.10.") or xla_bridge.backends_are_initialized():
         return False
+    flags = cpu_flags(devices)
     current = os.environ.get("XLA_FLAGS", "")
-    missing = [f for f in cpu_flags() if f.split("=")[0] not in current]
+    missing = [f for f in flags if f.split("=")[0] not in current]
     if missing:
         os.environ["XLA_FLAGS"] = " ".join([current, *missing]).strip()
     return True

@@ -14,6 +14,7 @@ import time
 import types
 from typing import Any, Sequence
 
+from ._xla import configure_cpu
 from .argtypes import (MEMORY_CAP_BYTES, batch_int, episodes_int, iterations_int, memory_problem,
                        positive_int as _positive_int, projection_memory_bytes, retries_int, seed_problem, steps_int)
 
@@ -623,6 +624,7 @@ def _seed(text: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    configure_cpu()  # the XLA settings and host-device split, before the first computation
     args = build_parser().parse_args(argv)
     return int(args.func(args))
 

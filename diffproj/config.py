@@ -288,21 +288,6 @@ class RestartConfig(ConfigMixin):
 
 
 @dataclass(frozen=True)
-class VehicleConfig(ConfigMixin):
-    """Ego vehicle parameters used to turn a trajectory into controls."""
-
-    wheelbase: float = unit_field(5.0, "m", "length used in the kinematic bicycle model")
-    steer_max: float = unit_field(0.6, "rad", "steering angle limit")
-    min_speed_for_curvature: float = unit_field(0.1, "m/s", "below this, curvature is taken as 0")
-
-    def __post_init__(self) -> None:
-        cls = type(self)
-        for name in ("wheelbase", "steer_max", "min_speed_for_curvature"):
-            require_finite(cls, name, getattr(self, name))
-            require(getattr(self, name) > 0, cls, name, f"must be > 0, got {getattr(self, name)!r}")
-
-
-@dataclass(frozen=True)
 class PlannerConfig(ConfigMixin):
     """Everything one planning step needs; nested configs are validated on their own."""
 
@@ -310,14 +295,13 @@ class PlannerConfig(ConfigMixin):
     behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
-    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     restart: RestartConfig = field(default_factory=RestartConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
         for name, kind in (("basis", BasisConfig), ("behaviour", BehaviourConfig),
                            ("projection", ProjectionConfig), ("selection", SelectionConfig),
-                           ("vehicle", VehicleConfig), ("restart", RestartConfig), ("safety", SafetyConfig)):
+                           ("restart", RestartConfig), ("safety", SafetyConfig)):
             require(isinstance(getattr(self, name), kind), type(self), name,
                      f"must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         require(self.basis.num_samples >= self.behaviour.num_segments, type(self), "behaviour",
@@ -327,7 +311,7 @@ class PlannerConfig(ConfigMixin):
     def from_dict(cls, values: Mapping[str, Any]) -> "PlannerConfig":
         parts = {"basis": BasisConfig, "behaviour": BehaviourConfig,
                  "projection": ProjectionConfig, "selection": SelectionConfig,
-                 "vehicle": VehicleConfig, "restart": RestartConfig, "safety": SafetyConfig}
+                 "restart": RestartConfig, "safety": SafetyConfig}
         unknown = sorted(set(values) - set(parts))
         if unknown:
             raise ValueError(f"PlannerConfig: unknown config key(s) {unknown}; "

@@ -500,4 +500,7 @@ def main(argv=None, *, description: str | None = None, draw=None) -> int:
 
 
 if __name__ == "__main__":
+    from diffproj import configure_cpu
+
+    configure_cpu()  # before the first JAX computation
     sys.exit(main())

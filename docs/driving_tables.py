@@ -276,4 +276,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from diffproj import configure_cpu
+
+    configure_cpu()  # before the first JAX computation
     main()

@@ -258,6 +258,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
+    from diffproj import configure_cpu
+
+    configure_cpu()  # before the first JAX computation
     from diffproj.io import ResultsWriteError
 
     from .solvers import SolverSpecError

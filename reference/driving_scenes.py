@@ -64,6 +64,9 @@ def obstacle_free_scenes(lanes: int, count: int, rng: np.random.Generator) -> li
 
 
 def main(argv=None) -> int:
+    from diffproj import configure_cpu
+
+    configure_cpu()  # before the first JAX computation
     ap = argparse.ArgumentParser(prog="python -m reference.driving_scenes", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="scene file to write (docs/scene-format.md)")
     ap.add_argument("--episodes", type=int, default=4, help="episodes per road and density (default 4)")

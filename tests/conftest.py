@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import os
 
+import diffproj
 from hypothesis import HealthCheck, settings
+
+diffproj.configure_cpu()  # the CLI's XLA settings and host-device split, before any computation
 
 _COMMON = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True, **_COMMON)

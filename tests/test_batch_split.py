@@ -110,7 +110,8 @@ def test_device_count_override(monkeypatch):
 def test_three_devices_in_a_fresh_process():
     """Independent of this machine's cores: three host devices, a batch of 7 (padded to 9)."""
     code = (
-        "import jax, jax.numpy as jnp, numpy as np, diffproj\n"
+        "import diffproj; diffproj.configure_cpu()\n"
+        "import jax, jax.numpy as jnp, numpy as np\n"
         "from diffproj.config import ProjectionConfig\n"
         "from diffproj.projection import ProjectionSolver, project_batch, _host_shards\n"
         "from diffproj.tolerances import tolerances_for\n"

@@ -8,7 +8,6 @@ import pytest
 from diffproj.behaviour import default_grid
 from diffproj.cli import main
 from diffproj.config import PlannerConfig, ProjectionConfig, SelectionConfig
-from diffproj.controls import controls_from_trajectory
 from diffproj.feasibility import InfeasibleSceneError
 from diffproj.planner import Planner
 from diffproj.scene import make_scene
@@ -56,29 +55,6 @@ def test_meta_cost_rule_breaks_ties_among_feasible_samples_by_meta_cost():
     strict = select(jnp.asarray(xi), jnp.asarray(residual), jnp.asarray(20.0),
                     SelectionConfig(rule="meta-cost", top_k=2, feasible_residual=0.0))
     assert int(strict.index) == 1
-
-
-def test_controls_of_straight_and_turning_paths(x64):
-    from diffproj.basis import make_basis
-
-    n = 11
-    T = make_basis().horizon
-    s = np.arange(n) / (n - 1)
-    straight = np.concatenate([10.0 * T * s, np.zeros(n)])
-    c = controls_from_trajectory(jnp.asarray(straight))
-    np.testing.assert_allclose(c.speed, 10.0, atol=1e-9)
-    np.testing.assert_allclose(c.steering, 0.0, atol=1e-12)
-    np.testing.assert_allclose(c.acceleration, 0.0, atol=1e-9)
-    # x = v t, y = k t^2 / 2: curvature at t = 0 is k / v^2
-    k = 0.4
-    y = np.linalg.lstsq(make_basis().W, 0.5 * k * make_basis().t ** 2, rcond=None)[0]
-    curved = np.concatenate([10.0 * T * s, y])
-    c = controls_from_trajectory(jnp.asarray(curved), times=np.array([0.0]))
-    assert float(c.curvature[0]) == pytest.approx(k / 100.0, rel=1e-6)
-    assert float(c.steering[0]) == pytest.approx(np.arctan(k / 100.0 * 5.0), rel=1e-6)
-    # standing still: no NaN
-    still = controls_from_trajectory(jnp.zeros(22))
-    assert np.all(np.isfinite(np.asarray(still.steering))) and np.all(np.asarray(still.speed) == 0)
 
 
 def test_plan_end_to_end(easy_scene):

@@ -55,6 +55,9 @@ def idle_episode(sim: SimConfig, seed: int) -> dict[str, Any]:
 
 
 def main(argv=None) -> int:
+    from diffproj._xla import configure_cpu
+
+    configure_cpu()  # before the first JAX computation
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--density", type=float, default=3.0)
     p.add_argument("--lanes", type=int, default=4)
