@@ -288,6 +288,18 @@ class RestartConfig(ConfigMixin):
 
 
 @dataclass(frozen=True)
+class VehicleConfig(ConfigMixin):
+    """Ego vehicle limits of the driving stack's controller (diffproj/sim/control.py)."""
+
+    steer_max: float = unit_field(0.6, "rad", "steering angle limit of the commands sent to highway-env")
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        require_finite(cls, "steer_max", self.steer_max)
+        require(self.steer_max > 0, cls, "steer_max", f"must be > 0, got {self.steer_max!r}")
+
+
+@dataclass(frozen=True)
 class PlannerConfig(ConfigMixin):
     """Everything one planning step needs; nested configs are validated on their own."""
 
@@ -295,13 +307,14 @@ class PlannerConfig(ConfigMixin):
     behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     restart: RestartConfig = field(default_factory=RestartConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
         for name, kind in (("basis", BasisConfig), ("behaviour", BehaviourConfig),
                            ("projection", ProjectionConfig), ("selection", SelectionConfig),
-                           ("restart", RestartConfig), ("safety", SafetyConfig)):
+                           ("vehicle", VehicleConfig), ("restart", RestartConfig), ("safety", SafetyConfig)):
             require(isinstance(getattr(self, name), kind), type(self), name,
                      f"must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         require(self.basis.num_samples >= self.behaviour.num_segments, type(self), "behaviour",
@@ -311,7 +324,7 @@ class PlannerConfig(ConfigMixin):
     def from_dict(cls, values: Mapping[str, Any]) -> "PlannerConfig":
         parts = {"basis": BasisConfig, "behaviour": BehaviourConfig,
                  "projection": ProjectionConfig, "selection": SelectionConfig,
-                 "restart": RestartConfig, "safety": SafetyConfig}
+                 "vehicle": VehicleConfig, "restart": RestartConfig, "safety": SafetyConfig}
         unknown = sorted(set(values) - set(parts))
         if unknown:
             raise ValueError(f"PlannerConfig: unknown config key(s) {unknown}; "

@@ -23,8 +23,11 @@ from pathlib import Path
 import numpy as np
 
 
-def driving_snapshots(lanes: int, density: float, seed: int, every: int) -> list:
-    """SceneSpecs of one IDM episode, every ``every``-th planning step from step ``every``."""
+def driving_snapshots(lanes: int, density: float, seed: int, every: int) -> tuple[list, list[str]]:
+    """SceneSpecs of one IDM episode, every ``every``-th planning step from step ``every``, and
+    the names of the snapshots left out because the ego's speed was negative there
+    (highway-env's IDM can roll back a few cm/s when it stops; the scene format wants
+    vx >= 0)."""
     from diffproj.config import PlannerConfig
     from diffproj.planners import make_planner
     from diffproj.scene_json import SceneSpec
@@ -34,17 +37,20 @@ def driving_snapshots(lanes: int, density: float, seed: int, every: int) -> list
     sim = get_preset("cpu").sim.replace(lanes=int(lanes), vehicles_density=float(density))
     config = PlannerConfig(projection=projection_for(sim))
     planner = make_planner("idm", config, 1)
-    specs = []
+    specs, backwards = [], []
 
     def on_step(env, observed, plan, command):
         on_step.k += 1
         if on_step.k % every == 0:
             name = f"drive-{lanes}l-d{density:g}-s{seed}-k{on_step.k}"
-            specs.append(SceneSpec(name=name, scene=observed.scene, behaviour=None, v_des_given=True))
+            if float(np.asarray(observed.scene.ego)[0]) < 0.0:
+                backwards.append(name)
+            else:
+                specs.append(SceneSpec(name=name, scene=observed.scene, behaviour=None, v_des_given=True))
 
     on_step.k = 0
     run_episode(planner, sim, int(seed), on_step=on_step)
-    return specs
+    return specs, backwards
 
 
 def obstacle_free_scenes(lanes: int, count: int, rng: np.random.Generator) -> list:
@@ -80,14 +86,18 @@ def main(argv=None) -> int:
         ap.error("--episodes and --every must be >= 1, --obstacle-free >= 0")
     from diffproj.scene_json import dump_scenes
 
-    specs = []
+    specs, backwards = [], []
     for lanes in args.lanes:
         for density in args.density:
             for e in range(args.episodes):
-                specs += driving_snapshots(lanes, density, args.seed + e, args.every)
+                got, left_out = driving_snapshots(lanes, density, args.seed + e, args.every)
+                specs += got
+                backwards += left_out
         specs += obstacle_free_scenes(lanes, args.obstacle_free, np.random.default_rng(args.seed + 1000 * lanes))
     Path(args.out).write_text(json.dumps(dump_scenes(specs), indent=1))
     print(f"{len(specs)} scenes written to {args.out}")
+    if backwards:
+        print(f"{len(backwards)} snapshots left out, the ego's speed negative there: {', '.join(backwards)}")
     return 0
 
 
