@@ -1,19 +1,17 @@
 """The solver's suite criteria, judged against stored references (fast: JAX only, no Ipopt).
 
-docs/figures/compare_full.jsonl holds, per built-in suite sample, the reference objective a
-``python -m reference.compare`` run found (its command is in docs/convergence.md). The file
-in the repository was written before the independent references of reference/multistart.py:
-its obstacle references are the lower of Ipopt's cold start at xi* and its warm start at the
-answer of the run that wrote it, on 139 of the 192 obstacle samples (Ipopt solved neither on
-the other 53); the obstacle-free ones are the SOCP optimum, on all 24.
-``test_stored_references_are_independent`` is a strict xfail on that file: it fails once a
-file of the independent design is in place, and then the levels below are measured anew.
+docs/figures/compare_full.jsonl holds, per built-in suite sample, the independent reference
+of the README's first command (``python -m reference.compare`` on its defaults, command in
+docs/convergence.md): Ipopt from starts built from the problem alone (reference/multistart.py),
+on 188 of the 192 obstacle samples, and the SOCP optimum on the 24 obstacle-free ones.
 
 Here only the JAX side is re-run, at the defaults (1000 iterations, float64), for the ADMM
-iterations alone and for compare's default solver (the same iterations, then
-``ProjectionSolver.polish`` from several of their iterates: ``run_polished``), and judged by
-verify/judge.py, never by the solver's own residual. Floors are counts: the level reached
-minus MARGIN samples (a regression breaks them); goals that are not met stay strict xfails.
+iterations alone and for the per-sample polish (``run_polished``, compare's
+``--solver diffproj-polish-local``), and judged by verify/judge.py, never by the solver's own
+residual. compare's default solver (the multistart polish, about 40 min over the suite) is
+judged by compare itself and, on two scenes, by tests/test_multistart.py. Floors are counts:
+the level reached minus MARGIN samples (a regression breaks them); goals that are not met
+stay strict xfails.
 """
 
 import numpy as np
@@ -25,16 +23,15 @@ from reference.suite_scores import load_stored, project_suite, scores
 
 # The stored file: obstacle samples with a reference, and obstacle-free samples with the
 # SOCP optimum (a file: exact counts, no margin).
-STORED_OBSTACLE_REFERENCES = 139
+STORED_OBSTACLE_REFERENCES = 188
 STORED_OBSTACLE_SAMPLES = 192
 STORED_OBSTACLE_FREE = 24
-# Levels measured on the 2-core AMD EPYC VM against the stored file, as counts of the 139
+# Levels measured on the 2-core AMD EPYC VM against the stored file, as counts of the 188
 # obstacle samples with a reference (converged: judged feasible, float64 bounds; headline:
 # converged and within IPOPT_OBJECTIVE_RATIO of the reference) and of the 24 obstacle-free
-# samples meeting the SOCP criteria. The solver's own residual gave the same counts (131, 84,
-# 22 of 24).
-POLISHED = {"headline": 131, "converged": 135, "obstacle_free": 24}  # run_polished
-ADMM = {"headline": 84, "converged": 107, "obstacle_free": 22}  # the ADMM iterations alone
+# samples meeting the SOCP criteria.
+POLISHED = {"headline": 117, "converged": 135, "obstacle_free": 24}  # run_polished (62.2 %)
+ADMM = {"headline": 84, "converged": 107, "obstacle_free": 22}  # the ADMM iterations alone (44.7 %)
 # MARGIN: this score (one vmapped batch of all 216 samples) and compare's (a batch of 4 per
 # scene) round the ADMM's last bits differently, and so do CPUs with and without AVX-512; the
 # polish from the final iterate alone moved by one sample (4-lane-dense-04 #3) with the last
@@ -74,10 +71,6 @@ def test_stored_references_cover_what_they_covered(suite):
     assert int(np.sum(np.isfinite(suite.socp[suite.obstacle_free]))) == STORED_OBSTACLE_FREE
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="docs/figures/compare_full.jsonl predates the independent references: 139 of 192 "
-                          "obstacle samples (72 %) have a reference, partly from Ipopt warm-started at the "
-                          "answer judged")
 def test_stored_references_are_independent(suite):
     assert suite.independent
     assert _obstacle_references(suite) >= TOL.REFERENCE_COVERAGE * STORED_OBSTACLE_SAMPLES
@@ -85,13 +78,20 @@ def test_stored_references_are_independent(suite):
 
 @pytest.mark.slow  # the polish of all 216 samples: about 3 min on 2 cores; test_polish checks it on one case per scene
 def test_polished_suite_levels_reached(polished_scores):
-    """compare's default solver: floors at the levels reached, and the goals (90 % headline,
-    every obstacle-free sample) against the stored references."""
+    """The per-sample polish: floors at the levels reached against the independent
+    references, and every obstacle-free sample at the SOCP optimum."""
     assert polished_scores["obstacle_samples_with_reference"] >= STORED_OBSTACLE_REFERENCES
     assert polished_scores["headline"] >= POLISHED["headline"] - MARGIN
     assert polished_scores["converged"] >= POLISHED["converged"] - MARGIN
-    assert polished_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION  # 131 of 139: 10 samples of room
     assert polished_scores["obstacle_free_passing"] >= POLISHED["obstacle_free"]  # all of them: no margin
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="the per-sample polish reaches 117 of 188 (62.2 %): it keeps the side of each car its "
+                          "ADMM path ends on; compare's default solver, the multistart polish, reaches 183")
+def test_polished_suite_headline_goal(polished_scores):
+    assert polished_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
 
 
 def test_suite_levels_reached(admm_scores):
@@ -104,7 +104,7 @@ def test_suite_levels_reached(admm_scores):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="the ADMM iterations alone reach 84 of 139 (60 %), far from 90 %")
+                   reason="the ADMM iterations alone reach 84 of 188 (44.7 %), far from 90 %")
 def test_suite_headline_goal(admm_scores):
     assert admm_scores["headline_fraction"] >= TOL.IPOPT_PASS_FRACTION
 
