@@ -3,7 +3,7 @@
     python benchmarks/polish_starts.py [--cuts 100,250,500,750,1000] [--out benchmarks/results/polish_starts.json]
 
 One float64 run of 1000 iterations (one penalty ramp) on the built-in suite, stopped at each
-cut; ``ProjectionSolver.polish`` from each stopped iterate; then, for every subset of cuts, the
+cut; ``diffproj.projection.polish.polish`` from each stopped iterate; then, for every subset of cuts, the
 best polished answer per sample (``projection.best_start``) judged against the stored Ipopt
 references of docs/figures/compare_full.jsonl. About 5 minutes on 2 cores (no Ipopt runs).
 """
@@ -36,6 +36,7 @@ def main(argv=None) -> int:
     from diffproj.config import ProjectionConfig
     from diffproj.io import atomic_write_json
     from diffproj.projection import ProjectionSolver, best_start
+    from diffproj.projection.polish import polish as polish_one
     from diffproj.tolerances import tolerances_for
     from reference.suite_scores import load_stored, scores, suite_inputs
 
@@ -45,7 +46,7 @@ def main(argv=None) -> int:
         solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations))
         xs, scenes = suite_inputs(suite)
         state = jax.vmap(solver.init)(xs, scenes)
-        polish = jax.jit(jax.vmap(solver.polish))
+        polish = jax.jit(jax.vmap(lambda x, s, a: polish_one(solver, x, s, a)))
         done, polished = 0, {}
         for cut in cuts:
             out = jax.jit(jax.vmap(lambda x, s, q, n=cut - done: solver.run(x, s, iterations=n, state=q)))(

@@ -142,16 +142,17 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _polish_choice(planner, scene, out, idx: int, dtype) -> dict[str, Any]:
-    """``ProjectionSolver.polish`` of the chosen sample: its residual, objective and
+    """``projection.polish.polish`` of the chosen sample: its residual, objective and
     coefficients, for ``diffproj plan --polish``."""
     import jax.numpy as jnp
     import numpy as np
 
     xi_star = jnp.asarray(np.asarray(out.xi_star)[idx], dtype)
     xi = jnp.asarray(np.asarray(out.xi)[idx], dtype)
+    from .projection.polish import polish
     from .tolerances import tolerances_for
 
-    res = planner.solver.polish(xi_star, scene.astype(dtype), xi)
+    res = polish(planner.solver, xi_star, scene.astype(dtype), xi)
     before = 0.5 * float(np.sum((np.asarray(xi, np.float64) - np.asarray(xi_star, np.float64)) ** 2))
     feasible = float(res.residual.total) <= tolerances_for(dtype).projection_residual
     return {"refined": bool(res.polished), "feasible": feasible, "objective": float(res.objective),
@@ -536,7 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="exit 1 when a scene is infeasible at t = 0 (default: plan it, report it, exit 0)")
     plan.add_argument("--polish", action="store_true",
                       help="refine the chosen trajectory to a KKT point of the projection "
-                           "(ProjectionSolver.polish; most accurate with --dtype float64)")
+                           "(diffproj.projection.polish.polish; most accurate with --dtype float64)")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.set_defaults(func=_plan_command)
 

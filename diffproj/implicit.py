@@ -1,7 +1,7 @@
 """Implicit differentiation of the projection at its KKT point.
 
 ``project_implicit(solver, xi_star, scene)`` returns the polished projection xi (2n,) of an
-anchor xi* (2n,): ``iterations`` ADMM iterations, then ``ProjectionSolver.polish``. Its
+anchor xi* (2n,): ``iterations`` ADMM iterations, then ``diffproj.projection.polish.polish``. Its
 reverse-mode derivative with respect to xi* is not unrolled through the iterations; it
 is the derivative of the solution map at the KKT point, from the implicit function
 theorem:
@@ -41,6 +41,8 @@ import jax.numpy as jnp
 
 from .constraints import safe_inverse_norm
 from .projection import ProjectionSolver
+from .projection.polish import polish
+from .projection.problem import constraint_functions, null_space_frame
 from .scene import Scene
 
 #: a row is active when its multiplier exceeds this times max(1, max multiplier)
@@ -57,7 +59,7 @@ def rank_tolerance(dtype) -> float:
 
 def _solution(solver: ProjectionSolver, xi_star, scene: Scene, iterations: int | None):
     admm = solver.run(xi_star, scene, iterations=iterations).xi
-    return solver.polish(xi_star, scene, admm, return_multipliers=True)
+    return polish(solver, xi_star, scene, admm, return_multipliers=True)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 3))
@@ -84,12 +86,12 @@ project_implicit.defvjp(_forward, _backward)
 def solution_jacobian(solver: ProjectionSolver, xi, xi_star, scene: Scene, multipliers):
     """d xi / d xi* (2n, 2n) at the KKT point xi with the polish's row multipliers (m,)."""
     dtype = xi.dtype
-    basis = solver.null_space_frame(xi_star, scene)
+    basis = null_space_frame(solver, xi_star, scene)
     N, xp = basis  # (2n, r), (2n,)
     z = N.T @ (xi - xp)
 
     def constraint_values(zz):
-        return solver.constraint_functions(xp + N @ zz, scene, at=xi)
+        return constraint_functions(solver, xp + N @ zz, scene, at=xi)
 
     slack = jnp.maximum(-constraint_values(z), 0.0)
     large = multipliers > ACTIVE_MULTIPLIER * jnp.maximum(1.0, jnp.max(multipliers))

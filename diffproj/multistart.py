@@ -1,6 +1,6 @@
 """The exact projection of a batch from many starts: ``polish_batch``.
 
-``ProjectionSolver.run_polished`` ends each sample at a KKT point near its own ADMM path.
+``diffproj.projection.polish.run_polished`` ends each sample at a KKT point near its own ADMM path.
 When the anchor xi* drives through a car, that path can end at a stationary point that is
 still inside the car's ellipse, or on the worse side of it: a local method (the ADMM, the
 SCP polish, Ipopt alike) keeps the side it starts on. The projection problems of one scene
@@ -9,7 +9,7 @@ the problem alone:
 
 * the siblings: every sample's polished answer (a point of the common feasible set when it
   is feasible), polished again towards each sample's own anchor; SCP from a feasible start
-  stays feasible and lowers the objective (``ProjectionSolver.polish``);
+  stays feasible and lowers the objective (``diffproj.projection.polish.polish``);
 * a small plan grid: the behavioural QP's outputs for speeds {0, v0 / 2, v0, v_des} (clipped
   to [0, v_max]) and lateral offsets {0, each lane centre} (``start_inputs``), i.e. braking in
   lane, slowing, keeping speed, and moving to each lane.
@@ -34,6 +34,8 @@ import numpy as np
 
 from .behaviour import constant_behaviour
 from .projection import ProjectionSolver
+from .projection.polish import polish, run_polished
+from .projection.problem import as_floating
 from .scene import Scene
 
 LANE_WIDTH = 4.0  # m: lane spacing of highway-env and of the built-in suite
@@ -73,7 +75,7 @@ def grid_starts(solver: ProjectionSolver, scene: Scene, dtype=jnp.float64) -> ja
 
 @functools.lru_cache(maxsize=16)
 def _own(solver: ProjectionSolver, iterations: int | None):
-    return jax.jit(jax.vmap(lambda x, scene: solver.run_polished(x, scene, iterations=iterations)[0],
+    return jax.jit(jax.vmap(lambda x, scene: run_polished(solver, x, scene, iterations=iterations)[0],
                             in_axes=(0, None)))
 
 
@@ -91,7 +93,7 @@ def _admm_pairs(solver: ProjectionSolver, iterations: int):
 
 @functools.lru_cache(maxsize=16)
 def _polish_rows(solver: ProjectionSolver, elastic_penalty: float):
-    return jax.jit(jax.vmap(lambda x, scene, s: solver.polish(x, scene, s, elastic_penalty=elastic_penalty),
+    return jax.jit(jax.vmap(lambda x, scene, s: polish(solver, x, scene, s, elastic_penalty=elastic_penalty),
                             in_axes=(0, None, 0)))
 
 
@@ -113,7 +115,7 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     scenes, where 1e6 left violations of 1e-3 m that 1e9 removes). Returns a ``PolishResult``
     with a leading batch axis (``start``: the row of the last polish it came from). Eager; each
     stage is jitted and cached."""
-    xi_star = ProjectionSolver._float(xi_star)
+    xi_star = as_floating(xi_star)
     if xi_star.ndim != 2:
         raise ValueError(f"polish_batch: xi_star must have shape (B, 2n), got {xi_star.shape}")
     dtype = xi_star.dtype

@@ -64,7 +64,7 @@ class Planner(eqx.Module):
     def solver(self) -> ProjectionSolver:
         return ProjectionSolver(self.config.projection, self.config.basis, self.config.behaviour)
 
-    def plan_step(self, scene: Scene, behaviours, lam0=None, iterations: int | None = None, *,
+    def plan_step(self, scene: Scene, behaviours, *, lam0=None, iterations: int | None = None,
                   clip: bool = False, last_anchor=None, safety=None) -> PlanResult:
         """Pure planning step for behaviours (B, 2m); dtype follows ``behaviours``.
 
@@ -75,10 +75,10 @@ class Planner(eqx.Module):
         behaviours = jnp.asarray(behaviours)
         scene = scene.astype(behaviours.dtype)
         xi_star = self.behaviour_anchors(scene, behaviours, clip=clip)
-        return self.plan_anchors(scene, xi_star, lam0, iterations=iterations, last_anchor=last_anchor,
+        return self.plan_anchors(scene, xi_star, lam0=lam0, iterations=iterations, last_anchor=last_anchor,
                                  safety=safety)
 
-    def place_rows(self, scene: Scene, xi_star, lam0=None, *, last_anchor=None, safety=None):
+    def place_rows(self, scene: Scene, xi_star, *, lam0=None, last_anchor=None, safety=None):
         """(xi_star, lam0) with the fixed rows of a planning step's batch in place; the rows
         they replace are the sampler's last ones, and their multipliers start from zero.
 
@@ -111,21 +111,21 @@ class Planner(eqx.Module):
                                         self.config.behaviour.num_segments)
         return self.qp.solve(behaviours, scene.ego)
 
-    def plan_anchors(self, scene: Scene, xi_star, lam0=None, xi0=None,
-                     iterations: int | None = None, *, last_anchor=None, safety=None) -> PlanResult:
+    def plan_anchors(self, scene: Scene, xi_star, *, lam0=None, xi0=None,
+                     iterations: int | None = None, last_anchor=None, safety=None) -> PlanResult:
         """Project anchors xi* (B, 2n) that came from any source (the behavioural QP, a
         goal QP, a shifted previous plan), with the warm start and safety rows in place
         (``place_rows``), and select one. Pure; dtype follows ``xi_star``."""
         xi_star = jnp.asarray(xi_star)
         scene = scene.astype(xi_star.dtype)
-        xi_star, lam0 = self.place_rows(scene, xi_star, lam0, last_anchor=last_anchor, safety=safety)
-        state, restarted = self.project(scene, xi_star, lam0, xi0, iterations=iterations)
+        xi_star, lam0 = self.place_rows(scene, xi_star, lam0=lam0, last_anchor=last_anchor, safety=safety)
+        state, restarted = self.project(scene, xi_star, lam0=lam0, xi0=xi0, iterations=iterations)
         sel = select(state.xi, state.history.total[..., -1], scene.v_des, self.config.selection,
                      self.config.basis, scene)
         return PlanResult(xi_star=xi_star, xi=state.xi, lam=state.lam, history=state.history,
                           selection=sel, restarted=restarted)
 
-    def project(self, scene: Scene, xi_star, lam0=None, xi0=None, iterations: int | None = None):
+    def project(self, scene: Scene, xi_star, *, lam0=None, xi0=None, iterations: int | None = None):
         """(ProjectionState, restarted (B,) bool): ``project_batch`` with the batch restarts of
         ``config.restart`` (diffproj/restarts.py). The run is split at ``restart.at`` of its
         iterations; the penalty ramp spans the whole run, as without restarts. With history,
@@ -135,9 +135,9 @@ class Planner(eqx.Module):
         first = int(round(self.config.restart.at * total))
         batch = xi_star.shape[0]
         if first < 1 or first >= total or batch < 2:
-            state = project_batch(solver, xi_star, scene, lam0, xi0, iterations=total)
+            state = project_batch(solver, xi_star, scene, lam0=lam0, xi0=xi0, iterations=total)
             return state, jnp.zeros(batch, bool)
-        head = project_batch(solver, xi_star, scene, lam0, xi0, iterations=first, ramp=total)
+        head = project_batch(solver, xi_star, scene, lam0=lam0, xi0=xi0, iterations=first, ramp=total)
         resumed, restarted = restart_states(head.state, head.history.total[:, -1], xi_star, self.config.restart)
         # the iteration count and the ramp are shared by the batch (scalars: project_batch)
         count = functools.partial(jnp.asarray, dtype=jnp.int32)
@@ -148,7 +148,7 @@ class Planner(eqx.Module):
                                                      for h, t in zip(head.history, tail.history))))
         return tail, restarted
 
-    def validate_inputs(self, scene: Scene, behaviours, lam0=None, *, name: str = "scene",
+    def validate_inputs(self, scene: Scene, behaviours, *, lam0=None, name: str = "scene",
                         require_feasible: bool = True) -> None:
         """Raise ValueError (SceneError / InfeasibleSceneError) naming the problem."""
         validate_scene(scene, name=name, max_obstacles=self.config.projection.max_obstacles)
@@ -168,10 +168,10 @@ class Planner(eqx.Module):
             if not np.all(np.isfinite(lam)):
                 raise ValueError("lam0 contains NaN or inf")
 
-    def plan(self, scene: Scene, behaviours, lam0=None, *, name: str = "scene",
+    def plan(self, scene: Scene, behaviours, *, lam0=None, name: str = "scene",
              require_feasible: bool = True, iterations: int | None = None) -> PlanResult:
         """Validated, jit-compiled planning step (compiled once per shape and dtype)."""
-        self.validate_inputs(scene, behaviours, lam0, name=name, require_feasible=require_feasible)
+        self.validate_inputs(scene, behaviours, lam0=lam0, name=name, require_feasible=require_feasible)
         result = _plan_jit(self, scene, jnp.asarray(behaviours), lam0, iterations)
         if not bool(jnp.all(jnp.isfinite(result.xi))):  # guard: never hand out a NaN plan
             raise FloatingPointError(f"scene {name!r}: the projection produced non-finite values")
@@ -180,4 +180,4 @@ class Planner(eqx.Module):
 
 @eqx.filter_jit
 def _plan_jit(planner: Planner, scene: Scene, behaviours, lam0, iterations):
-    return planner.plan_step(scene, behaviours, lam0, iterations)
+    return planner.plan_step(scene, behaviours, lam0=lam0, iterations=iterations)

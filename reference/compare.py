@@ -22,7 +22,7 @@ each of its behavioural inputs:
 
 ``--mode both`` (default) prints both tables, ``--mode solver`` or ``--mode planner`` one.
 The solver under test is ``--solver NAME`` (``diffproj-polish``, the default: the fixed
-ADMM iterations then ``ProjectionSolver.polish`` per sample, then every sample polished again
+ADMM iterations then ``diffproj.projection.polish.polish`` per sample, then every sample polished again
 from its siblings' answers and a plan grid, ``diffproj.multistart.polish_batch``;
 ``diffproj-polish-local``, the per-sample part alone; ``diffproj``, ADMM only; ``diffproj-solve``;
 ``paper``) or ``--solver module:function`` following the protocol of reference/solvers.py

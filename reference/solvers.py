@@ -113,11 +113,12 @@ def _diffproj_polish_fn(config, iterations: int):
     import jax
 
     from diffproj.projection import ProjectionSolver
+    from diffproj.projection.polish import run_polished
 
     solver = ProjectionSolver(config)
 
     def run(xi_star, scene):
-        out, _ = jax.vmap(lambda x: solver.run_polished(x, scene, iterations=iterations))(xi_star)
+        out, _ = jax.vmap(lambda x: run_polished(solver, x, scene, iterations=iterations))(xi_star)
         return out.xi, out.residual.total
 
     return jax.jit(run)
@@ -125,7 +126,7 @@ def _diffproj_polish_fn(config, iterations: int):
 
 def diffproj_polish_local_solver(xi_star, scene, iterations, config):
     """The batched projection (``iterations`` fixed ADMM iterations, as ``diffproj``) followed
-    by ``ProjectionSolver.polish`` (``run_polished``): sequential convex steps with exact
+    by ``diffproj.projection.polish.polish`` (``run_polished``): sequential convex steps with exact
     interior-point QPs from the ADMM iterates at ``POLISH_STARTS`` of the run, each ending at a
     KKT point near its start; the best is kept. Each sample on its own."""
     import jax.numpy as jnp

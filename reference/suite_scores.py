@@ -99,6 +99,7 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected
     import jax
 
     from diffproj.projection import ProjectionSolver
+    from diffproj.projection.polish import run_polished
 
     with jax.enable_x64(True):
         solver = ProjectionSolver(config)
@@ -107,7 +108,7 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected
         if mode == "run":
             out = jax.jit(jax.vmap(lambda x, s: solver.run(x, s)))(xs, scenes)
         elif mode == "polish":
-            out = jax.jit(jax.vmap(lambda x, s: solver.run_polished(x, s)[0]))(xs, scenes)
+            out = jax.jit(jax.vmap(lambda x, s: run_polished(solver, x, s)[0]))(xs, scenes)
         else:
             out = jax.jit(jax.vmap(lambda x, s: solver.solve(x, s)))(xs, scenes)
             its = np.asarray(out.iterations)

@@ -23,7 +23,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
      "diffproj.safety"),
     ("diffproj.basis",),
     ("diffproj.constraints", "diffproj.qp"),
-    ("diffproj.projection", "diffproj.polish", "diffproj.implicit", "diffproj.restarts", "diffproj.selection"),
+    ("diffproj.projection", "diffproj.implicit", "diffproj.restarts", "diffproj.selection"),
     ("diffproj.planner",),
     ("diffproj.planners",),
     ("diffproj.sim",),
@@ -34,6 +34,18 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("reference",),
 )
 PACKAGES = ("diffproj", "verify", "reference")
+# Inside the projection layer, lowest first: the package's own modules may import only the
+# ones before them; "diffproj.projection" itself is the package's __init__ (the re-exports).
+PROJECTION_LAYERS: tuple[tuple[str, ...], ...] = (
+    ("diffproj.projection.ipm",),
+    ("diffproj.projection.problem",),
+    ("diffproj.projection.state",),
+    ("diffproj.projection.iteration",),
+    ("diffproj.projection.polish",),
+    ("diffproj.projection.admm",),
+    ("diffproj.projection.batch",),
+    ("diffproj.projection",),
+)
 
 
 def layer_of(module: str, layers=LAYERS) -> int | None:
@@ -109,6 +121,34 @@ def test_no_module_imports_a_higher_layer():
 
 def test_every_module_is_in_a_layer():
     assert all(layer_of(module_name(p)) is not None for p in _modules())
+
+
+def _projection_modules():
+    return sorted((ROOT / "diffproj" / "projection").glob("*.py"))
+
+
+def test_projection_modules_import_only_lower_ones():
+    problems = []
+    for path in _projection_modules():
+        name = module_name(path)
+        problems += upward_imports(name, path.read_text(), is_package=path.name == "__init__.py",
+                                   layers=PROJECTION_LAYERS)
+    assert not problems, "\n".join(problems)
+
+
+def test_every_projection_module_is_in_a_projection_layer():
+    names = {module_name(p) for p in _projection_modules()}
+    listed = {name for names_ in PROJECTION_LAYERS for name in names_}
+    assert names == listed
+
+
+@pytest.mark.parametrize("module, source", [
+    ("diffproj.projection.problem", "from .admm import ProjectionSolver\n"),
+    ("diffproj.projection.polish", "def f():\n    from .batch import project_batch\n"),
+    ("diffproj.projection.ipm", "from diffproj.projection.problem import Residuals\n"),
+])
+def test_the_checker_flags_an_upward_import_inside_the_projection(module, source):
+    assert len(upward_imports(module, source, layers=PROJECTION_LAYERS)) == 1
 
 
 @pytest.mark.parametrize("module, source", [

@@ -9,6 +9,7 @@ import pytest
 from diffproj.config import ProjectionConfig
 from diffproj.implicit import project_implicit
 from diffproj.projection import ProjectionSolver
+from diffproj.projection.polish import polish
 from diffproj.qp import BehaviouralQP
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
@@ -34,7 +35,7 @@ def _weighted_grad(x, scene, w):
 
 @jax.jit
 def _repolished_value(x, scene, base, w):
-    return jnp.dot(w, SOLVER.polish(x, scene, base).xi)
+    return jnp.dot(w, polish(SOLVER, x, scene, base).xi)
 
 
 def _anchor(scene, rng):

@@ -13,6 +13,7 @@ import pytest
 from diffproj.config import ProjectionConfig
 from diffproj.multistart import lane_offsets, polish_batch, start_inputs
 from diffproj.projection import ProjectionSolver
+from diffproj.projection.polish import run_polished
 from diffproj.qp import BehaviouralQP
 from diffproj.scene import make_scene
 from verify.judge import judge
@@ -54,7 +55,7 @@ def test_never_worse_than_each_sample_on_its_own(car_ahead):
     cfg, scene, xs = car_ahead
     solver = ProjectionSolver(cfg)
     with jax.enable_x64(True):
-        own = jax.vmap(lambda x: solver.run_polished(x, scene.astype(jnp.float64))[0])(jnp.asarray(xs))
+        own = jax.vmap(lambda x: run_polished(solver, x, scene.astype(jnp.float64))[0])(jnp.asarray(xs))
         many = polish_batch(solver, xs, scene)
     assert many.xi.shape == xs.shape
     feasible_many = 0
@@ -87,7 +88,7 @@ def test_finds_the_better_side_where_the_own_polish_does_not():
                                 max_wall_time_s=TOL.IPOPT_MAX_WALL_TIME_S, max_iter=TOL.IPOPT_MAX_ITER)
         assert store.reused >= 4 and all(r.solved for r in refs)  # shipped, nothing solved here
         solver = ProjectionSolver(cfg)
-        own = jax.vmap(lambda x: solver.run_polished(x, scene.astype(jnp.float64))[0])(jnp.asarray(xs))
+        own = jax.vmap(lambda x: run_polished(solver, x, scene.astype(jnp.float64))[0])(jnp.asarray(xs))
         many = polish_batch(solver, xs, scene)
 
     def within(xi, j):

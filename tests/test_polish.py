@@ -1,4 +1,4 @@
-"""The polish step: its interior-point QP against Clarabel, and ``ProjectionSolver.polish``
+"""The polish step: its interior-point QP against Clarabel, and ``projection.polish.polish``
 against the KKT conditions of the projection problem (verify.kkt)."""
 
 import cvxpy as cp
@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from diffproj.config import ProjectionConfig
-from diffproj.polish import cholesky_solve, solve_inequality_qp
 from diffproj.projection import POLISH_STARTS, ProjectionSolver, SolveStatus
+from diffproj.projection.ipm import cholesky_solve, solve_inequality_qp
+from diffproj.projection.polish import polish, run_polished
 from diffproj.qp import BehaviouralQP
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
@@ -77,13 +78,13 @@ def polished_cases():
         solver = ProjectionSolver(cfg)
         rng = np.random.default_rng(4)
         run = jax.jit(jax.vmap(lambda x, s: solver.run(x, s).xi, in_axes=(0, None)))
-        polish = jax.jit(jax.vmap(solver.polish, in_axes=(0, None, 0)))
+        polish_all = jax.jit(jax.vmap(lambda x, sc, a: polish(solver, x, sc, a), in_axes=(0, None, 0)))
         cases = []
         for scene in SCENES:
             p = np.concatenate([rng.uniform(8.0, 22.0, (3, 4)), rng.uniform(-4.0, 4.0, (3, 4))], axis=1)
             xs = jax.vmap(lambda pp: BehaviouralQP().solve(pp, jnp.asarray(scene.ego)))(jnp.asarray(p))
             admm = run(xs, scene)
-            out = polish(xs, scene, admm)
+            out = polish_all(xs, scene, admm)
             for i in range(3):
                 cases.append(dict(scene=scene, cfg=cfg, xi_star=np.asarray(xs[i]), admm=np.asarray(admm[i]),
                                   xi=np.asarray(out.xi[i]), residual=float(out.residual.total[i]),
@@ -142,7 +143,7 @@ def test_polish_keeps_float32_and_stays_finite():
     solver = ProjectionSolver(ProjectionConfig(iterations=100))
     xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4, jnp.float32), jnp.asarray(scene.ego, jnp.float32))
     admm = solver.run(xs, scene).xi
-    out = jax.jit(lambda x, xi: solver.polish(x, scene, xi, steps=4))(xs, admm)
+    out = jax.jit(lambda x, xi: polish(solver, x, scene, xi, steps=4))(xs, admm)
     assert out.xi.dtype == jnp.float32
     assert bool(jnp.all(jnp.isfinite(out.xi)))
     # the rule "never worse than the input" holds in float32 too
@@ -154,12 +155,12 @@ def _several_starts_return_the_best_single_start_answer(cases, transform=lambda 
     (feasibility tier, then objective) is returned with its index. ``transform`` wraps the
     polish (``jax.jit``: one compilation for every case, as the scenes share their shapes)."""
     solver = ProjectionSolver(cases[0]["cfg"])
-    polish = transform(lambda x, sc, s: solver.polish(x, sc, s, steps=6))
+    polished = transform(lambda x, sc, s: polish(solver, x, sc, s, steps=6))
     for c in cases:
         xs, scene = jnp.asarray(c["xi_star"]), c["scene"]
         starts = jnp.stack([jnp.asarray(c["admm"]), xs, jnp.asarray(c["admm"]) * 0.9 + xs * 0.1])
-        multi = polish(xs, scene, starts)
-        singles = [polish(xs, scene, s) for s in starts]
+        multi = polished(xs, scene, starts)
+        singles = [polished(xs, scene, s) for s in starts]
         tiers = [0 if float(o.residual.total) <= 1e-3 * TOL64.projection_residual else
                  1 if float(o.residual.total) <= TOL64.projection_residual else 2 for o in singles]
         best = min(tiers)
@@ -190,7 +191,7 @@ def test_polish_rejects_starts_of_the_wrong_rank(x64):
     solver = ProjectionSolver(ProjectionConfig(iterations=10))
     xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4), jnp.asarray(SCENES[0].ego))
     with pytest.raises(ValueError, match=r"shape \(2n,\) or \(m, 2n\)"):
-        solver.polish(xs, SCENES[0], jnp.zeros((1, 2) + xs.shape))
+        polish(solver, xs, SCENES[0], jnp.zeros((1, 2) + xs.shape))
 
 
 @pytest.mark.parametrize("name, reaches_reference", [
@@ -209,8 +210,8 @@ def test_run_polished_leaves_the_final_iterates_basin_when_an_earlier_start_is_b
     scene = suite.specs[suite.scene_index[i]].scene
     solver = ProjectionSolver(ProjectionConfig(iterations=1000))
     xs = BehaviouralQP().solve(jnp.asarray(suite.behaviour[i]), jnp.asarray(scene.ego))
-    out, admm = jax.jit(lambda x: solver.run_polished(x, scene))(xs)
-    final_only = jax.jit(lambda x, a: solver.polish(x, scene, a))(xs, admm.xi)
+    out, admm = jax.jit(lambda x: run_polished(solver, x, scene))(xs)
+    final_only = jax.jit(lambda x, a: polish(solver, x, scene, a))(xs, admm.xi)
     assert float(out.residual.total) <= TOL64.projection_residual
     assert int(out.start) < len(POLISH_STARTS) - 1
     assert (float(final_only.residual.total) > TOL64.projection_residual

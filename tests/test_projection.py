@@ -146,6 +146,25 @@ def test_warm_start_continues_the_run(x64, easy_scene):
     np.testing.assert_allclose(second.history.total[:, -1], full.history.total[:, -1], atol=1e-9)
 
 
+def test_warm_starts_are_keywords_and_a_state_excludes_the_others(easy_scene):
+    """Warm starts go by keyword; a state holds its own iterate and duals, so passing lam0,
+    xi0 or dual0 with it is refused instead of silently ignored."""
+    solver = ProjectionSolver(ProjectionConfig(iterations=2))
+    xs = BehaviouralQP().solve(jnp.asarray(CONVERGING), jnp.asarray(easy_scene.ego, jnp.float32))
+    state = solver.init(xs[0], easy_scene)
+    with pytest.raises(TypeError):
+        solver.run(xs[0], easy_scene, xs[0])
+    with pytest.raises(TypeError):
+        project_batch(solver, xs, easy_scene, xs)
+    for name in ("lam0", "xi0", "dual0"):
+        given = state.dual if name == "dual0" else state.xi
+        with pytest.raises(ValueError, match=name):
+            solver.run(xs[0], easy_scene, state=state, **{name: given})
+        batched = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), (state, given))
+        with pytest.raises(ValueError, match=name):
+            project_batch(solver, xs, easy_scene, state=batched[0], **{name: batched[1]})
+
+
 def test_multiplier_warm_start_is_an_exact_lift(x64, easy_scene, rng):
     """lam0 (coefficient space) is lifted to duals y with -F^T y = lam0."""
     solver = ProjectionSolver(ProjectionConfig(iterations=0))

@@ -21,6 +21,7 @@ import scipy.linalg
 from diffproj.basis import make_basis
 from diffproj.config import BasisConfig, ProjectionConfig
 from diffproj.projection import ProjectionSolver, project_batch
+from diffproj.projection.polish import polish
 from diffproj.qp import BehaviouralQP, equality_rhs, qp_matrices
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
@@ -78,8 +79,8 @@ def _project(solver, xi_star, scene, iterations):
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _polish(solver, xi_star, scene, xi):
-    """compare's default solver after the ADMM iterations: ``ProjectionSolver.polish``."""
-    return jax.vmap(solver.polish, in_axes=(0, None, 0))(xi_star, scene, xi).xi
+    """compare's default solver after the ADMM iterations: ``diffproj.projection.polish.polish``."""
+    return jax.vmap(lambda x, sc, a: polish(solver, x, sc, a), in_axes=(0, None, 0))(xi_star, scene, xi).xi
 
 
 def _rel(a, ref):

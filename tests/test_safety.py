@@ -143,13 +143,13 @@ def test_place_rows_puts_the_safety_candidates_before_the_warm_start():
     lam = jnp.ones((8, 22))
     last = jnp.full(22, 7.0)
     safety = jnp.asarray(safety_behaviours(scene))
-    out, lam_out = planner.place_rows(scene, xi, lam, last_anchor=last, safety=safety)
+    out, lam_out = planner.place_rows(scene, xi, lam0=lam, last_anchor=last, safety=safety)
     np.testing.assert_array_equal(np.asarray(out[:4]), np.asarray(xi[:4]))
     np.testing.assert_array_equal(np.asarray(out[7]), np.asarray(last))
     np.testing.assert_allclose(np.asarray(out[4:7]), np.asarray(planner.behaviour_anchors(scene, safety, clip=True)))
     np.testing.assert_array_equal(np.asarray(lam_out[4:]), 0.0)
     np.testing.assert_array_equal(np.asarray(lam_out[:4]), 1.0)
-    small, _ = planner.place_rows(scene, xi[:4], None, safety=safety)  # too small a batch: left out
+    small, _ = planner.place_rows(scene, xi[:4], safety=safety)  # too small a batch: left out
     np.testing.assert_array_equal(np.asarray(small), np.asarray(xi[:4]))
 
 

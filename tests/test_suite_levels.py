@@ -11,7 +11,7 @@ file of the independent design is in place, and then the levels below are measur
 
 Here only the JAX side is re-run, at the defaults (1000 iterations, float64), for the ADMM
 iterations alone and for compare's default solver (the same iterations, then
-``ProjectionSolver.polish`` from several of their iterates: ``run_polished``), and judged by
+``diffproj.projection.polish.polish`` from several of their iterates: ``run_polished``), and judged by
 verify/judge.py, never by the solver's own residual. Floors are counts: the level reached
 minus MARGIN samples (a regression breaks them); goals that are not met stay strict xfails.
 """

@@ -19,7 +19,7 @@ def _loss(solver, scene):
 
     def loss(p, lam0):
         xi_star = qp.solve(p, jnp.asarray(scene.ego, p.dtype))
-        st = solver.run(xi_star, scene, lam0)
+        st = solver.run(xi_star, scene, lam0=lam0)
         return jnp.sum(st.history.total) + 1e-3 * jnp.sum(st.xi**2)
 
     return loss

@@ -20,6 +20,7 @@ import pytest
 import diffproj.basis
 import diffproj.obstacles
 import diffproj.projection
+import diffproj.projection.problem
 import diffproj.qp
 from diffproj.config import ProjectionConfig
 from diffproj.projection import ProjectionSolver
@@ -117,7 +118,7 @@ def diffproj_disabled(monkeypatch):
 
     for module, name in ((diffproj.basis, "make_basis"), (diffproj.basis, "bernstein_matrices"),
                          (diffproj.qp, "qp_matrices"), (diffproj.obstacles, "predict_obstacles"),
-                         (diffproj.projection, "predict_obstacles")):
+                         (diffproj.projection.problem, "predict_obstacles")):
         monkeypatch.setattr(module, name, boom)
 
 
@@ -345,7 +346,7 @@ def _break(monkeypatch, what: str) -> None:
         def wrong(obstacles, t):
             return obstacles[:, 0:1] + obstacles[:, 3:4] * t[None, :], obstacles[:, 1:2] + obstacles[:, 3:4] * t[None, :]
 
-        monkeypatch.setattr(diffproj.projection, "predict_obstacles", wrong)
+        monkeypatch.setattr(diffproj.projection.problem, "predict_obstacles", wrong)
     elif what == "equality":  # xdd pinned at the second sample instead of t = 0
         real = diffproj.qp._axis_equalities
 

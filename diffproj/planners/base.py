@@ -87,8 +87,8 @@ def _plan_jit(planner: Planner, scene: Scene, inputs, lam0, last, safety, from_b
     behavioural inputs (their QP runs here) or from anchors, with the warm start ``last``
     (2n,) and the safety candidates ``safety`` (S, 2m) in place (``Planner.place_rows``)."""
     if from_behaviour:
-        return planner.plan_step(scene, inputs, lam0, last_anchor=last, safety=safety)
-    return planner.plan_anchors(scene, inputs, lam0, last_anchor=last, safety=safety)
+        return planner.plan_step(scene, inputs, lam0=lam0, last_anchor=last, safety=safety)
+    return planner.plan_anchors(scene, inputs, lam0=lam0, last_anchor=last, safety=safety)
 
 
 class ProjectionPlanner(MotionPlanner):

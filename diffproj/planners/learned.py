@@ -67,7 +67,7 @@ def _learned_step(planner: Planner, sample, network, obs, seed_step, scene: Scen
     candidates in place, projects and selects. dtype: the scene's."""
     dtype = scene.ego.dtype
     p, lam = sample(network, obs, _key(seed_step), batch, std, dtype)
-    result = planner.plan_step(scene, p, lam, clip=True, last_anchor=last_anchor, safety=safety)
+    result = planner.plan_step(scene, p, lam0=lam, clip=True, last_anchor=last_anchor, safety=safety)
     return result, jnp.all(jnp.isfinite(result.xi_star)) & jnp.all(jnp.isfinite(lam))
 
 

@@ -7,8 +7,8 @@ at a_max to a stop. Both are scored with the selection's meta-cost
 
     c_m = c_res + speed_weight * ||xd - v_des||,
 
-c_res evaluated exactly as the projection does (``ProjectionSolver._violation``: the norms of
-the obstacle, speed, acceleration and lane residuals over the horizon's samples), and with the
+c_res evaluated exactly as the projection does (``diffproj.projection.problem.violation``: the
+norms of the obstacle, speed, acceleration and lane residuals over the horizon's samples), and with the
 first predicted contact with a car and the near clearance (``safety.danger``). Under the ``safe``
 rule the later contact wins (``brake_is_safer``, the order of ``selection.select``); under
 ``meta-cost`` the lower meta-cost. NumPy only, so it costs well under a millisecond per step.

@@ -12,8 +12,9 @@ O(m r^2) and the solve O(r^3). The Cholesky factorisation is written out as a sh
 over columns in plain jnp, so the iteration contains no LAPACK call (those misbehaved
 inside vmapped loops on the 2-core CPU machine) and runs in any dtype.
 
-Used by ``ProjectionSolver.polish`` (projection.py), which replaces each constraint by a
-half-plane at the current point and calls this repeatedly (sequential convex programming).
+Used by the polish (``polish.polish``, diffproj/projection/polish.py), which replaces each
+constraint by a half-plane at the current point and calls this repeatedly (sequential convex
+programming).
 Rows that should not bind are passed with G = 0 and h = 1.
 """
 
