@@ -3,7 +3,8 @@ against the stored Ipopt/SOCP references of docs/figures/compare_full.jsonl.
 
     python benchmarks/rho_growth.py [--out benchmarks/results/rho_growth.json]
 
-float64, 1000 iterations unless stated. Takes about a minute on 2 cores (no Ipopt runs).
+float64, 1000 iterations unless stated. About 13 min on one core (no Ipopt runs), 5 of them the
+paper's NumPy iteration.
 """
 
 from __future__ import annotations
@@ -29,11 +30,13 @@ def main(argv=None) -> int:
         "growth (0.01, 100) default": (ProjectionConfig(iterations=1000), "run"),
         "growth (0.01, 100), 3000 it": (ProjectionConfig(iterations=3000), "run"),
         "default, solve mode (cap 3000)": (ProjectionConfig(iterations=1000), "solve"),
+        "the paper's iteration (reference/paper.py)": (ProjectionConfig(iterations=1000), "paper"),
     }
     rows = {}
     for name, (cfg, mode) in variants.items():
         out = project_suite(suite, cfg, mode=mode)
         row = scores(suite, out.xi, out.xi_star, config=cfg)
+        row.pop("failing", None)
         row["median_iterations"] = float(__import__("numpy").median(out.iterations))
         rows[name] = row
         print(f"{name:32s} headline {100 * row['headline_fraction']:5.1f} %  converged "

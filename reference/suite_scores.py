@@ -94,11 +94,13 @@ class Projected(NamedTuple):
 
 def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected:
     """The JAX projection of every stored sample, float64, one vmapped batch. ``mode``: "run"
-    (config.iterations fixed), "polish" (``run_polished``: compare's default solver) or
-    "solve" (stops on tolerance, cap 3x)."""
+    (config.iterations fixed), "polish" (``run_polished``: the per-sample polish, compare's
+    ``--solver diffproj-polish-local``), "solve" (stops on tolerance, cap 3x) or "paper"
+    (the paper's fixed-point iteration, reference/paper.py, NumPy, one sample at a time)."""
     import jax
 
     from diffproj.projection import ProjectionSolver
+    from diffproj.projection.polish import run_polished
 
     with jax.enable_x64(True):
         solver = ProjectionSolver(config)
@@ -107,7 +109,17 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected
         if mode == "run":
             out = jax.jit(jax.vmap(lambda x, s: solver.run(x, s)))(xs, scenes)
         elif mode == "polish":
-            out = jax.jit(jax.vmap(lambda x, s: solver.run_polished(x, s)[0]))(xs, scenes)
+            out = jax.jit(jax.vmap(lambda x, s: run_polished(solver, x, s)[0]))(xs, scenes)
+        elif mode == "paper":
+            from diffproj.scene import Scene
+
+            from .paper import paper_projection
+
+            x64 = np.asarray(xs, np.float64)
+            fields = [np.asarray(getattr(scenes, f)) for f in Scene._fields]
+            xi = np.stack([paper_projection(x64[i][None], Scene(*(f[i] for f in fields)), config.iterations,
+                                            config)[0] for i in range(x64.shape[0])])
+            return Projected(xi, x64, its)
         else:
             out = jax.jit(jax.vmap(lambda x, s: solver.solve(x, s)))(xs, scenes)
             its = np.asarray(out.iterations)

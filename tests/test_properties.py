@@ -230,8 +230,8 @@ def _qp_kkt(xi, nu, p, ego) -> tuple[float, float]:
     xi, nu, p = (np.asarray(a, np.float64) for a in (xi, nu, p))
     q = mats.L @ p
     b = np.asarray(BehaviouralQP().rhs(jnp.asarray(ego, jnp.float64)), np.float64)
-    stat = np.linalg.norm(mats.Q @ xi + q + mats.A.T @ nu) / (np.linalg.norm(mats.Q, 2) * np.linalg.norm(xi)
-                                                             + np.linalg.norm(q) + 1e-300)
+    stat = np.linalg.norm(mats.Q @ xi + q + mats.A.T @ nu) / max(np.linalg.norm(mats.Q, 2) * np.linalg.norm(xi)
+                                                                 + np.linalg.norm(q), 1.0)
     return float(stat), float(np.linalg.norm(mats.A @ xi - b) / max(1.0, np.linalg.norm(b)))
 
 

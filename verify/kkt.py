@@ -38,9 +38,11 @@ def qp_kkt_residual(xi, nu, p, ego, *, basis_config: BasisConfig = BasisConfig()
 
     Q, L and A are the QP's cost and boundary rows expanded from their definitions
     (``verify.judge.qp_cost_matrices``, ``equality_matrix``), not diffproj's matrices.
-    stationarity = ||Q xi + q + A^T nu|| / (||Q||_2 ||xi|| + ||q|| + tiny): gradient of the
-        Lagrangian relative to the size of its terms (0 for an exact solution; measured
-        <= 5e-17 for the JAX float64 solution, <= 2e-8 for float32).
+    stationarity = ||Q xi + q + A^T nu|| / max(||Q||_2 ||xi|| + ||q||, 1): gradient of the
+        Lagrangian relative to the size of its terms, absolute where they are below 1 (an
+        input of 2e-39 m, which float32 flushes to zero, is then not a relative error of 1);
+        0 for an exact solution; measured <= 5e-17 for the JAX float64 solution, <= 2e-8 for
+        float32.
     primal = ||A xi - b|| / max(1, ||b||): equality defect relative to b (m, m/s, m/s^2).
     Inputs of any float dtype are evaluated in float64.
     """
@@ -51,7 +53,7 @@ def qp_kkt_residual(xi, nu, p, ego, *, basis_config: BasisConfig = BasisConfig()
     q = L @ np.asarray(p, dtype=np.float64)
     b = equality_rhs(ego, behaviour_config)
     grad = Q @ xi + q + A.T @ nu
-    scale = np.linalg.norm(Q, 2) * np.linalg.norm(xi) + np.linalg.norm(q) + _TINY
+    scale = max(np.linalg.norm(Q, 2) * np.linalg.norm(xi) + np.linalg.norm(q), 1.0)
     return {
         "stationarity": float(np.linalg.norm(grad) / scale),
         "primal": float(np.linalg.norm(A @ xi - b) / max(1.0, np.linalg.norm(b))),
