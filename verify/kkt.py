@@ -28,8 +28,6 @@ from verify.judge import GROUPS, ConstraintValues, constraint_values, equality_m
 
 __all__ = ["GROUPS", "ConstraintValues", "projection_constraints", "projection_kkt_residual", "qp_kkt_residual"]
 
-_TINY = np.finfo(np.float64).tiny
-
 
 # ------------------------------------------------------------------------ behavioural QP
 def qp_kkt_residual(xi, nu, p, ego, *, basis_config: BasisConfig = BasisConfig(),
