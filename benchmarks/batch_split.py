@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
+
+from timing import time_calls  # benchmarks/timing.py
 
 
 def main(argv=None) -> int:
@@ -33,7 +34,6 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results/batch_split.json")
     args = ap.parse_args(argv)
 
-    import diffproj  # noqa: F401  (asks XLA for the host devices before JAX starts)
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -68,10 +68,7 @@ def main(argv=None) -> int:
     for _ in range(args.rounds):
         for name, fn in fns.items():
             jax.block_until_ready(fn(xi, scene))
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(xi, scene))
-                times[name].append(time.perf_counter() - t0)
+            times[name] += time_calls(fn, xi, scene, repeats=args.repeats)
         out["timing_float32_ms"] = {n: {"median": 1e3 * float(np.median(t)), "min": 1e3 * float(np.min(t)),
                                         "calls": len(t)} for n, t in times.items()}
         atomic_write_json(args.out, out)

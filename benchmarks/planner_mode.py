@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
+
+from timing import time_calls, time_once  # benchmarks/timing.py
 
 
 def main(argv=None) -> int:
@@ -48,18 +49,13 @@ def main(argv=None) -> int:
     for name, history in variants.items():
         solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations, history=history))
         fn = jax.jit(lambda x, solver=solver: project_batch(solver, x, scene))
-        t0 = time.perf_counter()
-        res = fn(xs)
-        jax.block_until_ready(res)
-        out["variants"][name] = {"compile_s": time.perf_counter() - t0, "times_ms": [],
+        res, first_s = time_once(fn, xs)
+        out["variants"][name] = {"compile_s": first_s, "times_ms": [],
                                  "final_residual_share_le_1e-2": float(np.mean(np.asarray(res.residual.total) <= 1e-2))}
         fns[name] = fn
     for _ in range(args.rounds):
         for name, fn in fns.items():
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(xs).xi)
-                out["variants"][name]["times_ms"].append(1e3 * (time.perf_counter() - t0))
+            out["variants"][name]["times_ms"] += [1e3 * t for t in time_calls(fn, xs, repeats=args.repeats)]
         for v in out["variants"].values():
             v["median_ms"] = float(np.median(v["times_ms"]))
             v["min_ms"] = float(np.min(v["times_ms"]))

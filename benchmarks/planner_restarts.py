@@ -25,6 +25,8 @@ import json
 import sys
 from pathlib import Path
 
+from timing import time_calls  # benchmarks/timing.py
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -33,8 +35,6 @@ def main(argv=None) -> int:
     ap.add_argument("--time-rounds", type=int, default=5)
     ap.add_argument("--out", default="benchmarks/results/planner_restarts.json")
     args = ap.parse_args(argv)
-    import time
-
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -104,10 +104,7 @@ def main(argv=None) -> int:
             times[name] = []
         for _ in range(args.time_rounds):
             for name, fn in fns.items():
-                for _ in range(4):
-                    t0 = time.perf_counter()
-                    jax.block_until_ready(fn(anchors, scene))
-                    times[name].append(time.perf_counter() - t0)
+                times[name] += time_calls(fn, anchors, scene, repeats=4)
         result["project_ms_median"] = {name: 1e3 * float(np.median(t)) for name, t in times.items()}
         atomic_write_json(args.out, result)
         print("Planner.project, median ms: " + ", ".join(f"{n} {v:.1f}" for n, v in result["project_ms_median"].items()))

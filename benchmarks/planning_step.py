@@ -19,8 +19,9 @@ import json
 import os
 import platform
 import sys
-import time
 from pathlib import Path
+
+from timing import time_calls, time_once  # benchmarks/timing.py
 
 TARGET_MS = 200.0
 
@@ -70,15 +71,8 @@ def main(argv=None) -> int:
         planner = make_planner(name, config, batch, mppi_iterations=30, model=model)
         planner.reset(0)
         context = StepContext(step=0, dt=sim.dt, displacement=np.zeros(2))
-        t0 = time.perf_counter()
-        planner.plan(scene, context)
-        first = time.perf_counter() - t0
-        times = []
-        for _ in range(args.repeats):
-            planner.reset(0)
-            t0 = time.perf_counter()
-            planner.plan(scene, context)
-            times.append(time.perf_counter() - t0)
+        _, first = time_once(planner.plan, scene, context)
+        times = time_calls(planner.plan, scene, context, repeats=args.repeats, setup=lambda: planner.reset(0))
         med = 1000 * float(np.median(times))
         results["runs"][key] = {"planner": name, "batch": batch, "iterations": iterations,
                                 "median_ms": med, "min_ms": 1000 * float(np.min(times)),

@@ -17,8 +17,9 @@ import json
 import os
 import platform
 import sys
-import time
 from pathlib import Path
+
+from timing import time_calls, time_once  # benchmarks/timing.py
 
 
 def main(argv=None) -> int:
@@ -69,15 +70,9 @@ def main(argv=None) -> int:
         scene = spec.scene.astype(dtype)
         xi_star = qp.solve(p, scene.ego)
         fn = jax.jit(lambda x, s: project_batch(solver, x, s))
-        t0 = time.perf_counter()
-        compiled = fn.lower(xi_star, scene).compile()
-        compile_s = time.perf_counter() - t0
+        compiled, compile_s = time_once(fn.lower(xi_star, scene).compile)
         jax.block_until_ready(compiled(xi_star, scene))  # warm-up
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(xi_star, scene))
-            times.append(time.perf_counter() - t0)
+        times = time_calls(compiled, xi_star, scene, repeats=args.repeats)
         med = float(np.median(times))
         results["runs"][key] = {
             "dtype": dtype, "batch": batch, "iterations": args.iterations, "scene": args.scene,

@@ -1,7 +1,7 @@
 """One training step of each network: gradient unrolled through K iterations against the
 implicit gradient at the polished fixed point, alternated in one process.
 
-    python benchmarks/training_step.py [--data data/expert-v2] [--batch 32] [--repeats 5]
+    python benchmarks/training_step.py [--data data/expert] [--batch 32] [--repeats 5]
 
 Uses the first rows of an expert dataset (written by ``diffproj collect``); the cpu preset's
 planner configuration (50 iterations) and ``TrainConfig`` defaults (unroll 10). Prints the
@@ -14,12 +14,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
+
+from timing import time_calls  # benchmarks/timing.py
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default="data/expert-v2")
+    ap.add_argument("--data", default="data/expert")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default="benchmarks/results/training_step.json")
@@ -50,9 +51,7 @@ def main(argv=None) -> int:
             steps[gradient] = (step, model, [])
         for i in range(args.repeats):
             for gradient, (step, model, times) in steps.items():
-                t = time.perf_counter()
-                jax.block_until_ready(step(model, rows, jax.random.PRNGKey(i + 1)))
-                times.append(time.perf_counter() - t)
+                times += time_calls(step, model, rows, jax.random.PRNGKey(i + 1), repeats=1)
         med = {g: statistics.median(t) for g, (_, _, t) in steps.items()}
         result["median_s"][kind] = med
         print(f"{kind}: unrolled {med['unrolled']:.3f} s, implicit {med['implicit']:.3f} s per step of "

@@ -29,6 +29,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("diffproj.sim",),
     ("diffproj.learn",),
     ("diffproj.bench",),
+    ("diffproj.commands",),
     ("diffproj.cli", "diffproj.__main__", "diffproj"),
     ("verify",),
     ("reference",),

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from diffproj import cli
+from diffproj.commands import plan as plan_command
 from diffproj.io import JsonlWriter, OutputPathError, atomic_write_json, summary_path
 from reference import compare
 
@@ -166,7 +167,7 @@ def test_plan_batch_is_bounded_by_memory(capsys):
     assert exc.value.code == 2 and "cap" in capsys.readouterr().err
     rc, out, err = _plan(["--batch", "51622", "--dtype", "float64"], capsys)  # within it, over the cap in float64
     assert rc == 2 and "cap" in err and "--batch 51622" in err and len(err.strip().splitlines()) == 1
-    assert cli.plan_memory_bytes(1000, "float32") < cli.PLAN_MEMORY_CAP_BYTES
+    assert plan_command.plan_memory_bytes(1000, "float32") < plan_command.PLAN_MEMORY_CAP_BYTES
 
 
 def test_json_to_a_directory_or_unwritable_path_fails_before_solving(tmp_path, capsys, monkeypatch):
@@ -177,7 +178,7 @@ def test_json_to_a_directory_or_unwritable_path_fails_before_solving(tmp_path, c
     def boom(*a, **k):
         raise AssertionError("solving started")
 
-    monkeypatch.setattr(cli, "_plan_scenes", boom)
+    monkeypatch.setattr(plan_command, "_plan_scenes", boom)
     monkeypatch.setattr(compare, "compare_scene", boom)
     for target in (str(tmp_path), str(blocker / "out.jsonl"), str(tmp_path / "missing" / "out.jsonl")):
         for run in (_plan, _compare):

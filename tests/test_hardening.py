@@ -26,6 +26,7 @@ import jax
 import pytest
 
 from diffproj import argtypes, cli
+from diffproj.commands import plan as plan_command
 from diffproj.bench.records import append_record, read_records
 from diffproj.bench.runner import RunDirectoryError, jobs_for, run_bench
 from diffproj.io import RunLock, RunLockedError, summary_path
@@ -422,9 +423,9 @@ def test_plan_batch_plans_exactly_that_many_inputs(tmp_path, capsys):
     scene = builtin_scenes()[0].scene
     assert default_grid(scene, 16).shape[0] == 15  # the grid rounds to 3 speeds x 5 offsets
     for batch in (1, 16, 17, 1000):
-        grid = cli.plan_grid(scene, batch)
+        grid = plan_command.plan_grid(scene, batch)
         assert grid.shape == (batch, 8) and len({tuple(r) for r in grid}) == batch
-    assert (cli.plan_grid(scene, 1000) == default_grid(scene, 1000)).all()  # a full grid is kept as it is
+    assert (plan_command.plan_grid(scene, 1000) == default_grid(scene, 1000)).all()  # a full grid is kept as it is
     out = tmp_path / "p.jsonl"
     free = dict(GOOD)
     free.pop("behaviour")

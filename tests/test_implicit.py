@@ -30,7 +30,11 @@ ACTIVE_TOL = 1e-6
 
 @jax.jit
 def _weighted_grad(x, scene, w):
-    return jax.grad(lambda xx: jnp.dot(w, project_implicit(SOLVER, xx, scene)))(x)
+    """Gradient of w . xi(x) and xi(x) itself, from one compilation."""
+    def value(xx):
+        xi = project_implicit(SOLVER, xx, scene)
+        return jnp.dot(w, xi), xi
+    return jax.grad(value, has_aux=True)(x)
 
 
 @jax.jit
@@ -43,7 +47,7 @@ def _anchor(scene, rng):
     return BehaviouralQP().solve(jnp.asarray(p), jnp.asarray(scene.ego))
 
 
-# scene 0 (56 s on the 2-core VM) runs with -m slow; scene 1 (27 s) in the default run
+# scene 0 runs with -m slow; scene 1 (40 s on one core of the 2-core VM) in the default run
 @pytest.mark.parametrize("scene_index", [pytest.param(0, marks=pytest.mark.slow), 1])
 def test_implicit_gradient_matches_finite_differences(x64, scene_index):
     """Directional derivatives of w . xi(xi*) for random w and directions. The finite
@@ -53,8 +57,7 @@ def test_implicit_gradient_matches_finite_differences(x64, scene_index):
     for _ in range(2):
         xs = _anchor(scene, rng)
         w = jnp.asarray(rng.normal(size=xs.shape[0]))
-        grad = _weighted_grad(xs, scene, w)
-        base = project_implicit(SOLVER, xs, scene)
+        grad, base = _weighted_grad(xs, scene, w)
         assert float(SOLVER.residuals(base, scene).total) <= TOL64.projection_residual  # converged problem
         # not vacuous: at least one constraint is active at the base solution (judged from the
         # definitions, verify.judge), so the implicit map is not the identity there
@@ -77,7 +80,7 @@ def test_implicit_gradient_is_a_projection_onto_the_active_tangent_space(x64):
     not the identity when a constraint is active: the obstacle removes a direction."""
     scene = SCENES[0]
     xs = _anchor(scene, np.random.default_rng(5))
-    J = jax.jacrev(lambda x: project_implicit(SOLVER, x, scene))(xs)
+    J = jax.jit(jax.jacrev(lambda x: project_implicit(SOLVER, x, scene)))(xs)
     J = np.asarray(J)
     np.testing.assert_allclose(J, J.T, atol=1e-8)
     eig = np.linalg.eigvalsh(0.5 * (J + J.T))
@@ -92,7 +95,7 @@ def test_implicit_gradient_vmaps(x64):
     xs = jnp.stack([_anchor(scene, rng) for _ in range(3)])
     grads = jax.jit(jax.vmap(jax.grad(lambda x: jnp.sum(project_implicit(SOLVER, x, scene) ** 2))))(xs)
     assert grads.shape == xs.shape and bool(jnp.all(jnp.isfinite(grads)))
-    one = jax.grad(lambda x: jnp.sum(project_implicit(SOLVER, x, scene) ** 2))(xs[1])
+    one = jax.jit(jax.grad(lambda x: jnp.sum(project_implicit(SOLVER, x, scene) ** 2)))(xs[1])
     np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(one), rtol=1e-9, atol=1e-9)
 
 
@@ -109,7 +112,7 @@ def test_unrolled_gradient_converges_to_the_implicit_one():
     rng = np.random.default_rng(0)
     xs = _anchor(scene, rng)
     w = jnp.asarray(rng.normal(size=xs.shape[0]))
-    implicit = _weighted_grad(xs, scene, w)
+    implicit, _ = _weighted_grad(xs, scene, w)
     long_run = ProjectionSolver(ProjectionConfig(iterations=UNROLLED_ITERATIONS))
     unrolled = jax.jit(jax.grad(lambda x: jnp.dot(w, long_run.run(x, scene).xi)))(xs)
     rel = float(jnp.linalg.norm(unrolled - implicit) / jnp.linalg.norm(implicit))
@@ -130,8 +133,8 @@ def _float32_agreement():
         for _ in range(3):
             xs = _anchor(scene, rng)
             w = jnp.asarray(rng.normal(size=xs.shape[0]))
-            g64 = _weighted_grad(xs, scene, w)
-            g32 = _weighted_grad(xs.astype(jnp.float32), s32, w.astype(jnp.float32))
+            g64, _ = _weighted_grad(xs, scene, w)
+            g32, _ = _weighted_grad(xs.astype(jnp.float32), s32, w.astype(jnp.float32))
             assert g32.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(g32)))
             assert float(jnp.linalg.norm(g32)) > 0.0
             out.append(float(jnp.linalg.norm(g32 - g64) / jnp.linalg.norm(g64)))

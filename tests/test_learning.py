@@ -99,7 +99,8 @@ def test_one_step_lowers_the_loss_and_gradients_flow_through_the_projection(data
     model = init_model(cfg, planner.config)
     rows = _batch(dataset)
     key = jax.random.PRNGKey(0)
-    (loss0, _), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, rows, key, 0.1, planner, cfg)
+    value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(loss_fn, has_aux=True))
+    (loss0, _), grads = value_and_grad(model, rows, key, 0.1, planner, cfg)
     leaves = [g for g in jax.tree_util.tree_leaves(eqx.filter(grads, eqx.is_array))]
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
     assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
@@ -107,7 +108,7 @@ def test_one_step_lowers_the_loss_and_gradients_flow_through_the_projection(data
     state = opt.init(eqx.filter(model, eqx.is_array))
     updates, _ = opt.update(grads, state, eqx.filter(model, eqx.is_array))
     model1 = eqx.apply_updates(model, updates)
-    loss1, _ = loss_fn(model1, rows, key, 0.1, planner, cfg)
+    (loss1, _), _ = value_and_grad(model1, rows, key, 0.1, planner, cfg)
     assert float(loss1) < float(loss0)
 
 
@@ -119,7 +120,7 @@ def test_projection_changes_the_gradient(dataset):
     for projection in (True, False):
         cfg = TrainConfig(kind="mlp", projection=projection, **SMALL_MODEL)
         model = init_model(cfg, planner.config)
-        g = eqx.filter_grad(lambda m: loss_fn(m, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)[0])(model)
+        g = eqx.filter_jit(eqx.filter_grad(lambda m: loss_fn(m, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)[0]))(model)
         grads[projection] = np.asarray(g.net.head.weight)[8:]  # rows of the 22 multiplier outputs
     assert np.abs(grads[True]).sum() > 0 and np.abs(grads[False]).sum() == 0
 
@@ -331,12 +332,13 @@ def test_one_implicit_step_has_finite_gradients_that_lower_the_loss(dataset, kin
     model = init_model(cfg, planner.config)
     rows = _batch(dataset)
     key = jax.random.PRNGKey(0)
-    (loss0, _), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, rows, key, 0.1, planner, cfg)
+    value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(loss_fn, has_aux=True))
+    (loss0, _), grads = value_and_grad(model, rows, key, 0.1, planner, cfg)
     leaves = jax.tree_util.tree_leaves(eqx.filter(grads, eqx.is_array))
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves) and sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
     opt = make_optimizer(cfg)
     updates, _ = opt.update(grads, opt.init(eqx.filter(model, eqx.is_array)), eqx.filter(model, eqx.is_array))
-    loss1, _ = loss_fn(eqx.apply_updates(model, updates), rows, key, 0.1, planner, cfg)
+    (loss1, _), _ = value_and_grad(eqx.apply_updates(model, updates), rows, key, 0.1, planner, cfg)
     assert float(loss1) < float(loss0)
 
 
@@ -367,7 +369,8 @@ def test_lane_keeping_weight_is_checked_and_adds_a_loss_part(dataset):
     rows = _batch(dataset)
     cfg = TrainConfig(kind="mlp", lane_weight=10.0, **SMALL_MODEL)
     model = init_model(cfg, planner.config)
-    loss, parts = loss_fn(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
-    plain, plain_parts = loss_fn(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg.replace(lane_weight=0.0))
+    jitted = eqx.filter_jit(loss_fn)
+    loss, parts = jitted(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
+    plain, plain_parts = jitted(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg.replace(lane_weight=0.0))
     assert "edge" in parts and "edge" not in plain_parts
     np.testing.assert_allclose(float(loss), float(plain) + 10.0 * float(parts["edge"]), rtol=1e-5)

@@ -34,7 +34,7 @@ def test_dtype_preserved(dtype, easy_scene):
         xs = BehaviouralQP().solve(p, jnp.asarray(easy_scene.ego, dtype))
         st = project_batch(solver, xs, easy_scene)
         assert xs.dtype == st.xi.dtype == st.lam.dtype == st.history.total.dtype == jnp.dtype(dtype)
-        g = jax.grad(_loss(solver, easy_scene))(p[0], jnp.zeros(22, dtype))
+        g = jax.jit(jax.grad(_loss(solver, easy_scene)))(p[0], jnp.zeros(22, dtype))
         assert g.dtype == jnp.dtype(dtype)
 
 
@@ -59,12 +59,12 @@ def test_jit_vmap_grad_compose_under_jit(x64, easy_scene):
     loss = _loss(solver, easy_scene)
     p = jnp.asarray(P)
     lam = jnp.zeros((3, 22))
-    one = jax.jit(jax.grad(loss))
-    per_sample = jnp.stack([one(p[i], lam[i]) for i in range(3)])
-    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(loss)))(p, lam), per_sample, rtol=1e-9, atol=1e-9)
-    val, (gp, gl) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(p[0], lam[0])
+    one = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    per_sample = [one(p[i], lam[i]) for i in range(3)]
+    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(loss)))(p, lam), jnp.stack([g[0] for _, g in per_sample]),
+                               rtol=1e-9, atol=1e-9)
+    val, (gp, gl) = per_sample[0]
     assert np.isfinite(float(val)) and gl.shape == (22,) and float(jnp.max(jnp.abs(gl))) > 0
-    np.testing.assert_allclose(gp, per_sample[0], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(jax.jit(jax.jacfwd(loss))(p[0], lam[0]), gp, rtol=1e-9, atol=1e-9)
 
 
@@ -109,6 +109,7 @@ def test_vmap_over_scenes(easy_scene, dense_scene):
 def test_checkpoint_gives_same_gradient(x64, easy_scene):
     p = jnp.asarray(P[0])
     lam = jnp.zeros(22)
-    plain = jax.grad(_loss(ProjectionSolver(ProjectionConfig(iterations=20)), easy_scene))(p, lam)
-    ckpt = jax.grad(_loss(ProjectionSolver(ProjectionConfig(iterations=20, checkpoint=True)), easy_scene))(p, lam)
+    plain = jax.jit(jax.grad(_loss(ProjectionSolver(ProjectionConfig(iterations=20)), easy_scene)))(p, lam)
+    ckpt = jax.jit(jax.grad(_loss(ProjectionSolver(ProjectionConfig(iterations=20, checkpoint=True)),
+                                  easy_scene)))(p, lam)
     np.testing.assert_allclose(ckpt, plain, rtol=1e-10, atol=1e-10)

@@ -19,6 +19,7 @@ a resume (a damaged file is named, never loaded), and a run holds ``DIR/.lock``
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -180,6 +181,28 @@ def _beta(cfg: TrainConfig, step: int) -> float:
 VALIDATION_CHUNK = 512
 
 
+@functools.lru_cache(maxsize=4)
+def _compiled_steps(planner_config: PlannerConfig, cfg: TrainConfig):
+    """(train_step, eval_loss), jitted once per (planner config, training config): a resumed
+    or repeated run in the same process reuses the compiled steps."""
+    planner = Planner(planner_config)
+    opt = make_optimizer(cfg)
+
+    @eqx.filter_jit
+    def train_step(model, opt_state, rows, key, beta):
+        (loss, parts), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, rows, key, beta, planner, cfg)
+        updates, opt_state = opt.update(grads, opt_state, eqx.filter(model, eqx.is_array))
+        model = eqx.apply_updates(model, updates)
+        gnorm = optax.tree.norm(grads)
+        return model, opt_state, loss, parts, gnorm
+
+    @eqx.filter_jit
+    def eval_loss(model, rows, key, beta):
+        return loss_fn(model, rows, key, beta, planner, cfg)
+
+    return train_step, eval_loss
+
+
 def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_config: PlannerConfig, *,
           progress: bool = True, steps: int | None = None) -> dict[str, Any]:
     """Train (or resume) into ``out``; ``steps`` stops early (for tests) without changing cfg.
@@ -219,7 +242,6 @@ def _train_locked(data_dir, out: Path, cfg: TrainConfig, planner_config: Planner
     if n < cfg.batch_size:
         raise ValueError(f"{data_dir} has {n} training rows, fewer than batch_size {cfg.batch_size}")
     dataset_id = [s["sha256"][:12] for s in read_manifest(data_dir)["shards"]]
-    planner = Planner(planner_config)
     model = init_model(cfg, planner_config)
     opt = make_optimizer(cfg)
     opt_state = opt.init(eqx.filter(model, eqx.is_array))
@@ -255,17 +277,7 @@ def _train_locked(data_dir, out: Path, cfg: TrainConfig, planner_config: Planner
                              f"{meta_path.name} to start the run again") from None
         print(f"resuming {out} at step {start}", file=sys.stderr)
 
-    @eqx.filter_jit
-    def train_step(model, opt_state, rows, key, beta):
-        (loss, parts), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, rows, key, beta, planner, cfg)
-        updates, opt_state = opt.update(grads, opt_state, eqx.filter(model, eqx.is_array))
-        model = eqx.apply_updates(model, updates)
-        gnorm = optax.tree.norm(grads)
-        return model, opt_state, loss, parts, gnorm
-
-    @eqx.filter_jit
-    def eval_loss(model, rows, key, beta):
-        return loss_fn(model, rows, key, beta, planner, cfg)
+    train_step, eval_loss = _compiled_steps(planner_config, cfg)
 
     def as_jax(rows, idx=None):
         return {k: jnp.asarray(v if idx is None else v[idx]) for k, v in rows.items()
