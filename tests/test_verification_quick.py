@@ -465,7 +465,7 @@ def test_pytest_m_verification_runs_the_verification_profile(tmp_path):
 
     env = {k: v for k, v in os.environ.items() if k != "HYPOTHESIS_PROFILE"}
     root = Path(__file__).resolve().parent.parent
-    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "verification",
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", "-m", "verification",
                           f"{Path(__file__).name}::test_the_verification_run_loads_the_verification_profile"],
                          cwd=root / "tests", env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0 and "1 passed" in out.stdout, out.stdout + out.stderr
