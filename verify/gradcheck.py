@@ -286,7 +286,7 @@ def _path(solver: ProjectionSolver, xi_star, scene: Scene, lam0):
     ramp) when it has one (then lam0 only seeds the first run), else the multipliers ``lam``.
     """
     ramp = solver.config.iterations
-    first = solver.run(xi_star, scene, iterations=1, state=solver.init(xi_star, scene, lam=lam0, ramp=ramp))
+    first = solver.run(xi_star, scene, iterations=1, state=solver.init(xi_star, scene, lam0=lam0, ramp=ramp))
     exact = getattr(first, "state", None)
 
     def body(carry, _):

@@ -123,20 +123,20 @@ class ProjectionSolver(eqx.Module):
         """Constraint violation norms of coefficients xi (2n,) in a scene (no iteration)."""
         return problem.residuals(self, xi, scene)
 
-    def init(self, xi_star, scene: Scene, *, xi0=None, duals: Duals | None = None, lam=None,
+    def init(self, xi_star, scene: Scene, *, xi0=None, dual0: Duals | None = None, lam0=None,
              ramp: int | None = None) -> SolverState:
         """Starting state for anchor xi* (2n,): iterate ``xi0`` (default xi*); duals from
-        ``duals`` (exact) or ``lam`` (2n,) coefficient-space multipliers (lifted), else 0.
+        ``dual0`` (exact) or ``lam0`` (2n,) coefficient-space multipliers (lifted), else 0.
         ``ramp``: iterations over which the penalty grows (default ``config.iterations``)."""
         xi_star = as_floating(xi_star)
         dtype = xi_star.dtype
         n = self.num_coefficients
         prob = build_problem(self, xi_star, scene)
         c0 = prob.anchor if xi0 is None else jnp.asarray(xi0, dtype).reshape(2, n)
-        if duals is not None:
-            y0 = Duals(*(jnp.asarray(a, dtype) for a in duals))
-        elif lam is not None:
-            y0 = lift(self, jnp.asarray(lam, dtype).reshape(2, n), prob, dtype)
+        if dual0 is not None:
+            y0 = Duals(*(jnp.asarray(a, dtype) for a in dual0))
+        elif lam0 is not None:
+            y0 = lift(self, jnp.asarray(lam0, dtype).reshape(2, n), prob, dtype)
         else:
             # derived from c0 (not fresh constants) so that the carry has the same type as
             # the scan's output under shard_map, where the batch axis is "varying"
@@ -171,7 +171,7 @@ class ProjectionSolver(eqx.Module):
         dtype = xi_star.dtype
         num_iter = self.config.iterations if iterations is None else int(iterations)
         if state is None:
-            state = self.init(xi_star, scene, xi0=xi0, duals=dual0, lam=lam0,
+            state = self.init(xi_star, scene, xi0=xi0, dual0=dual0, lam0=lam0,
                               ramp=num_iter if ramp is None else int(ramp))
         prob = build_problem(self, xi_star, scene)
 
@@ -200,8 +200,8 @@ class ProjectionSolver(eqx.Module):
         return ProjectionState(xi=out.xi, lam=lam.reshape(-1), history=history, dual=y, state=out)
 
     def solve(self, xi_star, scene: Scene, *, tol: float | None = None, step_tol: float | None = None,
-              max_iterations: int | None = None, xi0=None, duals: Duals | None = None,
-              lam=None, polish: bool = False) -> SolveResult:
+              max_iterations: int | None = None, xi0=None, dual0: Duals | None = None,
+              lam0=None, polish: bool = False) -> SolveResult:
         """Iterate until the violation c_res <= ``tol`` and the relative step <= ``step_tol``
         (defaults: diffproj.tolerances for the dtype), or ``max_iterations`` (default
         3 x config.iterations). The penalty ramp spans ``config.iterations``. Under vmap
@@ -215,7 +215,7 @@ class ProjectionSolver(eqx.Module):
         tol = tols.projection_residual if tol is None else float(tol)
         step_tol = tols.projection_step if step_tol is None else float(step_tol)
         max_iterations = 3 * max(self.config.iterations, 1) if max_iterations is None else int(max_iterations)
-        init = self.init(xi_star, scene, xi0=xi0, duals=duals, lam=lam)
+        init = self.init(xi_star, scene, xi0=xi0, dual0=dual0, lam0=lam0)
         prob = build_problem(self, xi_star, scene)
         c0 = init.xi.reshape(2, -1)
         big = jnp.asarray(jnp.inf, dtype)
