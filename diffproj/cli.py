@@ -15,30 +15,9 @@ from typing import Any, Sequence
 
 from ._xla import configure_cpu
 from .argtypes import batch_int, episodes_int, iterations_int, positive_int as _positive_int, retries_int, steps_int
+from .commands._common import guarded
 from .commands.driving import bench_command, collect_command, render_command, report_command, train_command
 from .commands.plan import plan_command
-
-
-def _guarded(command):
-    """A subcommand with the documented exit codes: what it returns (0, 1, 2), 2 for a run
-    directory held by another run (one line), 3 for a results write that failed or a bug."""
-    def run(args: argparse.Namespace) -> int:
-        from .commands._common import unexpected
-        from .io import RunLockedError
-
-        try:
-            return command(args)
-        except RunLockedError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            raise
-        except Exception as exc:
-            return unexpected(exc)
-
-    run.__name__ = run.__qualname__ = command.__name__
-    run.__doc__ = command.__doc__
-    return run
 
 
 def _planner_names() -> tuple[str, ...]:
@@ -147,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="results/bench", help="output directory (default results/bench)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_ray_options(bench)
-    bench.set_defaults(func=_guarded(bench_command))
+    bench.set_defaults(func=guarded(bench_command))
 
     report = sub.add_parser("report", help="plots (the paper's Fig. 5) from a bench directory, or a paired "
                                            "comparison of two (report A B)")
@@ -159,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--collisions", action="store_true",
                         help="print what preceded each collision (the last 2 s, step by step) and count the "
                              "steps that drove a plan known to collide; writes collisions.{json,txt}")
-    report.set_defaults(func=_guarded(report_command))
+    report.set_defaults(func=guarded(report_command))
 
     coll = sub.add_parser("collect", help="expert demonstrations (CEM planner) as resumable shards")
     _add_driving_options(coll, multiple=True, planner=False)
@@ -168,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     coll.add_argument("--out", default="data/expert", help="dataset directory (default data/expert)")
     coll.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_ray_options(coll)
-    coll.set_defaults(func=_guarded(collect_command))
+    coll.set_defaults(func=guarded(collect_command))
 
     tr = sub.add_parser("train", help="train the CVAE (supervised) or MLP (self-supervised) through the projection")
     tr.add_argument("model", choices=("cvae", "mlp"))
@@ -196,12 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "data term at the polished fixed point, by implicit differentiation (slower)")
     tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
-    tr.set_defaults(func=_guarded(train_command))
+    tr.set_defaults(func=guarded(train_command))
 
     render = sub.add_parser("render", help="film one episode with the planned trajectories drawn on it")
     _add_driving_options(render, multiple=False)
     render.add_argument("--out", default="episode.gif", help="output .gif or .mp4 (default episode.gif)")
-    render.set_defaults(func=_guarded(render_command))
+    render.set_defaults(func=guarded(render_command))
     for choice in sub.choices.values():  # every subcommand: bad flags give one line, exit 2
         choice.error = types.MethodType(_one_line_error, choice)  # type: ignore[method-assign]
     return parser

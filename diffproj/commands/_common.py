@@ -1,8 +1,11 @@
-"""What every subcommand shares: the dtype switch and the exit-3 handler."""
+"""What every subcommand shares: the dtype switch, the exit-3 handler and the wrapper that
+gives a subcommand the documented exit codes."""
 
 from __future__ import annotations
 
+import argparse
 import sys
+from typing import Callable
 
 
 def set_dtype(name: str) -> None:
@@ -26,3 +29,29 @@ def unexpected(exc: Exception) -> int:
     traceback.print_exception(exc)
     print("internal error (exit 3): please report it with the traceback above", file=sys.stderr)
     return 3
+
+
+def guarded(command: Callable[[argparse.Namespace], int], refused: tuple[type[Exception], ...] | None = None):
+    """``command`` with the documented exit codes: what it returns (0, 1, 2); 2 with one line
+    for an exception of ``refused`` (default: a run directory held by another run,
+    ``io.RunLockedError``); 3 for a results write that failed or a bug (``unexpected``)."""
+    def run(args: argparse.Namespace) -> int:
+        if refused is None:
+            from ..io import RunLockedError
+
+            one_line: tuple[type[Exception], ...] = (RunLockedError,)
+        else:
+            one_line = refused
+        try:
+            return command(args)
+        except one_line as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:
+            return unexpected(exc)
+
+    run.__name__ = run.__qualname__ = command.__name__
+    run.__doc__ = command.__doc__
+    return run

@@ -9,7 +9,7 @@ import time
 from typing import Any
 
 from ..argtypes import MEMORY_CAP_BYTES, memory_problem, projection_memory_bytes
-from ._common import set_dtype, unexpected
+from ._common import guarded, set_dtype
 
 
 #: refuse a run whose projection state would need more than this (bytes, estimated; the
@@ -29,23 +29,11 @@ class PlanInputError(Exception):
     """Bad input to ``plan``: one line on stderr, exit 2."""
 
 
-def plan_command(args: argparse.Namespace) -> int:
+def _plan(args: argparse.Namespace) -> int:
     """Exit 0: every scene planned with finite results (infeasible-start scenes included
     unless --strict); 1: a non-finite result, or --strict and an infeasible start; 2: bad
     input (one line each) or nothing to plan; 3: a bug (traceback), or the results could
     not be written (one line; the previous results are kept)."""
-    try:
-        return _plan(args)
-    except PlanInputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        raise
-    except Exception as exc:
-        return unexpected(exc)
-
-
-def _plan(args: argparse.Namespace) -> int:
     from ..config import PlannerConfig, ProjectionConfig
     from ..io import JsonlWriter, OutputPathError
     from ..scene import SceneError
@@ -240,3 +228,6 @@ def plan_grid(scene, batch: int):
     if grid.shape[0] == batch:
         return grid
     return grid[np.round(np.linspace(0, grid.shape[0] - 1, batch)).astype(int)]
+
+
+plan_command = guarded(_plan, (PlanInputError,))

@@ -183,8 +183,8 @@ VALIDATION_CHUNK = 512
 
 @functools.lru_cache(maxsize=4)
 def _compiled_steps(planner_config: PlannerConfig, cfg: TrainConfig):
-    """(train_step, eval_loss), jitted once per (planner config, training config): a resumed
-    or repeated run in the same process reuses the compiled steps."""
+    """(optimizer, train_step, eval_loss), the steps jitted once per (planner config, training
+    config): a resumed or repeated run in the same process reuses the compiled steps."""
     planner = Planner(planner_config)
     opt = make_optimizer(cfg)
 
@@ -200,7 +200,7 @@ def _compiled_steps(planner_config: PlannerConfig, cfg: TrainConfig):
     def eval_loss(model, rows, key, beta):
         return loss_fn(model, rows, key, beta, planner, cfg)
 
-    return train_step, eval_loss
+    return opt, train_step, eval_loss
 
 
 def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_config: PlannerConfig, *,
@@ -243,7 +243,7 @@ def _train_locked(data_dir, out: Path, cfg: TrainConfig, planner_config: Planner
         raise ValueError(f"{data_dir} has {n} training rows, fewer than batch_size {cfg.batch_size}")
     dataset_id = [s["sha256"][:12] for s in read_manifest(data_dir)["shards"]]
     model = init_model(cfg, planner_config)
-    opt = make_optimizer(cfg)
+    opt, train_step, eval_loss = _compiled_steps(planner_config, cfg)
     opt_state = opt.init(eqx.filter(model, eqx.is_array))
     state_path, meta_path, best_path = out / "checkpoint.eqx", out / "checkpoint.json", out / "best.eqx"
     history: list[dict[str, float]] = []
@@ -276,8 +276,6 @@ def _train_locked(data_dir, out: Path, cfg: TrainConfig, planner_config: Planner
                              f"{str(exc).splitlines()[0] if str(exc) else ''}): delete {state_path.name} and "
                              f"{meta_path.name} to start the run again") from None
         print(f"resuming {out} at step {start}", file=sys.stderr)
-
-    train_step, eval_loss = _compiled_steps(planner_config, cfg)
 
     def as_jax(rows, idx=None):
         return {k: jnp.asarray(v if idx is None else v[idx]) for k, v in rows.items()
