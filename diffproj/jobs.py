@@ -127,15 +127,22 @@ def run_jobs(items: Iterable[tuple], local: Callable, *, remote: Callable | None
     """Yield ``(item, result)`` for every argument tuple in ``items``.
 
     Without ``ray_address``: ``local(*item)`` in order, in this process (``local`` may keep
-    state, e.g. a planner per road). With it: ``remote(*item)`` as one Ray task per item, in
+    state, e.g. a planner per road), each call under ``dtype`` (JAX's x64 mode switched for the
+    call and restored after it), so that a run gives the same records whatever mode the
+    process was in. With it: ``remote(*item)`` as one Ray task per item, in
     the order the tasks finish, each worker switched to ``dtype`` first; ``remote`` must be a
     module-level function (Ray pickles it by reference) and returns what ``local`` would.
     Lost workers are retried up to ``max_retries`` times (``ray_imap``).
     """
     items = list(items)
     if ray_address is None or not items:
+        import jax
+
         for item in items:
-            yield item, local(*item)
+            # the run's dtype, whatever x64 mode this process was left in (as in a worker)
+            with jax.enable_x64(dtype == "float64"):
+                result = local(*item)
+            yield item, result
         return
     if remote is None:
         raise ValueError("run_jobs on Ray needs a module-level remote function")

@@ -59,6 +59,15 @@ def x64():
 
 
 @pytest.fixture(autouse=True)
+def _restore_x64():
+    """A test that switches JAX's x64 mode for good (``--dtype float64`` on the command line
+    does) leaves the next test in the mode it found."""
+    old = jax.config.jax_enable_x64
+    yield
+    jax.config.update("jax_enable_x64", old)
+
+
+@pytest.fixture(autouse=True)
 def _x64_for_verification(request):
     """Verification tests always run with float64 available."""
     if request.node.get_closest_marker("verification") is not None:

@@ -25,13 +25,6 @@ ON_EGO = {"name": "crash", "lanes": {"lower": -3.0, "upper": 3.0}, "ego": {"vx":
           "behaviour": [{"speeds": [10.0] * 4, "offsets": [0.0] * 4}]}
 
 
-@pytest.fixture(autouse=True)
-def _restore_x64():
-    old = jax.config.jax_enable_x64
-    yield
-    jax.config.update("jax_enable_x64", old)
-
-
 def _with(**changes):
     out = json.loads(json.dumps(GOOD))
     out.update(changes)

@@ -25,6 +25,25 @@ def test_missing_ray_gives_an_install_hint(monkeypatch):
         distributed.require_ray()
 
 
+def test_a_local_run_gives_its_dtype_s_records_whatever_mode_the_process_is_in(tmp_path):
+    """A float32 collection in a process left in x64 mode (by an earlier float64 run) writes the
+    shards of a fresh process, as a Ray worker does; before, the CEM expert's shards differed."""
+    import jax
+
+    from diffproj.learn.collect import collect
+    from diffproj.learn.data import read_manifest
+    from diffproj.planners.cem import CEMConfig
+
+    settings = BenchSettings(preset=TINY)
+    kwargs = dict(lanes=[4], densities=[1.5], episodes=1, seed=3, cem=CEMConfig(rounds=2, elites=4), progress=False)
+    collect(tmp_path / "plain", settings, **kwargs)
+    with jax.enable_x64(True):
+        collect(tmp_path / "x64", settings, **kwargs)
+        assert jax.config.jax_enable_x64  # the run restores the mode it found
+    shards = [{s["file"]: s["sha256"] for s in read_manifest(tmp_path / d)["shards"]} for d in ("plain", "x64")]
+    assert len(shards[0]) == 1 and shards[0] == shards[1]
+
+
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray")

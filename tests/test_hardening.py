@@ -45,13 +45,6 @@ GOOD = {"name": "s", "lanes": {"lower": -3.0, "upper": 3.0}, "ego": {"vx": 10.0,
         "behaviour": [{"speeds": [10.0] * 4, "offsets": [0.0] * 4}]}
 
 
-@pytest.fixture(autouse=True)
-def _restore_x64():
-    old = jax.config.jax_enable_x64
-    yield
-    jax.config.update("jax_enable_x64", old)
-
-
 def _main(argv, capsys):
     rc = cli.main(argv)
     out = capsys.readouterr()
