@@ -27,8 +27,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import convergence_experiments  # noqa: E402  (docs/, this script's folder)
-from convergence_experiments import OBJECTIVE_FLOOR, RATIO_LIMIT, SPREAD_LIMIT, TYPES, VIOLATION_TARGET  # noqa: E402
+from convergence_experiments import BASE, OBJECTIVE_FLOOR, RATIO_LIMIT, SPREAD_LIMIT, TYPES, VIOLATION_TARGET  # noqa: E402
 from diffproj.tolerances import tolerances_for  # noqa: E402
+
+GROWTH = BASE.rho_growth  # (start, end) factor on the penalties over a run
 
 GRADIENT_TOLERANCE = tolerances_for("float64").gradient
 PLOT_FLOOR = 1e-12  # exact zeros (constraint satisfied) are drawn here on log axes
@@ -85,7 +87,7 @@ def fig_residual(out, iters, h64, tot64, n_problems, n_scenes):
     _iter_axis(ax, N)
     ax.legend(fontsize=8)
     fig.suptitle(f"a. Constraint violation $\\|F\\xi_k - \\Pi_C(F\\xi_k)\\|$ of iterate k, float64, "
-                 f"default $\\rho$ = 100 ({n_problems} problems: {n_scenes} suite scenes x "
+                 f"default $\\rho$ = 100 x growth {GROWTH[0]:g} -> {GROWTH[1]:g} over the {N} iterations ({n_problems} problems: {n_scenes} suite scenes x "
                  f"{n_problems // n_scenes} inputs); exact zeros drawn at {PLOT_FLOOR:g}", fontsize=11)
     fig.tight_layout()
     fig.savefig(out / "convergence_residual.png", dpi=110)
@@ -173,7 +175,7 @@ def fig_rho(out, rho_res):
     axes[2].set_ylim(0, 105)
     for ax in axes:
         ax.set_xscale("log")
-        ax.set_xlabel("penalty $\\rho$ (all four penalties equal)")
+        ax.set_xlabel(f"base penalty $\\rho$ (all four equal; growth {GROWTH[0]:g} -> {GROWTH[1]:g} over the budget)")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle("d. Effect of the penalty $\\rho$ at fixed iteration budgets, float64", fontsize=11)
