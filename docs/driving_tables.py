@@ -185,6 +185,38 @@ def study() -> None:
         print(f"| {label} | {cells[0]} | {cells[1]} |")
 
 
+BATCH_VARIANTS = [("clearance preference 2.5 m", "clearance-2.5"), ("collision margin 0.6 m", "collision-margin-0.6"),
+                  ("prediction: constant velocity", "constant-velocity")]
+
+
+def study_batch() -> None:
+    """Batch-MPC, four lanes, density 2.5 (the one cell above its collision limit): each setting
+    changed alone, seeds 0-49, paired with the shipped step's cell of the tables."""
+    shipped = [r for r in records("cpu-4-lane") if r["planner"] == "batch" and r["density"] == 2.5]
+    print("| setting (one change from the shipped step) | collisions [95 % CI] | off-road | speed m/s [95 % CI] (n) | "
+          "collided: variant / shipped, only variant / only shipped (McNemar p) | speed variant - shipped m/s "
+          "[95 % CI] (n) | collision causes |")
+    print("|---|---|---|---|---|---|---|")
+    for label, name in [("shipped", None)] + BATCH_VARIANTS:
+        rs = shipped if name is None else records(f"step-study/batch-4-lane-d2.5-{name}")
+        row = summarise(rs)
+        if not row:
+            print(f"| {label} | - | - | - | - | - | - |")
+            continue
+        (r,) = row
+        pair, speed = "-", "-"
+        if name is not None:
+            (p,) = paired_rows(rs, shipped)
+            pair = (f"{p['collided_a']} / {p['collided_b']}, {p['only_a']} / {p['only_b']} "
+                    f"({p['mcnemar_exact_p']:.2g})")
+            if p["speed_diff_mean"] is not None:
+                speed = f"{p['speed_diff_mean']:+.2f}" + ("" if p["speed_diff_ci"][0] is None else
+                                                           f" [{p['speed_diff_ci'][0]:+.2f}, {p['speed_diff_ci'][1]:+.2f}]")
+                speed += f" ({p['speed_pairs']})"
+        print(f"| {label} | {_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+              f"{r['off_road_episodes']}/{r['episodes']} | {_speed(r)} | {pair} | {speed} | {_causes(r)} |")
+
+
 def sweep() -> None:
     print("| batch x iterations | collisions [95 % CI] | speed m/s [95 % CI] (n) | steps driving c_res > 0.01 (%) | "
           "plan ms median / p95 (one core) | planning s per episode (75 steps) |")
@@ -230,6 +262,7 @@ def forensic(suffix: str, planners=("grid", "batch", "supervised", "self-supervi
 SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe": lambda: forensic(""),"main-4": lambda: main_table(4), "main-2": lambda: main_table(2), "criteria-4": lambda: criteria(4),
             "criteria-2": lambda: criteria(2), "paired-4": lambda: paired(4), "paired-2": lambda: paired(2),
             "learned-4": lambda: learned_vs_grid(4), "learned-2": lambda: learned_vs_grid(2), "study": study,
+            "study-batch": study_batch,
             "sweep": sweep}
 
 

@@ -4,7 +4,8 @@
 # ellipse's longitudinal margin, the headway, the obstacle slots). The shipped setting itself is
 # the first 20 episodes of the density-3.0 cells of full_table.sh. Resumable like every bench run.
 #
-#   sh docs/driving/step_study.sh
+#   sh docs/driving/step_study.sh            # grid, both roads, density 3.0, 20 episodes per setting
+#   sh docs/driving/step_study.sh batch      # Batch-MPC, four lanes, density 2.5, 50 episodes per setting
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving/step-study}
@@ -33,6 +34,27 @@ study() {
     variant distance-slots "$lanes" "$core" --sim obstacle_ranking=distance
 }
 
+# Batch-MPC at four lanes, density 2.5 (the one cell of the tables above its collision limit):
+# seeds 0-49 like the tables, one setting changed at a time, one core.
+batch_variant() {
+    name=$1
+    shift
+    pin=""
+    if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then pin="taskset -c 0"; fi
+    $pin $PYTHON -m diffproj bench --planner batch --lanes 4 --density 2.5 --seed 0 --preset cpu \
+        --out "$OUT/batch-4-lane-d2.5-$name" --quiet "$@"
+}
+
+batch_cell() {
+    batch_variant clearance-2.5 --sim clearance=2.5
+    batch_variant collision-margin-0.6 --sim collision_margin=0.6
+    batch_variant constant-velocity --sim prediction=constant-velocity
+}
+
+if [ "${1:-}" = "batch" ]; then
+    batch_cell
+    exit 0
+fi
 study 4 0 &
 four=$!
 study 2 1
