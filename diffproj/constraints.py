@@ -58,15 +58,28 @@ def obstacle_residual(x, y, obs_x, obs_y, a, b):
     return a * qu, b * qv
 
 
+# Deep inside a lower bound's disc (||(x, y)|| < DIRECTION_FREEZE * lo) the radial step's
+# direction is held constant for differentiation (its value is unchanged). The direction's
+# derivative is ~ lo / ||(x, y)||: a standing start with v_min > 0 put speeds of ~1e-30 m/s
+# there, and 100 unrolled float32 iterations multiplied those factors past float32's range
+# (gradient 7e30 at a lateral acceleration of 1e-25 m/s^2, NaN at 1e-30). Holding the
+# direction below 0.1 lo still left gradients of 1e17-1e19 there; below 0.5 lo, 7-13.
+DIRECTION_FREEZE = 0.5
+
+
 def norm_bound_residual(x, y, lo, hi, lower_active):
     """Residual of lo <= ||(x, y)|| <= hi (radial clip); bounds may be per-sample arrays.
 
     ``lower_active`` (1 or 0, may be an array) says what a (near-)zero vector does: project
-    onto the lower bound along +x (1, for lo > 0), or count as feasible (0)."""
+    onto the lower bound along +x (1, for lo > 0), or count as feasible (0). Below
+    ``DIRECTION_FREEZE * lo`` the direction of the step onto the lower bound is a constant
+    for ``jax.grad`` and ``jax.jvp`` (the same value, a bounded derivative)."""
     ok, inv_s = safe_inverse_norm(x, y)
     shrink = 1.0 - jnp.clip(1.0, lo * inv_s, hi * inv_s)  # 1 - clip(s, lo, hi) / s
-    rx = jnp.where(ok, x * shrink, lower_active * (x - lo))
-    ry = jnp.where(ok, y * shrink, lower_active * y)
+    deep = ok & (DIRECTION_FREEZE * lo * inv_s > 1.0)
+    ux, uy = lax.stop_gradient(x * inv_s), lax.stop_gradient(y * inv_s)
+    rx = jnp.where(ok, jnp.where(deep, x - lo * ux, x * shrink), lower_active * (x - lo))
+    ry = jnp.where(ok, jnp.where(deep, y - lo * uy, y * shrink), lower_active * y)
     return rx, ry
 
 

@@ -140,6 +140,24 @@ def test_projection_values_and_gradients_are_finite(spec, lam_scale, dtype, solv
     _values_and_gradients_are_finite(spec, lam_scale, dtype, solver)
 
 
+@pytest.mark.parametrize("ay", [1.175494351e-38, 1e-30, 1e-25], ids=["smallest-normal", "1e-30", "1e-25"])
+def test_standing_start_with_v_min_has_a_bounded_float32_gradient(ay):
+    """The example the verification profile found: the ego at rest, a lateral acceleration of
+    1.2e-38 m/s^2, v_min = 1 m/s, float32. The speed bound's radial step had a derivative of
+    ~ v_min / speed at speeds of ~1e-30 m/s: the gradient was NaN (7e30 at 1e-25). With the
+    direction held below half of v_min (constraints.DIRECTION_FREEZE) it is 6.7-13.4 here; 1e4
+    leaves a wide margin and still fails at the earlier 7e30."""
+    spec = scene_from_json({"name": "standing", "lanes": {"lower": -3.0, "upper": 3.0},
+                            "ego": {"vx": 0.0, "vy": 0.0, "ax": 0.0, "ay": ay}, "obstacles": [], "v_des": 0.0,
+                            "behaviour": [{"speeds": [0.0] * 4, "offsets": [0.0] * 4}]})
+    z = np.zeros(30, np.float32)
+    expert = np.zeros(2 * make_basis().num_samples, np.float32)
+    value, grad = compiled_value_and_grad(_combined_loss, 3)(jnp.asarray(z), spec.scene, jnp.asarray(expert),
+                                                             SOLVER_VMIN)
+    assert grad.dtype == jnp.float32 and np.isfinite(float(value))
+    assert np.all(np.isfinite(np.asarray(grad))) and float(np.max(np.abs(np.asarray(grad)))) < 1e4
+
+
 @pytest.mark.slow
 @pytest.mark.verification
 @LONG
