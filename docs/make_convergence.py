@@ -175,7 +175,7 @@ def fig_rho(out, rho_res):
     axes[2].set_ylim(0, 105)
     for ax in axes:
         ax.set_xscale("log")
-        ax.set_xlabel(f"base penalty $\\rho$ (all four; growth {GROWTH[0]:g} -> {GROWTH[1]:g})")
+        ax.set_xlabel(f"base penalty $\\rho$ (all four equal; growth {GROWTH[0]:g} -> {GROWTH[1]:g} over the budget)")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle("d. Effect of the penalty $\\rho$ at fixed iteration budgets, float64", fontsize=11)
