@@ -64,6 +64,14 @@ def _steps(r: dict) -> str:
             f"{'-' if feasible is None else f'{100 * feasible / n:.2f}'}")
 
 
+def _speed_diff(p: dict) -> str:
+    """Mean paired speed difference of a ``paired_rows`` row, its interval and pair count."""
+    if p["speed_diff_mean"] is None:
+        return "-"
+    ci = "" if p["speed_diff_ci"][0] is None else f" [{p['speed_diff_ci'][0]:+.2f}, {p['speed_diff_ci'][1]:+.2f}]"
+    return f"{p['speed_diff_mean']:+.2f}{ci} ({p['speed_pairs']})"
+
+
 def _causes(r: dict) -> str:
     parts = [f"{label} {r[f'cause_{c}']}" for c, label in CAUSE.items() if r.get(f"cause_{c}")]
     return ", ".join(parts) or "-"
@@ -124,10 +132,7 @@ def paired(lanes: int) -> None:
     for p in (paired_rows(mine, published) if mine and published else []):
         if not p["paired_episodes"]:
             continue
-        speed = "-" if p["speed_diff_mean"] is None else (
-            f"{p['speed_diff_mean']:+.2f}" + ("" if p["speed_diff_ci"][0] is None else
-                                              f" [{p['speed_diff_ci'][0]:+.2f}, {p['speed_diff_ci'][1]:+.2f}]")
-            + f" ({p['speed_pairs']})")
+        speed = _speed_diff(p)
         print(f"| {p['a']} | {p['density']} | {p['paired_episodes']} | {p['collided_a']} / {p['collided_b']} | "
               f"{p['only_a']} | {p['only_b']} | {p['mcnemar_exact_p']:.3g} | {speed} |")
     rows = summarise(published)
@@ -209,10 +214,7 @@ def study_batch() -> None:
             (p,) = paired_rows(rs, shipped)
             pair = (f"{p['collided_a']} / {p['collided_b']}, {p['only_a']} / {p['only_b']} "
                     f"({p['mcnemar_exact_p']:.2g})")
-            if p["speed_diff_mean"] is not None:
-                speed = f"{p['speed_diff_mean']:+.2f}" + ("" if p["speed_diff_ci"][0] is None else
-                                                           f" [{p['speed_diff_ci'][0]:+.2f}, {p['speed_diff_ci'][1]:+.2f}]")
-                speed += f" ({p['speed_pairs']})"
+            speed = _speed_diff(p)
         print(f"| {label} | {_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
               f"{r['off_road_episodes']}/{r['episodes']} | {_speed(r)} | {pair} | {speed} | {_causes(r)} |")
 
