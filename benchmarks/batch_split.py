@@ -5,7 +5,7 @@
                                      [--out benchmarks/results/batch_split.json]
 
 ``project_batch`` splits a batch across the host CPU devices that diffproj asks XLA for (one
-per core, ``diffproj/_xla.py``) unless ``ProjectionConfig(shard_batch=False)``. Timing:
+per core, ``diffproj/_xla.py``) unless ``ProjectionConfig().updated(shard_batch=False)``. Timing:
 float32, the built-in dense four-lane scene, default grid inputs, planner mode; the two
 variants are compiled first, then timed in alternation (``--rounds`` rounds of
 ``--repeats`` calls), so that machine load affects both alike. Agreement: for float32 and
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         return BehaviouralQP().solve(p, scene.ego), scene
 
     def compiled(split, xi, scene, history=False):
-        solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations, history=history, shard_batch=split))
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=args.iterations, history=history, shard_batch=split))
         return jax.jit(lambda x, sc: project_batch(solver, x, sc).xi).lower(xi, scene).compile()
 
     out = {"batch": args.batch, "iterations": args.iterations, "scene": args.scene,

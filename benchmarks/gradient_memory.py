@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     qp = BehaviouralQP()
     out = {"batch": int(p.shape[0]), "iterations": args.iterations, "dtype": "float32"}
     for checkpoint in (False, True):
-        solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations, checkpoint=checkpoint))
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=args.iterations, checkpoint=checkpoint))
 
         def loss(pp):
             st = project_batch(solver, qp.solve(pp, scene.ego), scene)

@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     fns, out = {}, {"batch": args.batch, "iterations": args.iterations, "dtype": "float32",
                     "scene": args.scene, "variants": {}}
     for name, history in variants.items():
-        solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations, history=history))
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=args.iterations, history=history))
         fn = jax.jit(lambda x, solver=solver: project_batch(solver, x, scene))
         res, first_s = time_once(fn, xs)
         out["variants"][name] = {"compile_s": first_s, "times_ms": [],

@@ -43,7 +43,7 @@ def main(argv=None) -> int:
 
     spec = next(s for s in builtin_scenes() if s.name == "four-lane-dense")
     p = jnp.asarray(default_grid(spec.scene, 1000).astype(np.float32))
-    solver = Planner(PlannerConfig(projection=ProjectionConfig(iterations=100, history=False))).solver
+    solver = Planner(PlannerConfig(projection=ProjectionConfig().updated(iterations=100, history=False))).solver
     scene = spec.scene.astype(jnp.float32)
     xi_star = jax.jit(jax.vmap(lambda pp: solver.qp.solve(pp, scene.ego)))(p)
     c_res = np.asarray(jax.jit(jax.vmap(lambda x: solver.run(x, scene).history.total[-1]))(xi_star))

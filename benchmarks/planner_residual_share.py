@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     p = default_grid(spec.scene, args.batch).astype(np.float32)
     rows = {}
     for name, kw in VARIANTS.items():
-        cfg = ProjectionConfig(**{"iterations": 100, **kw})
+        cfg = ProjectionConfig().updated(**{"iterations": 100, **kw})
         out = Planner(PlannerConfig(projection=cfg)).plan(spec.scene, p, name=spec.name)
         res = np.asarray(out.residual.total)
         rows[name] = {"share_le_1e-2": float(np.mean(res <= 1e-2)), "share_le_1e-3": float(np.mean(res <= 1e-3)),

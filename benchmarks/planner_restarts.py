@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     scene = spec.scene.astype(jnp.float32)
     runs = {}
     for name, restart in (("each sample on its own", RestartConfig(at=0.0)), ("batch restarts", RestartConfig())):
-        planner = Planner(PlannerConfig(projection=ProjectionConfig(iterations=100, history=False), restart=restart))
+        planner = Planner(PlannerConfig(projection=ProjectionConfig().updated(iterations=100, history=False), restart=restart))
         r = planner.plan(scene, p)
         res = np.asarray(r.residual.total)
         ok = res <= 1e-2
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     if args.time_rounds > 0:
         fns, times = {}, {}
         for name, run in runs.items():
-            planner = Planner(PlannerConfig(projection=ProjectionConfig(iterations=100, history=False),
+            planner = Planner(PlannerConfig(projection=ProjectionConfig().updated(iterations=100, history=False),
                                             restart=RestartConfig.from_dict(run["restart"])))
             anchors = planner.behaviour_anchors(scene, p)
             fns[name] = jax.jit(lambda x, sc, pl=planner: pl.project(sc, x)[0].xi).lower(anchors, scene).compile()

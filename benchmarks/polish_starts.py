@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     suite = load_stored()
     tol = tolerances_for("float64").projection_residual
     with jax.enable_x64(True):
-        solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations))
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=args.iterations))
         xs, scenes = suite_inputs(suite)
         state = jax.vmap(solver.init)(xs, scenes)
         polish = jax.jit(jax.vmap(lambda x, s, a: polish_one(solver, x, s, a)))

@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results/projection.json")
     ap.add_argument("--fresh", action="store_true", help="ignore results already in --out")
     ap.add_argument("--no-history", action="store_true",
-                    help="planner mode: ProjectionConfig(history=False), as the driving planners run it")
+                    help="planner mode: ProjectionConfig().updated(history=False), as the driving planners run it")
     args = ap.parse_args(argv)
 
     import jax
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
                           "device": str(jax.devices()[0]), "devices": len(jax.devices()),
                           "python": sys.version.split()[0]}
     spec = next(s for s in builtin_scenes() if s.name == args.scene)
-    solver = ProjectionSolver(ProjectionConfig(iterations=args.iterations, history=not args.no_history))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=args.iterations, history=not args.no_history))
     qp = BehaviouralQP()
     todo = [(b, d) for d in args.dtypes for b in args.batches]
     for batch, dtype in tqdm(todo, desc="projection benchmark", file=sys.stderr):

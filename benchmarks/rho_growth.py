@@ -23,14 +23,14 @@ def main(argv=None) -> int:
 
     suite = load_stored()
     variants = {
-        "fixed rho (metric step)": (ProjectionConfig(iterations=1000, rho_growth=(1.0, 1.0)), "run"),
-        "fixed rho, 5000 it": (ProjectionConfig(iterations=5000, rho_growth=(1.0, 1.0)), "run"),
-        "growth (0.1, 10)": (ProjectionConfig(iterations=1000, rho_growth=(0.1, 10.0)), "run"),
-        "growth (0.03, 30)": (ProjectionConfig(iterations=1000, rho_growth=(0.03, 30.0)), "run"),
-        "growth (0.01, 100) default": (ProjectionConfig(iterations=1000), "run"),
-        "growth (0.01, 100), 3000 it": (ProjectionConfig(iterations=3000), "run"),
-        "default, solve mode (cap 3000)": (ProjectionConfig(iterations=1000), "solve"),
-        "the paper's iteration (reference/paper.py)": (ProjectionConfig(iterations=1000), "paper"),
+        "fixed rho (metric step)": (ProjectionConfig().updated(iterations=1000, rho_growth=(1.0, 1.0)), "run"),
+        "fixed rho, 5000 it": (ProjectionConfig().updated(iterations=5000, rho_growth=(1.0, 1.0)), "run"),
+        "growth (0.1, 10)": (ProjectionConfig().updated(iterations=1000, rho_growth=(0.1, 10.0)), "run"),
+        "growth (0.03, 30)": (ProjectionConfig().updated(iterations=1000, rho_growth=(0.03, 30.0)), "run"),
+        "growth (0.01, 100) default": (ProjectionConfig().updated(iterations=1000), "run"),
+        "growth (0.01, 100), 3000 it": (ProjectionConfig().updated(iterations=3000), "run"),
+        "default, solve mode (cap 3000)": (ProjectionConfig().updated(iterations=1000), "solve"),
+        "the paper's iteration (reference/paper.py)": (ProjectionConfig().updated(iterations=1000), "paper"),
     }
     rows = {}
     for name, (cfg, mode) in variants.items():

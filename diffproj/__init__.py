@@ -2,8 +2,8 @@
 
 from ._xla import configure_cpu
 from .behaviour import constant_behaviour, default_grid
-from .config import (BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig,
-                     SelectionConfig, VehicleConfig)
+from .config import (AdmmConfig, BasisConfig, BehaviourConfig, ExecutionConfig, PlannerConfig, ProblemConfig,
+                     ProjectionConfig, SelectionConfig, VehicleConfig)
 from .feasibility import InfeasibleSceneError, check_feasible, infeasibility_reasons
 from .planner import Planner, PlanResult, positions
 from .projection import ProjectionSolver, ProjectionState, Residuals, project_batch
@@ -13,7 +13,8 @@ from .scene_json import SceneSpec, load_scenes
 
 __all__ = [
     "configure_cpu",
-    "BasisConfig", "BehaviourConfig", "PlannerConfig", "ProjectionConfig", "SelectionConfig",
+    "BasisConfig", "BehaviourConfig", "PlannerConfig", "ProjectionConfig", "ProblemConfig", "AdmmConfig",
+    "ExecutionConfig", "SelectionConfig",
     "VehicleConfig", "Planner", "PlanResult", "ProjectionSolver", "ProjectionState", "Residuals",
     "project_batch", "BehaviouralQP", "Scene", "SceneError", "SceneSpec", "load_scenes",
     "make_scene", "default_grid", "constant_behaviour", "InfeasibleSceneError", "check_feasible",

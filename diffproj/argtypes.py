@@ -9,7 +9,7 @@ The bounds, and where they come from
   ``STATE_FLOATS_PER_INPUT`` floats: the ADMM duals and their temporaries, 8 arrays of
   (2 K + 6) x num floats over the K = 10 obstacle slots, the velocity / acceleration / lane
   rows and the num = 100 trajectory samples, i.e. 8 x 26 x 100 = 20,800 floats. With the
-  per-iterate history (``ProjectionConfig.history``, ``plan`` and ``reference.compare``) each
+  per-iterate history (``ExecutionConfig.history``, ``plan`` and ``reference.compare``) each
   input adds 4 x (N + 1) floats (the four residual norms of every iterate) for N iterations.
   ``projection_memory_bytes`` is that estimate; ``memory_problem`` checks it for the dtype.
 * **--batch, --samples, --batch-size** (inputs per projection): at most ``MAX_BATCH`` =

@@ -1,4 +1,5 @@
-"""Typed, validated configuration for the basis, the behavioural QP and the projection.
+"""Typed, validated configuration for the basis, the behavioural QP, the projection (its three
+parts, ``diffproj/projection_config.py``, re-exported here) and the planning step.
 
 Every field carries its unit in ``metadata["unit"]``. Configs are frozen (hashable), so a
 solver built from one can be passed through ``jax.jit`` as a static value, and they are
@@ -7,63 +8,16 @@ checked when constructed: a bad value raises ``ValueError`` naming the field.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, TypeVar
+from typing import Any, Mapping
 
-T = TypeVar("T")
+from .config_base import ConfigMixin, require, require_finite, unit_field
+from .projection_config import AdmmConfig, ExecutionConfig, ProblemConfig, ProjectionConfig
 
-
-def unit_field(default: Any, unit: str, doc: str) -> Any:
-    """A dataclass field with its unit and a one-line meaning (shown by ``describe``)."""
-    return field(default=default, metadata={"unit": unit, "doc": doc})
-
-
-def require(cond: bool, cls: type, name: str, msg: str) -> None:
-    """Raise ValueError("Class.field: msg") unless ``cond``: config checks name their field."""
-    if not cond:
-        raise ValueError(f"{cls.__name__}.{name}: {msg}")
-
-
-def require_finite(cls: type, name: str, value: Any) -> None:
-    """Require ``value`` to be a finite int or float (not a bool)."""
-    require(
-        isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value),
-        cls,
-        name,
-        f"must be a finite number, got {value!r}",
-    )
-
-
-class ConfigMixin:
-    """Shared helpers: strict construction from dicts, and units for documentation."""
-
-    @classmethod
-    def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
-        """Build from a flat mapping; unknown keys are an error that names them."""
-        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(
-                f"{cls.__name__}: unknown config key(s) {unknown}; known keys are {sorted(known)}"
-            )
-        return cls(**dict(values))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)  # type: ignore[call-overload]
-
-    @classmethod
-    def units(cls) -> dict[str, str]:
-        return {f.name: f.metadata.get("unit", "-") for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-
-    def replace(self: T, **changes: Any) -> T:
-        cls = type(self)
-        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown config key(s) {unknown}")
-        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+__all__ = ["ConfigMixin", "require", "require_finite", "unit_field", "BasisConfig", "BehaviourConfig",
+           "ProblemConfig", "AdmmConfig", "ExecutionConfig", "ProjectionConfig", "SelectionConfig",
+           "SafetyConfig", "RestartConfig", "VehicleConfig", "PlannerConfig", "SELECTION_RULES"]
 
 
 @dataclass(frozen=True)
@@ -115,71 +69,6 @@ class BehaviourConfig(ConfigMixin):
     def num_inputs(self) -> int:
         """Length of a behavioural input p: speeds then offsets, one per segment."""
         return 2 * self.num_segments
-
-
-@dataclass(frozen=True)
-class ProjectionConfig(ConfigMixin):
-    """Projection optimizer (paper eq. 9-11 and appendix): limits, penalties, iterations."""
-
-    max_obstacles: int = unit_field(10, "-", "obstacle slots K (unused slots are masked)")
-    ellipse_a: float = unit_field(6.0, "m", "longitudinal semi-axis of the collision ellipse")
-    ellipse_b: float = unit_field(3.2, "m", "lateral semi-axis of the collision ellipse")
-    v_min: float = unit_field(0.0, "m/s", "lower speed bound (>0 makes a standing start infeasible)")
-    v_max: float = unit_field(30.0, "m/s", "upper speed bound")
-    a_max: float = unit_field(8.0, "m/s^2", "acceleration norm bound")
-    rho_anchor: float = unit_field(1.0, "-", "weight of 1/2 ||xi - xi*||^2")
-    rho_obstacle: float = unit_field(100.0, "-", "penalty on the collision residual")
-    rho_velocity: float = unit_field(100.0, "-", "penalty on the velocity residual")
-    rho_acceleration: float = unit_field(100.0, "-", "penalty on the acceleration residual")
-    rho_lane: float = unit_field(100.0, "-", "penalty on the lane-bound residual")
-    iterations: int = unit_field(100, "-", "fixed-point iterations (unrolled with lax.scan)")
-    checkpoint: bool = unit_field(False, "-", "rematerialise each iteration in reverse mode (memory)")
-    chunk_size: int = unit_field(0, "-", "project_batch works through larger batches this many at a time "
-                                 "(0 = all at once)")
-    shard_batch: bool = unit_field(True, "-", "project_batch splits a batch across the host CPU devices "
-                                   "(one per core, diffproj/_xla.py); the same answers up to rounding, "
-                                   "fewer thread joins")
-    rho_growth: tuple = unit_field((0.01, 100.0), "-", "(start, end) factor on all four penalties: grows "
-                           "geometrically from start to end over the run's iterations, then stays; "
-                           "equal values keep rho fixed")
-    history: bool = unit_field(True, "-", "record the violation of every iterate (False: of the final "
-                       "iterate only, which saves a full constraint pass per iteration: planner mode)")
-
-    def __post_init__(self) -> None:
-        cls = type(self)
-        require(isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 64, cls,
-                 "max_obstacles", f"must be an integer in [0, 64], got {self.max_obstacles!r}")
-        for name in ("ellipse_a", "ellipse_b", "v_max", "a_max", "rho_anchor", "rho_obstacle",
-                     "rho_velocity", "rho_acceleration", "rho_lane"):
-            value = getattr(self, name)
-            require_finite(cls, name, value)
-            require(value > 0, cls, name, f"must be > 0, got {value!r}")
-        require_finite(cls, "v_min", self.v_min)
-        require(0 <= self.v_min < self.v_max, cls, "v_min",
-                 f"must satisfy 0 <= v_min < v_max ({self.v_max}), got {self.v_min!r}")
-        require(isinstance(self.iterations, int) and not isinstance(self.iterations, bool)
-                 and self.iterations >= 0, cls, "iterations",
-                 f"must be an integer >= 0, got {self.iterations!r}")
-        require(isinstance(self.checkpoint, bool), cls, "checkpoint",
-                 f"must be a bool, got {self.checkpoint!r}")
-        require(isinstance(self.history, bool), cls, "history", f"must be a bool, got {self.history!r}")
-        require(isinstance(self.shard_batch, bool), cls, "shard_batch", f"must be a bool, got {self.shard_batch!r}")
-        if isinstance(self.rho_growth, list):
-            object.__setattr__(self, "rho_growth", tuple(self.rho_growth))
-        require(isinstance(self.rho_growth, tuple) and len(self.rho_growth) == 2 and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-            for v in self.rho_growth), cls, "rho_growth",
-            f"must be a pair (start, end) of positive numbers, got {self.rho_growth!r}")
-        require(isinstance(self.chunk_size, int) and not isinstance(self.chunk_size, bool)
-                 and self.chunk_size >= 0, cls, "chunk_size",
-                 f"must be an integer >= 0, got {self.chunk_size!r}")
-
-    def scaled(self, factor: float) -> "ProjectionConfig":
-        """The same problem with all four constraint penalties multiplied by ``factor``."""
-        require_finite(type(self), "factor", factor)
-        require(factor > 0, type(self), "factor", f"must be > 0, got {factor!r}")
-        return self.replace(rho_obstacle=self.rho_obstacle * factor, rho_velocity=self.rho_velocity * factor,
-                            rho_acceleration=self.rho_acceleration * factor, rho_lane=self.rho_lane * factor)
 
 
 SELECTION_RULES = ("safe", "meta-cost")

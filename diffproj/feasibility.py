@@ -25,20 +25,20 @@ def infeasibility_reasons(scene: Scene, config: ProjectionConfig = ProjectionCon
     if not lower <= 0.0 <= upper:
         reasons.append(f"the ego (y = 0) is outside the lane bounds [{lower}, {upper}] at t = 0")
     speed = float(np.hypot(ego[0], ego[1]))
-    if speed > config.v_max:
-        reasons.append(f"initial speed {speed:.3f} m/s exceeds v_max = {config.v_max} m/s")
-    if speed < config.v_min:
-        reasons.append(f"initial speed {speed:.3f} m/s is below v_min = {config.v_min} m/s")
+    if speed > config.problem.v_max:
+        reasons.append(f"initial speed {speed:.3f} m/s exceeds v_max = {config.problem.v_max} m/s")
+    if speed < config.problem.v_min:
+        reasons.append(f"initial speed {speed:.3f} m/s is below v_min = {config.problem.v_min} m/s")
     accel = float(np.hypot(ego[2], ego[3]))
-    if accel > config.a_max:
-        reasons.append(f"initial acceleration {accel:.3f} m/s^2 exceeds a_max = {config.a_max} m/s^2")
+    if accel > config.problem.a_max:
+        reasons.append(f"initial acceleration {accel:.3f} m/s^2 exceeds a_max = {config.problem.a_max} m/s^2")
     obs = np.asarray(scene.obstacles, dtype=np.float64)
     mask = np.asarray(scene.mask) > 0
     for i in np.flatnonzero(mask):
-        r2 = (obs[i, 0] / config.ellipse_a) ** 2 + (obs[i, 1] / config.ellipse_b) ** 2
+        r2 = (obs[i, 0] / config.problem.ellipse_a) ** 2 + (obs[i, 1] / config.problem.ellipse_b) ** 2
         if r2 < 1.0:
             reasons.append(f"obstacle {int(i)} at ({obs[i, 0]:.2f}, {obs[i, 1]:.2f}) m overlaps the ego's "
-                           f"collision ellipse ({config.ellipse_a} x {config.ellipse_b} m) at t = 0")
+                           f"collision ellipse ({config.problem.ellipse_a} x {config.problem.ellipse_b} m) at t = 0")
     return reasons
 
 

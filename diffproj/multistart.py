@@ -69,7 +69,7 @@ def start_inputs(scene: Scene, v_max: float, num_segments: int = 4) -> np.ndarra
 
 def grid_starts(solver: ProjectionSolver, scene: Scene, dtype=jnp.float64) -> jax.Array:
     """The plan grid's trajectories (S, 2n): the behavioural QP of ``solver`` at ``start_inputs``."""
-    p = start_inputs(scene, float(solver.config.v_max), solver.qp.behaviour_config.num_segments)
+    p = start_inputs(scene, float(solver.config.problem.v_max), solver.qp.behaviour_config.num_segments)
     return solver.qp.solve(jnp.asarray(p, dtype), jnp.asarray(np.asarray(scene.ego), dtype))
 
 
@@ -102,7 +102,7 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
                  elastic_penalty: float = ELASTIC_PENALTY):
     """Project anchors xi* (B, 2n) in one scene exactly (module docstring):
 
-    1. ``run_polished`` per sample (ADMM for ``iterations``, default ``config.iterations``,
+    1. ``run_polished`` per sample (ADMM for ``iterations``, default ``config.admm.iterations``,
        then polish from its own iterates);
     2. each sample polished from: its answer of 1, the siblings' answers of 1, the plan grid's
        trajectories, and the ADMM run ``grid_iterations`` from each grid trajectory towards its

@@ -107,7 +107,7 @@ class Planner(eqx.Module):
         behaviours = jnp.asarray(behaviours)
         scene = scene.astype(behaviours.dtype)
         if clip:
-            behaviours = clip_behaviour(behaviours, scene.lanes, self.config.projection.v_max,
+            behaviours = clip_behaviour(behaviours, scene.lanes, self.config.projection.problem.v_max,
                                         self.config.behaviour.num_segments)
         return self.qp.solve(behaviours, scene.ego)
 
@@ -131,7 +131,7 @@ class Planner(eqx.Module):
         iterations; the penalty ramp spans the whole run, as without restarts. With history,
         entry k is the violation of iterate k of the sample's path, restart included."""
         solver = self.solver
-        total = solver.config.iterations if iterations is None else int(iterations)
+        total = solver.config.admm.iterations if iterations is None else int(iterations)
         first = int(round(self.config.restart.at * total))
         batch = xi_star.shape[0]
         if first < 1 or first >= total or batch < 2:
@@ -143,7 +143,7 @@ class Planner(eqx.Module):
         count = functools.partial(jnp.asarray, dtype=jnp.int32)
         resumed = resumed._replace(iteration=count(first), ramp=count(total))
         tail = project_batch(solver, xi_star, scene, iterations=total - first, state=resumed)
-        if solver.config.history:
+        if solver.config.execution.history:
             tail = tail._replace(history=Residuals(*(jnp.concatenate([h[:, :-1], t], axis=1)
                                                      for h, t in zip(head.history, tail.history))))
         return tail, restarted
@@ -151,7 +151,7 @@ class Planner(eqx.Module):
     def validate_inputs(self, scene: Scene, behaviours, *, lam0=None, name: str = "scene",
                         require_feasible: bool = True) -> None:
         """Raise ValueError (SceneError / InfeasibleSceneError) naming the problem."""
-        validate_scene(scene, name=name, max_obstacles=self.config.projection.max_obstacles)
+        validate_scene(scene, name=name, max_obstacles=self.config.projection.problem.max_obstacles)
         if require_feasible:
             check_feasible(scene, self.config.projection, name=name)
         p = np.asarray(behaviours)

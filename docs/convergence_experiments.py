@@ -401,8 +401,8 @@ def run(args: argparse.Namespace, numbers_path: Path) -> Results:
     t0 = time.perf_counter()
     ref_use = flat(ref_ok) & (flat(ref_obj) > OBJECTIVE_FLOOR)
     for rho in RHOS:
-        cfg = BASE.replace(rho_obstacle=rho, rho_velocity=rho, rho_acceleration=rho, rho_lane=rho)
-        if rho == BASE.rho_obstacle and all(bb in cps for bb in budgets):
+        cfg = BASE.updated(rho_obstacle=rho, rho_velocity=rho, rho_acceleration=rho, rho_lane=rho)
+        if rho == BASE.admm.rho_obstacle and all(bb in cps for bb in budgets):
             xs = np.stack([xis64[cps.index(bb)] for bb in budgets])
             tot = np.stack([sum(hist64[t][..., bb] for t in TYPES) for bb in budgets])
         else:
@@ -452,7 +452,7 @@ def run(args: argparse.Namespace, numbers_path: Path) -> Results:
         # expert: constant speed max(v0, 5) m/s, drifting 1 m left over the horizon
         expert = jnp.asarray(np.concatenate([max(v0, 5.0) * t_basis, t_basis / t_basis[-1]]))
         for n_it in grad_iters:
-            solver = ProjectionSolver(BASE.replace(iterations=n_it))
+            solver = ProjectionSolver(BASE.updated(iterations=n_it))
             for lname, f in (("residual_sum", res_z), ("reconstruction", rec_z)):
                 try:  # Richardson differences report their own h vs h/2 spread
                     res = check_gradient(f, z, GRAD_EPS, args=(scene, expert, solver), richardson=True)

@@ -30,7 +30,7 @@ import convergence_experiments  # noqa: E402  (docs/, this script's folder)
 from convergence_experiments import BASE, OBJECTIVE_FLOOR, RATIO_LIMIT, SPREAD_LIMIT, TYPES, VIOLATION_TARGET  # noqa: E402
 from diffproj.tolerances import tolerances_for  # noqa: E402
 
-GROWTH = BASE.rho_growth  # (start, end) factor on the penalties over a run
+GROWTH = BASE.admm.rho_growth  # (start, end) factor on the penalties over a run
 
 GRADIENT_TOLERANCE = tolerances_for("float64").gradient
 PLOT_FLOOR = 1e-12  # exact zeros (constraint satisfied) are drawn here on log axes

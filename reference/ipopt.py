@@ -206,8 +206,8 @@ def solve_projection_ipopt(xi_star, scene, config: ProjectionConfig = Projection
     basis = judge_basis(basis_config)
     ox, oy = obstacle_centres(scene, basis.t)
     k = ox.shape[0]
-    nlp = _build(k, basis_config, behaviour_config, float(config.ellipse_a), float(config.ellipse_b),
-                 float(config.v_min), float(config.v_max), float(config.a_max),
+    nlp = _build(k, basis_config, behaviour_config, float(config.problem.ellipse_a), float(config.problem.ellipse_b),
+                 float(config.problem.v_min), float(config.problem.v_max), float(config.problem.a_max),
                  float(max_wall_time_s), lam_g0 is not None,
                  tuple(sorted((options or {}).items())))
     xi_star = np.asarray(xi_star, dtype=np.float64).reshape(-1)

@@ -58,10 +58,10 @@ def _factor(k: int, config: ProjectionConfig, basis_config: BasisConfig, behavio
     n, mx = basis.num_coefficients, mats.num_eq_x
     W, Wd, Wdd = basis.W, basis.Wd, basis.Wdd
     c = config
-    common = (c.rho_anchor * np.eye(n) + k * c.rho_obstacle * W.T @ W + c.rho_velocity * Wd.T @ Wd
-              + c.rho_acceleration * Wdd.T @ Wdd)
+    common = (c.admm.rho_anchor * np.eye(n) + k * c.admm.rho_obstacle * W.T @ W + c.admm.rho_velocity * Wd.T @ Wd
+              + c.admm.rho_acceleration * Wdd.T @ Wdd)
     hx = common
-    hy = common + 2.0 * c.rho_lane * W.T @ W  # rows W (upper) and -W (lower)
+    hy = common + 2.0 * c.admm.rho_lane * W.T @ W  # rows W (upper) and -W (lower)
     out = []
     for H, A in ((hx, mats.A[:mx, :n]), (hy, mats.A[mx:, n:])):
         me = A.shape[0]
@@ -89,7 +89,7 @@ def paper_projection(xi_star, scene, iterations: int, config: ProjectionConfig =
     anchor_x, anchor_y = xi_star[:, :n], xi_star[:, n:]
     cx, cy = anchor_x.copy(), anchor_y.copy()
     lam_x, lam_y = np.zeros_like(cx), np.zeros_like(cy)
-    a_e, b_e = c.ellipse_a, c.ellipse_b
+    a_e, b_e = c.problem.ellipse_a, c.problem.ellipse_b
     for _ in range(int(iterations)):
         x, y = cx @ W.T, cy @ W.T  # (B, num)
         xd, yd = cx @ Wd.T, cy @ Wd.T
@@ -100,25 +100,25 @@ def paper_projection(xi_star, scene, iterations: int, config: ProjectionConfig =
         d_o = np.maximum(1.0, (a_e * wc * cos_o + b_e * ws * sin_o) / (a_e**2 * cos_o**2 + b_e**2 * sin_o**2))
         e_ox, e_oy = ox[None] + a_e * d_o * cos_o, oy[None] + b_e * d_o * sin_o
         cos_v, sin_v, speed = _unit(xd, yd)
-        d_v = np.clip(speed, c.v_min, c.v_max)
+        d_v = np.clip(speed, c.problem.v_min, c.problem.v_max)
         cos_a, sin_a, accel = _unit(xdd, ydd)
-        d_a = np.clip(accel, 0.0, c.a_max)
+        d_a = np.clip(accel, 0.0, c.problem.a_max)
         e_vx, e_vy, e_ax, e_ay = d_v * cos_v, d_v * sin_v, d_a * cos_a, d_a * sin_a
         e_up, e_low = np.minimum(upper, y), np.minimum(-lower, -y)
         # multiplier: lam <- lam - sum_b rho_b F_b^T (F_b xi - e_b)
-        r_x = (c.rho_obstacle * np.sum(x[:, None, :] - e_ox, axis=1) @ W
-               + c.rho_velocity * (xd - e_vx) @ Wd + c.rho_acceleration * (xdd - e_ax) @ Wdd)
-        r_y = (c.rho_obstacle * np.sum(y[:, None, :] - e_oy, axis=1) @ W
-               + c.rho_velocity * (yd - e_vy) @ Wd + c.rho_acceleration * (ydd - e_ay) @ Wdd
-               + c.rho_lane * ((y - e_up) @ W - (-y - e_low) @ W))
+        r_x = (c.admm.rho_obstacle * np.sum(x[:, None, :] - e_ox, axis=1) @ W
+               + c.admm.rho_velocity * (xd - e_vx) @ Wd + c.admm.rho_acceleration * (xdd - e_ax) @ Wdd)
+        r_y = (c.admm.rho_obstacle * np.sum(y[:, None, :] - e_oy, axis=1) @ W
+               + c.admm.rho_velocity * (yd - e_vy) @ Wd + c.admm.rho_acceleration * (ydd - e_ay) @ Wdd
+               + c.admm.rho_lane * ((y - e_up) @ W - (-y - e_low) @ W))
         lam_x, lam_y = lam_x - r_x, lam_y - r_y
         # xi step: (w I + sum rho F^T F) xi + A^T nu = w xi* + lam + sum rho F^T e
-        t_x = (c.rho_obstacle * np.sum(e_ox, axis=1) @ W + c.rho_velocity * e_vx @ Wd
-               + c.rho_acceleration * e_ax @ Wdd)
-        t_y = (c.rho_obstacle * np.sum(e_oy, axis=1) @ W + c.rho_velocity * e_vy @ Wd
-               + c.rho_acceleration * e_ay @ Wdd + c.rho_lane * (e_up @ W - e_low @ W))
-        rhs_x = np.concatenate([c.rho_anchor * anchor_x + lam_x + t_x, np.broadcast_to(bx, (cx.shape[0], mex))], 1)
-        rhs_y = np.concatenate([c.rho_anchor * anchor_y + lam_y + t_y, np.broadcast_to(by, (cy.shape[0], mey))], 1)
+        t_x = (c.admm.rho_obstacle * np.sum(e_ox, axis=1) @ W + c.admm.rho_velocity * e_vx @ Wd
+               + c.admm.rho_acceleration * e_ax @ Wdd)
+        t_y = (c.admm.rho_obstacle * np.sum(e_oy, axis=1) @ W + c.admm.rho_velocity * e_vy @ Wd
+               + c.admm.rho_acceleration * e_ay @ Wdd + c.admm.rho_lane * (e_up @ W - e_low @ W))
+        rhs_x = np.concatenate([c.admm.rho_anchor * anchor_x + lam_x + t_x, np.broadcast_to(bx, (cx.shape[0], mex))], 1)
+        rhs_y = np.concatenate([c.admm.rho_anchor * anchor_y + lam_y + t_y, np.broadcast_to(by, (cy.shape[0], mey))], 1)
         cx = scipy.linalg.lu_solve(lu_x, rhs_x.T).T[:, :n]
         cy = scipy.linalg.lu_solve(lu_y, rhs_y.T).T[:, :n]
     return np.concatenate([cx, cy], axis=1)

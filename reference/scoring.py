@@ -14,7 +14,7 @@ Two tables:
   within IPOPT_OBJECTIVE_RATIO of it. Obstacle-free samples must meet the SOCP optimum.
   Ipopt warm-started at a converged answer must barely move it (a local-optimality check).
 * **production** (``diffproj.planner.Planner.project`` as the planners run it: float32,
-  ``ProjectionConfig(history=False)``, the planning step's PRODUCTION_ITERATIONS, batch
+  planner mode (``ExecutionConfig.history`` False), the planning step's PRODUCTION_ITERATIONS, batch
   restarts; each scene's judged samples are projected in one batch of PRODUCTION_BATCH rows
   filled up with the default grid): share feasible (judge, float32 bounds), share within
   IPOPT_OBJECTIVE_RATIO of the reference, objective ratio and distance to the reference;
@@ -125,8 +125,8 @@ class ReferenceStore:
         mask = np.asarray(scene.mask, np.float64) > 0.5
         for arr in (scene.ego, scene.lanes, np.asarray(scene.obstacles, np.float64)[mask]):
             ReferenceStore.digest(h, arr)
-        text = repr((kind, REFERENCE_DESIGN, float(config.ellipse_a), float(config.ellipse_b), float(config.v_min),
-                     float(config.v_max), float(config.a_max), BasisConfig(), BehaviourConfig(), limits))
+        text = repr((kind, REFERENCE_DESIGN, float(config.problem.ellipse_a), float(config.problem.ellipse_b), float(config.problem.v_min),
+                     float(config.problem.v_max), float(config.problem.a_max), BasisConfig(), BehaviourConfig(), limits))
         h.update(text.encode())
         return h.hexdigest()[:32]
 
@@ -231,7 +231,8 @@ def scene_references(xi_stars, scene, config, *, obstacle_free: bool, store: Ref
 def production_config(config):
     """The planners' projection: ``config``'s problem (ellipse, limits) at the planning step's
     PRODUCTION_ITERATIONS in planner mode (no per-iteration history)."""
-    return config.replace(iterations=TOL.PRODUCTION_ITERATIONS, history=False)
+    return config.replace(admm=config.admm.replace(iterations=TOL.PRODUCTION_ITERATIONS),
+                          execution=config.execution.replace(history=False))
 
 
 def production_batch(scene, behaviours: np.ndarray, size: int = TOL.PRODUCTION_BATCH) -> np.ndarray:
@@ -307,7 +308,7 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
     import jax
     import jax.numpy as jnp
 
-    from diffproj.config import ProjectionConfig
+    from diffproj.config import AdmmConfig, ProjectionConfig
     from diffproj.feasibility import start_conflicts
     from diffproj.qp import BehaviouralQP
     from diffproj.tolerances import tolerances_for
@@ -320,7 +321,7 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
     from .qp_independent import qp_cost, solve_qp_independent
     from .solvers import diffproj_polish_solver
 
-    config = config or ProjectionConfig(iterations=iterations)
+    config = config or ProjectionConfig(admm=AdmmConfig(iterations=iterations))
     solver = solver or diffproj_polish_solver
     store = store if store is not None else ReferenceStore()
     tol = tolerances_for(dtype)
@@ -364,7 +365,7 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
     references = None
     if not conflicts:  # the references, from the problems alone (each sample's, then its siblings')
         # (v_min > 0 makes even an obstacle-free problem non-convex: then the multi-start one)
-        references = scene_references(xi_star64, scene, config, obstacle_free=obstacle_free and config.v_min == 0,
+        references = scene_references(xi_star64, scene, config, obstacle_free=obstacle_free and config.problem.v_min == 0,
                                       store=store, max_wall_time_s=max_wall_time_s, max_iter=max_iter)
     for j in range(p_np.shape[0]):
         s: dict[str, Any] = {"index": j, "behaviour": [float(v) for v in p_np[j]]}

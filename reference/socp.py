@@ -90,13 +90,13 @@ def solve_projection_socp(xi_star, scene, config: ProjectionConfig = ProjectionC
     """Globally optimal obstacle-free projection of xi* (22,) in ``scene`` (its ego state
     and lane bounds; obstacles are ignored, check the mask yourself).
 
-    Raises ValueError when ``config.v_min > 0`` (non-convex). Solver failures and
+    Raises ValueError when ``config.problem.v_min > 0`` (non-convex). Solver failures and
     infeasible scenes do not raise: see ``status``/``success``.
     """
-    if config.v_min > 0:
-        raise ValueError(f"the SOCP reference needs v_min == 0 (got {config.v_min}): "
+    if config.problem.v_min > 0:
+        raise ValueError(f"the SOCP reference needs v_min == 0 (got {config.problem.v_min}): "
                          "a lower speed bound is non-convex, use reference.ipopt")
-    prob = _build(basis_config, behaviour_config, float(config.v_max), float(config.a_max))
+    prob = _build(basis_config, behaviour_config, float(config.problem.v_max), float(config.problem.a_max))
     xi_star = np.asarray(xi_star, dtype=np.float64).reshape(-1)
     prob.xi_star.value = xi_star
     prob.b.value = equality_rhs(scene.ego, behaviour_config)

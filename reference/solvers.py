@@ -7,7 +7,7 @@ Protocol (docs/solver-plugins.md): a solver is a callable
     xi_star:    np.ndarray (B, 22), the behavioural QP outputs (projection anchors), in the
                 run's dtype (``--dtype``; float64 by default)
     scene:      diffproj.scene.Scene (NumPy float64 arrays; obstacles padded to
-                config.max_obstacles slots, mask marks the real ones)
+                config.problem.max_obstacles slots, mask marks the real ones)
     iterations: int >= 1 (``--iterations``); a solver may interpret it as a budget
     config:     diffproj.config.ProjectionConfig (ellipse, bounds, penalties)
     returns     xi (B, 22) the projected coefficients and residual (B,) the constraint
@@ -87,7 +87,7 @@ def _diffproj_solve_fn(config, iterations: int):
 
     from diffproj.projection import ProjectionSolver
 
-    solver = ProjectionSolver(config.replace(iterations=iterations))
+    solver = ProjectionSolver(config.replace(admm=config.admm.replace(iterations=iterations)))
 
     def solve(xi_star, scene):
         out = jax.vmap(lambda x: solver.solve(x, scene, max_iterations=iterations))(xi_star)

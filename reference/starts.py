@@ -92,14 +92,14 @@ def problem_starts(xi_star, scene, config: ProjectionConfig = ProjectionConfig()
     v0 = max(float(ego[0]), 0.0)
     fitted = lambda xt, yt: fit(xt, yt, ego, basis_config=basis_config, behaviour_config=behaviour_config)  # noqa: E731
     starts = [Start("anchor", xi_star)]
-    d = BRAKE_FRACTION * float(config.a_max)
+    d = BRAKE_FRACTION * float(config.problem.a_max)
     t_stop = v0 / d
     brake_x = np.where(t < t_stop, v0 * t - 0.5 * d * t**2, 0.5 * v0 * t_stop)
     starts.append(Start("brake", fitted(brake_x, np.zeros_like(t))))
     anchor_x = B.W @ xi_star[:n]
     cruise_x = v0 * t
     xo, yo = obstacle_centres(scene, t)
-    gap = FOLLOW_GAP * float(config.ellipse_a)
+    gap = FOLLOW_GAP * float(config.problem.ellipse_a)
     for c in lane_centres(scene.lanes):
         y_plan = float(c) * _smoothstep(t / LANE_CHANGE_S)
         in_lane = np.abs(yo[:, 0] - c) < 0.5 * LANE_WIDTH

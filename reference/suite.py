@@ -47,7 +47,7 @@ def _traffic(rng, centres, count, ego_speed, cfg: ProjectionConfig):
         tries += 1
         x = float(rng.uniform(-40.0, 60.0))
         y = float(rng.choice(centres) + rng.uniform(-0.4, 0.4))
-        if (x / cfg.ellipse_a) ** 2 + (y / cfg.ellipse_b) ** 2 <= 1.2:
+        if (x / cfg.problem.ellipse_a) ** 2 + (y / cfg.problem.ellipse_b) ** 2 <= 1.2:
             continue
         if any(abs(x - o[0]) < 8.0 and abs(y - o[1]) < 2.0 for o in obstacles):
             continue
@@ -63,7 +63,7 @@ def builtin_suite(seed: int = 2023, samples_per_scene: int = 8,
 
     def add(name, lanes, ego, obstacles, v_des=20.0):
         scene = make_scene(lanes=lanes, ego=ego, obstacles=obstacles, v_des=v_des,
-                           max_obstacles=config.max_obstacles, name=name)
+                           max_obstacles=config.problem.max_obstacles, name=name)
         reasons = infeasibility_reasons(scene, config)
         if reasons:
             raise AssertionError(f"built-in scene {name} is infeasible: {reasons}")
@@ -80,7 +80,7 @@ def builtin_suite(seed: int = 2023, samples_per_scene: int = 8,
                 add(f"{lanes}-lane-{density}-{i:02d}", (lower, upper), ego,
                     _traffic(rng, centres, count, speed, config))
     lower, upper, centres = _road(4, 1)
-    a, b = config.ellipse_a, config.ellipse_b
+    a, b = config.problem.ellipse_a, config.problem.ellipse_b
     add("adversarial-standing-start", (lower, upper), (0.0, 0.0, 0.0, 0.0),
         [(15.0, 0.0, 3.0, 0.0), (-12.0, 4.0, 8.0, 0.0)])
     add("adversarial-just-outside-ellipse", (lower, upper), (10.0, 0.0, 0.0, 0.0),

@@ -94,7 +94,7 @@ class Projected(NamedTuple):
 
 def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected:
     """The JAX projection of every stored sample, float64, one vmapped batch. ``mode``: "run"
-    (config.iterations fixed), "polish" (``run_polished``: the per-sample polish, compare's
+    (config.admm.iterations fixed), "polish" (``run_polished``: the per-sample polish, compare's
     ``--solver diffproj-polish-local``), "solve" (stops on tolerance, cap 3x) or "paper"
     (the paper's fixed-point iteration, reference/paper.py, NumPy, one sample at a time)."""
     import jax
@@ -105,7 +105,7 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected
     with jax.enable_x64(True):
         solver = ProjectionSolver(config)
         xs, scenes = suite_inputs(suite)
-        its = np.full(xs.shape[0], config.iterations)
+        its = np.full(xs.shape[0], config.admm.iterations)
         if mode == "run":
             out = jax.jit(jax.vmap(lambda x, s: solver.run(x, s)))(xs, scenes)
         elif mode == "polish":
@@ -117,7 +117,7 @@ def project_suite(suite: StoredSuite, config, *, mode: str = "run") -> Projected
 
             x64 = np.asarray(xs, np.float64)
             fields = [np.asarray(getattr(scenes, f)) for f in Scene._fields]
-            xi = np.stack([paper_projection(x64[i][None], Scene(*(f[i] for f in fields)), config.iterations,
+            xi = np.stack([paper_projection(x64[i][None], Scene(*(f[i] for f in fields)), config.admm.iterations,
                                             config)[0] for i in range(x64.shape[0])])
             return Projected(xi, x64, its)
         else:

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # "diffproj" itself is the package's __init__, which re-exports the public names.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("diffproj._xla", "diffproj.argtypes", "diffproj.io", "diffproj._linalg", "diffproj.tolerances",
-     "diffproj.config", "diffproj.jobs"),
+     "diffproj.config_base", "diffproj.projection_config", "diffproj.config", "diffproj.jobs"),
     ("diffproj.scene", "diffproj.scene_json", "diffproj.obstacles", "diffproj.feasibility", "diffproj.behaviour",
      "diffproj.safety"),
     ("diffproj.basis",),

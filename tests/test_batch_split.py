@@ -39,7 +39,7 @@ def _both(batch, dtype, iterations, fn=lambda s, x, sc: project_batch(s, x, sc))
     xi, scene = _inputs(batch, dtype)
     out = []
     for split in (False, True):
-        solver = ProjectionSolver(ProjectionConfig(iterations=iterations, shard_batch=split))
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=iterations, shard_batch=split))
         out.append(jax.jit(lambda x, sc: fn(solver, x, sc))(xi, scene))
     return out
 
@@ -64,10 +64,10 @@ def test_split_matches_unsplit_float64_with_padding(x64):
 @needs_devices
 def test_split_output_lives_on_every_device_and_keeps_float32():
     xi, scene = _inputs(64, jnp.float32)
-    out = project_batch(ProjectionSolver(ProjectionConfig(iterations=5)), xi, scene)
+    out = project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=5)), xi, scene)
     assert out.xi.dtype == jnp.float32 and out.xi.shape == xi.shape
     assert len(out.xi.sharding.device_set) == len(jax.devices())
-    alone = project_batch(ProjectionSolver(ProjectionConfig(iterations=5, shard_batch=False)), xi, scene)
+    alone = project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=5, shard_batch=False)), xi, scene)
     assert len(alone.xi.sharding.device_set) == 1
     # float32 rounding, amplified by the iterations (the eager unsplit run is not fused)
     tol = tolerances_for(jnp.float32).projection_dtype_agreement
@@ -93,8 +93,8 @@ def test_small_batches_are_not_split():
 
 
 def test_shard_batch_must_be_a_bool():
-    with pytest.raises(ValueError, match="ProjectionConfig.shard_batch"):
-        ProjectionConfig(shard_batch="yes")
+    with pytest.raises(ValueError, match="ExecutionConfig.shard_batch"):
+        ProjectionConfig().updated(shard_batch="yes")
 
 
 def test_device_count_override(monkeypatch):
@@ -118,7 +118,7 @@ def test_three_devices_in_a_fresh_process():
         "from tests.test_batch_split import _inputs\n"
         "assert len(jax.devices()) == 3 and _host_shards(7) == 3\n"
         "xi, sc = _inputs(7, jnp.float32)\n"
-        "a = [project_batch(ProjectionSolver(ProjectionConfig(iterations=10, shard_batch=s)), xi, sc).xi for s in (False, True)]\n"
+        "a = [project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=10, shard_batch=s)), xi, sc).xi for s in (False, True)]\n"
         "assert len(a[1].sharding.device_set) == 3\n"
         "tol = tolerances_for(jnp.float32).projection_dtype_agreement\n"
         "np.testing.assert_allclose(np.asarray(a[1]), np.asarray(a[0]), rtol=tol, atol=tol)\n"

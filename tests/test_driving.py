@@ -56,10 +56,10 @@ def test_collision_ellipse_covers_the_two_vehicle_box():
     assert (5.3 / a) ** 2 + (2.3 / b) ** 2 == pytest.approx(1.0)
     assert b < 4.0  # a car in the next lane does not block the ego's lane
     proj = projection_for(SimConfig(longitudinal_margin=0.0))
-    assert (proj.ellipse_a, proj.ellipse_b) == pytest.approx((a, b))
+    assert (proj.problem.ellipse_a, proj.problem.ellipse_b) == pytest.approx((a, b))
     # the driving default adds 2 m to the length half-size only: a longer gap, the same width
     longer = projection_for(SimConfig())
-    assert (longer.ellipse_a, longer.ellipse_b) == pytest.approx((2 ** 0.5 * 7.3, b))
+    assert (longer.problem.ellipse_a, longer.problem.ellipse_b) == pytest.approx((2 ** 0.5 * 7.3, b))
 
 
 @pytest.mark.parametrize("lanes, bounds", [(4, (-1.0, 13.0)), (2, (-1.0, 5.0))])

@@ -137,7 +137,7 @@ def test_gradient_matches_finite_differences(x64, scene_name, loss_name):
     # mode agree to 5e-15 relative. Smallest kink margins of the iterates (normalised
     # ellipse radius): 1.0e-3 (two-lane), 3.0e-4 (four-lane).
     scene = SCENES[scene_name]
-    solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=FAST_ITERATIONS))
     tol = tolerances_for("float64").gradient
     # forward mode only in the verification run (one compilation less here)
     check = _check(loss_name, scene, solver, _z(), direction_key=7, forward=False)
@@ -179,7 +179,7 @@ DEGENERATE = {
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_gradients_finite_on_degenerate_inputs(dtype):
-    solver = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=FAST_ITERATIONS))
     inputs = {"p": P, "p-at-rest": np.zeros(NUM_P)}
     with jax.enable_x64(dtype == "float64"):
         expert = jnp.asarray(_expert(dtype))
@@ -197,7 +197,7 @@ def test_gradients_finite_on_degenerate_inputs(dtype):
 def test_on_top_scene_really_is_degenerate(x64):
     """The parked car of 'on-top-later' sits on the anchor's sample to rounding accuracy."""
     scene = _on_top_of_the_ego_scene()
-    solver = ProjectionSolver(ProjectionConfig(iterations=0))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=0))
     xi = solver.qp.solve(jnp.asarray(P), jnp.asarray(scene.ego))
     pos = np.asarray(trajectory_positions(xi, solver)).reshape(2, -1)[:, 40]
     assert np.max(np.abs(pos - scene.obstacles[0, :2])) < 1e-12
@@ -207,8 +207,8 @@ def test_on_top_scene_really_is_degenerate(x64):
 def test_checkpoint_gives_the_same_gradient(x64, loss_name):
     scene = SCENES["two-lane"]
     z, expert = jnp.asarray(_z()), jnp.asarray(_expert())
-    plain = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS))
-    remat = ProjectionSolver(ProjectionConfig(iterations=FAST_ITERATIONS, checkpoint=True))
+    plain = ProjectionSolver(ProjectionConfig().updated(iterations=FAST_ITERATIONS))
+    remat = ProjectionSolver(ProjectionConfig().updated(iterations=FAST_ITERATIONS, checkpoint=True))
     vg = compiled_value_and_grad(LOSSES[loss_name], 3)
     v0, g0 = vg(z, scene, expert, plain)
     v1, g1 = vg(z, scene, expert, remat)

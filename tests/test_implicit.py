@@ -16,7 +16,7 @@ from diffproj.tolerances import tolerances_for
 from verify.kkt import projection_constraints
 
 TOL64 = tolerances_for("float64")
-SOLVER = ProjectionSolver(ProjectionConfig(iterations=300))
+SOLVER = ProjectionSolver(ProjectionConfig().updated(iterations=300))
 SCENES = [
     make_scene(lanes=(-7.0, 7.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)]),
     make_scene(lanes=(-7.0, 7.0), ego=(10.0, 0.0, 0.0, 0.0),
@@ -113,7 +113,7 @@ def test_unrolled_gradient_converges_to_the_implicit_one():
     xs = _anchor(scene, rng)
     w = jnp.asarray(rng.normal(size=xs.shape[0]))
     implicit, _ = _weighted_grad(xs, scene, w)
-    long_run = ProjectionSolver(ProjectionConfig(iterations=UNROLLED_ITERATIONS))
+    long_run = ProjectionSolver(ProjectionConfig().updated(iterations=UNROLLED_ITERATIONS))
     unrolled = jax.jit(jax.grad(lambda x: jnp.dot(w, long_run.run(x, scene).xi)))(xs)
     rel = float(jnp.linalg.norm(unrolled - implicit) / jnp.linalg.norm(implicit))
     assert rel <= UNROLLED_AGREEMENT, rel

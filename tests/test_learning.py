@@ -163,7 +163,7 @@ def test_shipped_weights_load_and_plan_finite_on_builtin_scenes(name):
     from diffproj.planners.base import StepContext
     from diffproj.scene_json import builtin_scenes
 
-    planner = make_planner(name, _pconf().replace(projection=_pconf().projection.replace(iterations=10)), 32,
+    planner = make_planner(name, _pconf().replace(projection=_pconf().projection.updated(iterations=10)), 32,
                            model=load_planner_model(name))
     for spec in builtin_scenes():
         planner.reset(0)
@@ -209,7 +209,7 @@ def test_learned_planner_in_one_jit_plans_as_the_composed_path(name, monkeypatch
     from diffproj.planners.base import ProjectionPlanner, Proposal, StepContext
     from diffproj.scene_json import builtin_scenes
 
-    config = _pconf().replace(projection=_pconf().projection.replace(iterations=10))
+    config = _pconf().replace(projection=_pconf().projection.updated(iterations=10))
     planner = make_planner(name, config, 16, model=load_planner_model(name))
     scene = {s.name: s.scene for s in builtin_scenes()}["two-lane-dense"]
     context = StepContext(step=3, dt=0.2, displacement=np.zeros(2))
@@ -237,7 +237,7 @@ def _small_planner_config():
     from diffproj.config import BasisConfig, BehaviourConfig, PlannerConfig, ProjectionConfig
 
     return PlannerConfig(basis=BasisConfig(degree=7, num_samples=40), behaviour=BehaviourConfig(num_segments=3),
-                         projection=ProjectionConfig(max_obstacles=4, iterations=3, v_max=25.0))
+                         projection=ProjectionConfig().updated(max_obstacles=4, iterations=3, v_max=25.0))
 
 
 @pytest.mark.parametrize("kind", ["cvae", "mlp"])

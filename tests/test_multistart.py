@@ -40,7 +40,7 @@ def test_plan_grid_offsets_and_speeds():
 def car_ahead():
     """Two lanes, a slower car 20 m ahead in the ego's lane; three anchors: one drives into
     the car, one passes it on the left, one brakes behind it."""
-    cfg = ProjectionConfig(iterations=60)
+    cfg = ProjectionConfig().updated(iterations=60)
     scene = make_scene(lanes=(-1.0, 5.0), ego=(12.0, 0.0, 0.0, 0.0),
                        obstacles=[(20.0, 0.0, 6.0, 0.0)], v_des=20.0)
     P = np.array([[14.0] * 4 + [0.0] * 4, [16.0] * 4 + [0.0, 2.0, 4.0, 4.0], [4.0] * 4 + [0.0] * 4])
@@ -79,7 +79,7 @@ def test_finds_the_better_side_where_the_own_polish_does_not():
     from verify import tolerances_reference as TOL
 
     spec = next(s for s in builtin_suite(samples_per_scene=4) if s.name == "2-lane-sparse-05")
-    cfg = ProjectionConfig(iterations=1000)
+    cfg = ProjectionConfig().updated(iterations=1000)
     scene = spec.scene
     xs = _anchors(scene, _behaviours_for(spec, 4, 0))
     store = ReferenceStore(None, seeds=(SUITE_REFERENCES,))

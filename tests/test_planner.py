@@ -13,7 +13,7 @@ from diffproj.planner import Planner
 from diffproj.scene import make_scene
 from diffproj.selection import select
 
-SMALL = PlannerConfig(projection=ProjectionConfig(iterations=20))
+SMALL = PlannerConfig(projection=ProjectionConfig().updated(iterations=20))
 
 
 def test_default_grid_covers_speeds_and_lanes(easy_scene):
@@ -144,7 +144,7 @@ def test_grid_step_in_one_jit_plans_as_the_host_qp_path(warm):
             return Proposal(np.asarray(self.planner.qp.solve(p, np.asarray(scene.ego, np.float64))))
 
     scene = next(s for s in builtin_scenes() if s.name == "four-lane-dense").scene
-    config = PlannerConfig(projection=ProjectionConfig(iterations=20))
+    config = PlannerConfig(projection=ProjectionConfig().updated(iterations=20))
     one, host = (cls(config, 64, grid=GridConfig(warm_start=warm)) for cls in (GridPlanner, HostQP))
     one.reset(0), host.reset(0)
     context = StepContext(step=0, dt=0.2, displacement=np.array([2.0, 0.0]))

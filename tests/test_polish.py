@@ -74,7 +74,7 @@ SCENES = [
 def polished_cases():
     """Per scene 3 anchors: the ADMM answer after 300 iterations and its polish (float64)."""
     with jax.enable_x64(True):
-        cfg = ProjectionConfig(iterations=300)
+        cfg = ProjectionConfig().updated(iterations=300)
         solver = ProjectionSolver(cfg)
         rng = np.random.default_rng(4)
         run = jax.jit(jax.vmap(lambda x, s: solver.run(x, s).xi, in_axes=(0, None)))
@@ -127,7 +127,7 @@ def test_polish_lowers_the_objective_of_converged_admm_answers(polished_cases):
 
 def test_solve_with_polish_reports_converged(x64):
     scene = SCENES[0]
-    solver = ProjectionSolver(ProjectionConfig(iterations=200))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=200))
     xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4), jnp.asarray(scene.ego))
     out = jax.jit(lambda x: solver.solve(x, scene, max_iterations=200, polish=True))(xs)
     assert int(out.status) == int(SolveStatus.CONVERGED)
@@ -140,7 +140,7 @@ def test_solve_with_polish_reports_converged(x64):
 
 def test_polish_keeps_float32_and_stays_finite():
     scene = SCENES[1]
-    solver = ProjectionSolver(ProjectionConfig(iterations=100))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=100))
     xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4, jnp.float32), jnp.asarray(scene.ego, jnp.float32))
     admm = solver.run(xs, scene).xi
     out = jax.jit(lambda x, xi: polish(solver, x, scene, xi, steps=4))(xs, admm)
@@ -188,7 +188,7 @@ def test_polish_from_several_starts_returns_the_best_single_start_answer(x64, po
 
 
 def test_polish_rejects_starts_of_the_wrong_rank(x64):
-    solver = ProjectionSolver(ProjectionConfig(iterations=10))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=10))
     xs = BehaviouralQP().solve(jnp.asarray([14.0] * 4 + [0.0] * 4), jnp.asarray(SCENES[0].ego))
     with pytest.raises(ValueError, match=r"shape \(2n,\) or \(m, 2n\)"):
         polish(solver, xs, SCENES[0], jnp.zeros((1, 2) + xs.shape))
@@ -208,7 +208,7 @@ def test_run_polished_leaves_the_final_iterates_basin_when_an_earlier_start_is_b
     suite = load_stored()
     i = suite.names.index(name)
     scene = suite.specs[suite.scene_index[i]].scene
-    solver = ProjectionSolver(ProjectionConfig(iterations=1000))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=1000))
     xs = BehaviouralQP().solve(jnp.asarray(suite.behaviour[i]), jnp.asarray(scene.ego))
     out, admm = jax.jit(lambda x: run_polished(solver, x, scene))(xs)
     final_only = jax.jit(lambda x, a: polish(solver, x, scene, a))(xs, admm.xi)

@@ -22,7 +22,7 @@ ITERATIONS_TO_CONVERGE = 100
 
 def _project(scene, p, iterations, dtype=None, **cfg):
     p = jnp.asarray(p) if dtype is None else jnp.asarray(p, dtype)
-    solver = ProjectionSolver(ProjectionConfig(iterations=iterations, **cfg))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=iterations, **cfg))
     xs = BehaviouralQP().solve(p, jnp.asarray(scene.ego, p.dtype))
     return xs, jax.jit(lambda x: project_batch(solver, x, scene))(xs)
 
@@ -116,12 +116,12 @@ def test_masked_slots_change_nothing(x64, easy_scene):
                        obstacles=[(25.0, 0.0, 8.0, 0.0), (-20.0, 4.0, 11.0, 0.0)], max_obstacles=2)
     p = jnp.asarray(CONVERGING)
     xs = BehaviouralQP().solve(p, jnp.asarray(easy_scene.ego))
-    a = project_batch(ProjectionSolver(ProjectionConfig(iterations=40)), xs, easy_scene)
-    b = project_batch(ProjectionSolver(ProjectionConfig(iterations=40, max_obstacles=2)), xs, small)
+    a = project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=40)), xs, easy_scene)
+    b = project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=40, max_obstacles=2)), xs, small)
     np.testing.assert_allclose(a.xi, b.xi, rtol=1e-10, atol=1e-9)
     # garbage in masked slots is ignored
     dirty = easy_scene._replace(obstacles=easy_scene.obstacles + (1 - easy_scene.mask)[:, None] * 3.0)
-    c = project_batch(ProjectionSolver(ProjectionConfig(iterations=40)), xs, dirty)
+    c = project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=40)), xs, dirty)
     np.testing.assert_allclose(a.xi, c.xi, rtol=1e-12, atol=1e-12)
 
 
@@ -133,7 +133,7 @@ def test_zero_obstacles_is_valid(free_scene):
 def test_warm_start_continues_the_run(x64, easy_scene):
     """SolverState is the whole state: N + M iterations == N, then M continued from it."""
     xs, full = _project(easy_scene, CONVERGING, 30)
-    solver = ProjectionSolver(ProjectionConfig(iterations=30))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=30))
     init = jax.vmap(lambda x: solver.init(x, easy_scene))(xs)
     first = jax.vmap(lambda x, st: solver.run(x, easy_scene, iterations=20, state=st))(xs, init)
     second = jax.vmap(lambda x, st: solver.run(x, easy_scene, iterations=10, state=st))(xs, first.state)
@@ -149,7 +149,7 @@ def test_warm_start_continues_the_run(x64, easy_scene):
 def test_warm_starts_are_keywords_and_a_state_excludes_the_others(easy_scene):
     """Warm starts go by keyword; a state holds its own iterate and duals, so passing lam0,
     xi0 or dual0 with it is refused instead of silently ignored."""
-    solver = ProjectionSolver(ProjectionConfig(iterations=2))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=2))
     xs = BehaviouralQP().solve(jnp.asarray(CONVERGING), jnp.asarray(easy_scene.ego, jnp.float32))
     state = solver.init(xs[0], easy_scene)
     with pytest.raises(TypeError):
@@ -167,7 +167,7 @@ def test_warm_starts_are_keywords_and_a_state_excludes_the_others(easy_scene):
 
 def test_multiplier_warm_start_is_an_exact_lift(x64, easy_scene, rng):
     """lam0 (coefficient space) is lifted to duals y with -F^T y = lam0."""
-    solver = ProjectionSolver(ProjectionConfig(iterations=0))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=0))
     xs = BehaviouralQP().solve(jnp.asarray(CONVERGING[0]), jnp.asarray(easy_scene.ego))
     lam0 = jnp.asarray(rng.normal(size=22))
     st = solver.run(xs, easy_scene, lam0=lam0)
@@ -198,8 +198,8 @@ def test_chunked_batch_equals_unchunked(x64, dense_scene, rng):
 
     p = random_behaviours(rng, 10, lanes=(-7, 7))
     xs = BehaviouralQP().solve(jnp.asarray(p), jnp.asarray(dense_scene.ego))
-    whole = project_batch(ProjectionSolver(ProjectionConfig(iterations=15)), xs, dense_scene)
-    parts = project_batch(ProjectionSolver(ProjectionConfig(iterations=15, chunk_size=4)), xs, dense_scene)
+    whole = project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=15)), xs, dense_scene)
+    parts = project_batch(ProjectionSolver(ProjectionConfig().updated(iterations=15, chunk_size=4)), xs, dense_scene)
     np.testing.assert_allclose(parts.xi, whole.xi, rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(parts.history.total, whole.history.total, rtol=1e-10, atol=1e-10)
 
@@ -212,8 +212,8 @@ def test_planner_mode_without_history_gives_the_same_answer(dense_scene, rng):
     p = random_behaviours(rng, 8, lanes=(-7, 7)).astype(np.float32)
     xs = BehaviouralQP().solve(jnp.asarray(p), jnp.asarray(dense_scene.ego, jnp.float32))
     run = jax.jit(lambda x, solver: project_batch(solver, x, dense_scene), static_argnums=1)
-    full = run(xs, ProjectionSolver(ProjectionConfig(iterations=20)))
-    lean = run(xs, ProjectionSolver(ProjectionConfig(iterations=20, history=False)))
+    full = run(xs, ProjectionSolver(ProjectionConfig().updated(iterations=20)))
+    lean = run(xs, ProjectionSolver(ProjectionConfig().updated(iterations=20, history=False)))
     assert lean.history.total.shape == (8, 1) and full.history.total.shape == (8, 21)
     assert lean.xi.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(lean.xi), np.asarray(full.xi))
@@ -231,18 +231,18 @@ def test_creeping_speed_is_not_a_violation():
 def test_penalty_grows_geometrically_over_the_ramp(x64, easy_scene):
     """rho_growth (s0, s1): s_k = s0 (s1 / s0)^(k / ramp), then s1; equal values keep rho
     fixed, and a fixed run at s equals a run of the scaled config."""
-    solver = ProjectionSolver(ProjectionConfig(iterations=10, rho_growth=(0.1, 10.0)))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=10, rho_growth=(0.1, 10.0)))
     s = [float(solver.penalty_factor(k, 10, jnp.float64)) for k in (0, 5, 10, 20)]
     np.testing.assert_allclose(s, [0.1, 1.0, 10.0, 10.0], rtol=1e-12)
     xs = BehaviouralQP().solve(jnp.asarray(CONVERGING[0]), jnp.asarray(easy_scene.ego))
-    fixed = ProjectionSolver(ProjectionConfig(iterations=20, rho_growth=(3.0, 3.0))).run(xs, easy_scene)
-    scaled = ProjectionSolver(ProjectionConfig(iterations=20, rho_growth=(1.0, 1.0)).scaled(3.0)).run(xs, easy_scene)
+    fixed = ProjectionSolver(ProjectionConfig().updated(iterations=20, rho_growth=(3.0, 3.0))).run(xs, easy_scene)
+    scaled = ProjectionSolver(ProjectionConfig().updated(iterations=20, rho_growth=(1.0, 1.0)).scaled(3.0)).run(xs, easy_scene)
     np.testing.assert_allclose(fixed.xi, scaled.xi, rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="rho_growth"):
-        ProjectionConfig(rho_growth=(1.0, -2.0))
+        ProjectionConfig().updated(rho_growth=(1.0, -2.0))
     with pytest.raises(ValueError, match="rho_growth"):
-        ProjectionConfig(rho_growth=(1.0,))
-    assert ProjectionConfig.from_dict({"rho_growth": [0.1, 1.0]}).rho_growth == (0.1, 1.0)
+        ProjectionConfig().updated(rho_growth=(1.0,))
+    assert ProjectionConfig.from_dict({"rho_growth": [0.1, 1.0]}).admm.rho_growth == (0.1, 1.0)
 
 
 def test_obstacle_penalty_uses_the_ellipse_metric(x64):
@@ -250,7 +250,7 @@ def test_obstacle_penalty_uses_the_ellipse_metric(x64):
     sample are parallel to the ellipse's outward normal ((x - x_o)/a^2, (y - y_o)/b^2):
     the condition that makes ADMM's fixed points KKT points (v1 pointed them along p - c)."""
     scene = make_scene(lanes=(-5.0, 9.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)])
-    cfg = ProjectionConfig(iterations=3000)
+    cfg = ProjectionConfig().updated(iterations=3000)
     solver = ProjectionSolver(cfg)
     xs = BehaviouralQP().solve(jnp.asarray([14.0, 14.0, 14.0, 14.0, 0.0, 2.0, 2.0, 2.0]), jnp.asarray(scene.ego))
     st = solver.run(xs, scene)
@@ -263,7 +263,7 @@ def test_obstacle_penalty_uses_the_ellipse_metric(x64):
     yx, yy = np.asarray(st.dual.obstacle_x[0]), np.asarray(st.dual.obstacle_y[0])
     active = np.hypot(yx, yy) > 1e-3 * np.max(np.hypot(yx, yy))
     assert active.sum() >= 1
-    nx, ny = (x - ox) / cfg.ellipse_a**2, (y - oy) / cfg.ellipse_b**2
+    nx, ny = (x - ox) / cfg.problem.ellipse_a**2, (y - oy) / cfg.problem.ellipse_b**2
     yx, yy, nx, ny = yx[active], yy[active], nx[active], ny[active]
     cross = (yx * ny - yy * nx) / (np.hypot(yx, yy) * np.hypot(nx, ny))
     assert np.max(np.abs(cross)) < 1e-3
@@ -276,7 +276,7 @@ def test_solve_stops_on_tolerance_with_a_status(x64, easy_scene, dense_scene):
     a cap that is too small reports ITERATION_LIMIT."""
     from diffproj.projection import SolveStatus
 
-    solver = ProjectionSolver(ProjectionConfig(iterations=300))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=300))
     xs = BehaviouralQP().solve(jnp.asarray(CONVERGING), jnp.asarray(easy_scene.ego))
     out = jax.jit(jax.vmap(lambda x: solver.solve(x, easy_scene, max_iterations=3000)))(xs)
     tol = tolerances_for("float64")

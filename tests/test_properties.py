@@ -70,7 +70,7 @@ LONG = settings(max_examples=max(10_000, examples(10_000)), deadline=None,
 # the solver at its documented (default) iteration count
 SOLVER = ProjectionSolver(ProjectionConfig())
 NUM_P = 8
-SOLVER_VMIN = ProjectionSolver(ProjectionConfig(v_min=V_MIN_CHOICES[-1]))
+SOLVER_VMIN = ProjectionSolver(ProjectionConfig().updated(v_min=V_MIN_CHOICES[-1]))
 # rounding: a cruise at exactly v_max evaluates to v_max + 1e-14 (measured c_res 8.8e-14,
 # |xi - xi*| 2.8e-13 after 100 iterations)
 ROUNDING = 1e-9
@@ -118,7 +118,7 @@ def _cruise_coefficients(vx: float) -> np.ndarray:
 
 
 def _values_and_gradients_are_finite(spec, lam_scale, dtype, solver=SOLVER):
-    note(f"dtype={dtype}, lam0 = {lam_scale} * cos(0..21), v_min={solver.config.v_min}")
+    note(f"dtype={dtype}, lam0 = {lam_scale} * cos(0..21), v_min={solver.config.problem.v_min}")
     t = make_basis().t
     with jax.enable_x64(dtype == "float64"):
         z = np.concatenate([spec.behaviour[0], lam_scale * np.cos(np.arange(22.0))]).astype(dtype)

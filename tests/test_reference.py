@@ -147,7 +147,7 @@ def test_socp_feasible_anchor_is_returned_and_vmin_rejected(x64):
     assert res.success
     assert res.objective <= 1e-12
     with pytest.raises(ValueError, match="v_min"):
-        solve_projection_socp(xi_star, scene, CFG.replace(v_min=0.1))
+        solve_projection_socp(xi_star, scene, CFG.updated(v_min=0.1))
 
 
 def test_ipopt_solve_returns_a_kkt_point(x64):
@@ -213,7 +213,7 @@ def _straight_line(v, y0):
 def test_projection_constraints_hand_checkable():
     v, y0 = 10.0, 1.0
     scene = make_scene(lanes=(-2.0, 3.0), ego=(v, 0.0, 0.0, 0.0), obstacles=[(50.0, 2.0, 0.0, 0.0)])
-    cfg = CFG.replace(v_min=4.0)
+    cfg = CFG.updated(v_min=4.0)
     cv = projection_constraints(_straight_line(v, y0), scene, cfg)
     t = BASIS.t
     np.testing.assert_allclose(cv.obstacle[0], 1 - (v * t - 50.0) ** 2 / 36.0 - 1.0 / 3.2**2, atol=1e-9)

@@ -24,7 +24,7 @@ SHARE_ALONE_FLOOR = 0.035  # each sample on its own: measured 3.9 %
 
 def _planner_mode(restart: RestartConfig):
     spec = next(s for s in builtin_scenes() if s.name == "four-lane-dense")
-    planner = Planner(PlannerConfig(projection=ProjectionConfig(iterations=100, history=False), restart=restart))
+    planner = Planner(PlannerConfig(projection=ProjectionConfig().updated(iterations=100, history=False), restart=restart))
     p = jnp.asarray(default_grid(spec.scene, 1000), jnp.float32)
     result = planner.plan(spec.scene.astype(jnp.float32), p)
     assert result.xi.dtype == jnp.float32
@@ -88,7 +88,7 @@ def test_without_restarts_the_split_run_is_the_plain_run(easy_scene, x64):
     """With no sample above ``above`` nothing restarts; the two halves of the run, history
     included, are then the plain run."""
     scene = easy_scene.astype(jnp.float64)
-    planner = Planner(PlannerConfig(projection=ProjectionConfig(iterations=60), restart=RestartConfig(above=1e6)))
+    planner = Planner(PlannerConfig(projection=ProjectionConfig().updated(iterations=60), restart=RestartConfig(above=1e6)))
     p = jnp.asarray(default_grid(scene, 6), jnp.float64)
     xi_star = planner.behaviour_anchors(scene, p)
     state, restarted = jax.jit(planner.project)(scene, xi_star)
@@ -104,7 +104,7 @@ def test_history_follows_the_restarted_path():
     """With history, entry ``at x iterations`` of a restarted sample is its donor's violation
     there, which was feasible."""
     spec = next(s for s in builtin_scenes() if s.name == "four-lane-dense")
-    config = PlannerConfig(projection=ProjectionConfig(iterations=40))
+    config = PlannerConfig(projection=ProjectionConfig().updated(iterations=40))
     scene = spec.scene.astype(jnp.float32)
     xi_star = Planner(config).behaviour_anchors(scene, jnp.asarray(default_grid(spec.scene, 1000), jnp.float32))
     state, restarted = jax.jit(Planner(config).project)(scene, xi_star)

@@ -175,7 +175,7 @@ def test_planning_step_picks_a_collision_free_plan_in_scripted_scenes(name):
 
     ego, cars = SCRIPTED[name]
     scene = make_scene(lanes=(-1.0, 5.0), ego=ego, obstacles=cars, v_des=20.0)
-    config = PlannerConfig(projection=ProjectionConfig(iterations=40, ellipse_a=7.5, ellipse_b=3.25))
+    config = PlannerConfig(projection=ProjectionConfig().updated(iterations=40, ellipse_a=7.5, ellipse_b=3.25))
     planner = GridPlanner(config, 64)
     planner.reset(0)
     out = planner.plan(scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
@@ -195,7 +195,7 @@ def test_published_step_drives_into_the_queue():
 
     ego, cars = SCRIPTED["queue at 3 m/s"]
     scene = make_scene(lanes=(-1.0, 5.0), ego=ego, obstacles=cars, v_des=20.0)
-    config = PlannerConfig(projection=ProjectionConfig(iterations=40, ellipse_a=7.5, ellipse_b=3.25),
+    config = PlannerConfig(projection=ProjectionConfig().updated(iterations=40, ellipse_a=7.5, ellipse_b=3.25),
                            selection=SelectionConfig(rule="meta-cost"), safety=SafetyConfig(candidates=False))
     planner = GridPlanner(config, 64, grid=GridConfig(sampler="published"))
     planner.reset(0)
@@ -350,11 +350,11 @@ def test_bench_settings_give_the_safe_or_the_published_step(capsys):
 
     safe = planner_config(BenchSettings(preset=get_preset("cpu")), 2, 3.0)
     assert safe.selection.rule == "safe" and safe.safety.candidates
-    assert safe.projection.ellipse_a == pytest.approx(math.sqrt(2) * 7.3) and safe.safety.bound_inset == 1.0
+    assert safe.projection.problem.ellipse_a == pytest.approx(math.sqrt(2) * 7.3) and safe.safety.bound_inset == 1.0
     published = BenchSettings(preset=get_preset("cpu"), step="published")
     config = planner_config(published, 2, 3.0)
     assert config.selection.rule == "meta-cost" and not config.safety.candidates
-    assert config.projection.ellipse_a == pytest.approx(math.sqrt(2) * 5.3)
+    assert config.projection.problem.ellipse_a == pytest.approx(math.sqrt(2) * 5.3)
     sim = published.sim(2, 3.0)
     assert (sim.obstacle_ranking, sim.prediction) == ("distance", "constant-velocity")
     assert (BenchSettings(preset=get_preset("cpu")).sampler, published.sampler) == ("road", "published")

@@ -47,7 +47,7 @@ def suite():
 
 @pytest.fixture(scope="module")
 def polished_scores(suite):
-    out = project_suite(suite, ProjectionConfig(iterations=1000), mode="polish")
+    out = project_suite(suite, ProjectionConfig().updated(iterations=1000), mode="polish")
     sc = scores(suite, out.xi, out.xi_star)
     print(sc)
     return sc
@@ -55,7 +55,7 @@ def polished_scores(suite):
 
 @pytest.fixture(scope="module")
 def admm_scores(suite):
-    out = project_suite(suite, ProjectionConfig(iterations=1000))
+    out = project_suite(suite, ProjectionConfig().updated(iterations=1000))
     sc = scores(suite, out.xi, out.xi_star)
     print(sc)
     return sc

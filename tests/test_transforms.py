@@ -30,7 +30,7 @@ def _loss(solver, scene):
 def test_dtype_preserved(dtype, easy_scene):
     with jax.enable_x64(dtype == "float64"):
         p = jnp.asarray(P, dtype)
-        solver = ProjectionSolver(ProjectionConfig(iterations=5))
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=5))
         xs = BehaviouralQP().solve(p, jnp.asarray(easy_scene.ego, dtype))
         st = project_batch(solver, xs, easy_scene)
         assert xs.dtype == st.xi.dtype == st.lam.dtype == st.history.total.dtype == jnp.dtype(dtype)
@@ -46,7 +46,7 @@ def test_float32_program_has_no_float64_ops(dense_scene):
         p = jnp.asarray(P, jnp.float32)
         xs = BehaviouralQP().solve(p, jnp.asarray(dense_scene.ego, jnp.float32))
         for history in (True, False):
-            solver = ProjectionSolver(ProjectionConfig(iterations=3, history=history))
+            solver = ProjectionSolver(ProjectionConfig().updated(iterations=3, history=history))
             text = jax.jit(lambda x: project_batch(solver, x, dense_scene).xi).lower(xs).compile().as_text()
             assert "f64" not in text, f"history={history}: a float64 op in the float32 projection"
 
@@ -55,7 +55,7 @@ def test_jit_vmap_grad_compose_under_jit(x64, easy_scene):
     """The compositions that compile (jit of vmap of grad against grad per sample under jit,
     value_and_grad in both arguments, forward against reverse mode), in float64; the slow
     sibling below adds the eager ones."""
-    solver = ProjectionSolver(ProjectionConfig(iterations=8))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=8))
     loss = _loss(solver, easy_scene)
     p = jnp.asarray(P)
     lam = jnp.zeros((3, 22))
@@ -71,7 +71,7 @@ def test_jit_vmap_grad_compose_under_jit(x64, easy_scene):
 @pytest.mark.slow
 def test_jit_vmap_grad_compose(x64, easy_scene):
     """In float64, so that differences are those of the transforms, not of rounding."""
-    solver = ProjectionSolver(ProjectionConfig(iterations=8))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=8))
     loss = _loss(solver, easy_scene)
     p = jnp.asarray(P)
     lam = jnp.zeros((3, 22))
@@ -93,7 +93,7 @@ def test_vmap_over_scenes(easy_scene, dense_scene):
 
     scenes = Scene(*(jnp.stack([jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)])
                      for a, b in zip(easy_scene, dense_scene)))
-    solver = ProjectionSolver(ProjectionConfig(iterations=10))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=10))
     qp = BehaviouralQP()
     p = jnp.asarray(P[:2], jnp.float32)
 
@@ -109,7 +109,7 @@ def test_vmap_over_scenes(easy_scene, dense_scene):
 def test_checkpoint_gives_same_gradient(x64, easy_scene):
     p = jnp.asarray(P[0])
     lam = jnp.zeros(22)
-    plain = jax.jit(jax.grad(_loss(ProjectionSolver(ProjectionConfig(iterations=20)), easy_scene)))(p, lam)
-    ckpt = jax.jit(jax.grad(_loss(ProjectionSolver(ProjectionConfig(iterations=20, checkpoint=True)),
+    plain = jax.jit(jax.grad(_loss(ProjectionSolver(ProjectionConfig().updated(iterations=20)), easy_scene)))(p, lam)
+    ckpt = jax.jit(jax.grad(_loss(ProjectionSolver(ProjectionConfig().updated(iterations=20, checkpoint=True)),
                                   easy_scene)))(p, lam)
     np.testing.assert_allclose(ckpt, plain, rtol=1e-10, atol=1e-10)

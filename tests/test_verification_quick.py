@@ -199,7 +199,7 @@ def test_reference_store_round_trip(tmp_path, x64):
     store = ReferenceStore(path)
     ref = obstacle_free_reference(xi_star, scene, CFG)
     key = ReferenceStore.key(xi_star, scene, CFG, "obstacle_free", (10.0, 3000))
-    assert key != ReferenceStore.key(xi_star, scene, CFG.replace(v_max=29.0), "obstacle_free", (10.0, 3000))
+    assert key != ReferenceStore.key(xi_star, scene, CFG.updated(v_max=29.0), "obstacle_free", (10.0, 3000))
     store.put(key, ref)
     with path.open("a") as fh:
         fh.write('{"torn": ')  # an interrupted run's last line
@@ -242,7 +242,7 @@ def test_shipped_suite_references_are_found_and_judge_accepted(x64):
 
     store = ReferenceStore(None, seeds=(SUITE_REFERENCES,))
     limits = (float(TOL.IPOPT_MAX_WALL_TIME_S), int(TOL.IPOPT_MAX_ITER))
-    config = ProjectionConfig(iterations=1000)
+    config = ProjectionConfig().updated(iterations=1000)
     found = 0
     for spec in builtin_suite(samples_per_scene=4):
         scene = spec.scene
@@ -318,7 +318,7 @@ def test_the_planner_mode_table_judges_the_production_projection(tmp_path, capsy
 def _clear_diffproj_caches():
     from reference import solvers
 
-    for fn in (diffproj.basis.make_basis, diffproj.qp.qp_matrices, diffproj.projection.projection_matrices,
+    for fn in (diffproj.basis.make_basis, diffproj.qp.qp_matrices, diffproj.projection.problem._matrices,
                diffproj.projection._split_projection, solvers._diffproj_fn, solvers._residual_fn):
         fn.cache_clear()
     jax.clear_caches()
@@ -364,7 +364,7 @@ def _answers() -> tuple[np.ndarray, np.ndarray]:
     with jax.enable_x64(True):
         xs = np.asarray(jax.vmap(lambda p: BehaviouralQP().solve(p, jnp.asarray(BROKEN.scene.ego)))(
             jnp.asarray(BROKEN.behaviour)))
-        xi, _ = diffproj_solver(xs, BROKEN.scene, ITERATIONS, CFG.replace(iterations=ITERATIONS))
+        xi, _ = diffproj_solver(xs, BROKEN.scene, ITERATIONS, CFG.updated(iterations=ITERATIONS))
     return xs, np.asarray(xi)
 
 

@@ -285,7 +285,7 @@ def _path(solver: ProjectionSolver, xi_star, scene: Scene, lam0):
     The solver's full state is carried: its ``state`` (duals, iteration count and penalty
     ramp) when it has one (then lam0 only seeds the first run), else the multipliers ``lam``.
     """
-    ramp = solver.config.iterations
+    ramp = solver.config.admm.iterations
     first = solver.run(xi_star, scene, iterations=1, state=solver.init(xi_star, scene, lam0=lam0, ramp=ramp))
     exact = getattr(first, "state", None)
 
@@ -298,9 +298,9 @@ def _path(solver: ProjectionSolver, xi_star, scene: Scene, lam0):
         return (state.xi, state.lam, getattr(state, "state", None)), (state.xi, state.lam)
 
     carry = (first.xi, first.lam, exact)
-    _, (xis, lams) = jax.lax.scan(body, carry, None, length=max(solver.config.iterations - 1, 0))
-    xis = jnp.concatenate([xi_star[None], first.xi[None], xis])[: solver.config.iterations + 1]
-    lams = jnp.concatenate([lam0[None], first.lam[None], lams])[: solver.config.iterations + 1]
+    _, (xis, lams) = jax.lax.scan(body, carry, None, length=max(solver.config.admm.iterations - 1, 0))
+    xis = jnp.concatenate([xi_star[None], first.xi[None], xis])[: solver.config.admm.iterations + 1]
+    lams = jnp.concatenate([lam0[None], first.lam[None], lams])[: solver.config.admm.iterations + 1]
     return xis, lams
 
 
@@ -311,7 +311,7 @@ def iterates(xi_star, scene: Scene, solver: ProjectionSolver, lam0=None) -> tupl
     """All iterates of runs: (xi (..., N + 1, 2n), lam (..., N + 1, 2n)); index 0 is (xi*, lam0).
 
     xi_star: (2n,) or (B, 2n); lam0: None (zeros), (2n,) or (B, 2n). Chains N =
-    solver.config.iterations calls of ``solver.run(xi*, scene, lam0=lam_k, xi0=xi_k,
+    solver.config.admm.iterations calls of ``solver.run(xi*, scene, lam0=lam_k, xi0=xi_k,
     iterations=1)``, i.e. the same update as the unrolled scan.
     """
     xi_star = jnp.asarray(xi_star)
@@ -356,16 +356,16 @@ def kink_margin(xi, scene: Scene, solver: ProjectionSolver) -> dict[str, float]:
     s = _samples(xi, scene, solver)
     out = {}
     if s.obs_x.shape[0]:
-        r = np.hypot((s.x[..., None, :] - s.obs_x) / cfg.ellipse_a, (s.y[..., None, :] - s.obs_y) / cfg.ellipse_b)
+        r = np.hypot((s.x[..., None, :] - s.obs_x) / cfg.problem.ellipse_a, (s.y[..., None, :] - s.obs_y) / cfg.problem.ellipse_b)
         out["obstacle"] = float(np.min(np.abs(r - 1.0)))
     else:
         out["obstacle"] = float("inf")
     speed = np.hypot(s.xd, s.yd)
-    vel = np.abs(speed - cfg.v_max)
-    if cfg.v_min > 0:
-        vel = np.minimum(vel, np.abs(speed - cfg.v_min))
+    vel = np.abs(speed - cfg.problem.v_max)
+    if cfg.problem.v_min > 0:
+        vel = np.minimum(vel, np.abs(speed - cfg.problem.v_min))
     out["velocity"] = float(np.min(vel))
-    out["acceleration"] = float(np.min(np.abs(np.hypot(s.xdd, s.ydd) - cfg.a_max)))
+    out["acceleration"] = float(np.min(np.abs(np.hypot(s.xdd, s.ydd) - cfg.problem.a_max)))
     lower, upper = np.asarray(scene.lanes, dtype=np.float64)
     out["lane"] = float(min(np.min(np.abs(s.y - lower)), np.min(np.abs(s.y - upper))))
     return out

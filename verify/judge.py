@@ -192,23 +192,23 @@ def constraint_values(xi, scene, config: ProjectionConfig = ProjectionConfig(), 
     cx, cy = xi[:n], xi[n:]
     x, y = B.W @ cx, B.W @ cy
     xo, yo = obstacle_centres(scene, B.t)
-    a2, b2 = float(config.ellipse_a) ** 2, float(config.ellipse_b) ** 2
+    a2, b2 = float(config.problem.ellipse_a) ** 2, float(config.problem.ellipse_b) ** 2
     dx, dy = x[None, :] - xo, y[None, :] - yo
     g_obs = 1.0 - dx**2 / a2 - dy**2 / b2
     j_obs = np.concatenate([(-2.0 * dx / a2)[..., None] * B.W[None], (-2.0 * dy / b2)[..., None] * B.W[None]],
                            axis=-1)
     speed, j_speed = _norm_and_jac(B.Wd @ cx, B.Wd @ cy, B.Wd)
     acc, j_acc = _norm_and_jac(B.Wdd @ cx, B.Wdd @ cy, B.Wdd)
-    if config.v_min > 0:
-        g_vmin, j_vmin = float(config.v_min) - speed, -j_speed
+    if config.problem.v_min > 0:
+        g_vmin, j_vmin = float(config.problem.v_min) - speed, -j_speed
     else:
         g_vmin, j_vmin = np.zeros(0), np.zeros((0, 2 * n))
     lower, upper = (float(v) for v in np.asarray(scene.lanes, dtype=np.float64).reshape(2))
     j_up = np.concatenate([np.zeros_like(B.W), B.W], axis=1)
     b = equality_rhs(scene.ego, behaviour_config)
     return ConstraintValues(
-        obstacle=g_obs, speed_max=speed - float(config.v_max), speed_min=g_vmin,
-        acceleration=acc - float(config.a_max), lane_upper=y - upper, lane_lower=lower - y,
+        obstacle=g_obs, speed_max=speed - float(config.problem.v_max), speed_min=g_vmin,
+        acceleration=acc - float(config.problem.a_max), lane_upper=y - upper, lane_lower=lower - y,
         jacobians={"obstacle": j_obs, "speed_max": j_speed, "speed_min": j_vmin,
                    "acceleration": j_acc, "lane_upper": j_up, "lane_lower": -j_up},
         equality=equality_matrix(basis_config, behaviour_config) @ xi - b,

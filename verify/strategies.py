@@ -158,13 +158,13 @@ def cruise_conflicts(scene: Scene, config: ProjectionConfig = ProjectionConfig()
     ox, oy = predict_obstacles(obs, t)
     dx = vx * t[None, :] - ox
     dy = -oy
-    r2 = (dx / config.ellipse_a) ** 2 + (dy / config.ellipse_b) ** 2
+    r2 = (dx / config.problem.ellipse_a) ** 2 + (dy / config.problem.ellipse_b) ** 2
     return np.any(r2 <= (1.0 + margin) ** 2, axis=1) & (np.asarray(scene.mask) > 0)
 
 
 def _push_outside(x: float, y: float, config: ProjectionConfig) -> tuple[float, float]:
     """Move (x, y) radially (normalised coordinates) to radius >= 1 + margin; (0, 0) goes to +x."""
-    a, b = config.ellipse_a, config.ellipse_b
+    a, b = config.problem.ellipse_a, config.problem.ellipse_b
     target = 1.0 + FEASIBILITY_MARGIN
     r = math.hypot(x / a, y / b)
     if r >= target:
@@ -195,7 +195,7 @@ def _road(draw, kinds: Sequence[str]) -> tuple[str, float, float]:
 def _ego(draw, config: ProjectionConfig) -> tuple[float, float, float, float]:
     """Ego [vx, vy, ax, ay]: speed within [0, v_max], |vy| <= 1, |ax| <= 4, |ay| <= 1."""
     vy = draw(_floats(-1.0, 1.0))
-    vx = draw(_floats(0.0, math.sqrt(config.v_max ** 2 - vy ** 2)))
+    vx = draw(_floats(0.0, math.sqrt(config.problem.v_max ** 2 - vy ** 2)))
     ax = draw(_floats(-4.0, 4.0))
     ay = draw(_floats(-1.0, 1.0))
     return vx, vy, ax, ay
@@ -235,7 +235,7 @@ def _scene(draw, corner: str, kinds: Sequence[str], min_obstacles: int, max_obst
         velocity = (ego[0], ego[1]) if moving_with_ego else (draw(_floats(*OBSTACLE_SPEED_RANGE)), 0.0)
         special = [(0.0, 0.0, *velocity)]
     elif corner == "overlap":
-        a, b = config.ellipse_a, config.ellipse_b
+        a, b = config.problem.ellipse_a, config.problem.ellipse_b
         special = [(draw(_floats(-0.7 * a, 0.7 * a)), draw(_floats(-0.7 * b, 0.7 * b)),
                     draw(_floats(*OBSTACLE_SPEED_RANGE)), draw(_floats(-1.0, 1.0)))]
     elif corner == "degenerate-lanes":
@@ -245,9 +245,9 @@ def _scene(draw, corner: str, kinds: Sequence[str], min_obstacles: int, max_obst
         if upper <= lower:
             upper = lower + DEGENERATE_LANE_WIDTH[0]
     elif corner == "over-speed":
-        ego[0] = draw(_floats(config.v_max * 1.001, config.v_max + 5.0))
+        ego[0] = draw(_floats(config.problem.v_max * 1.001, config.problem.v_max + 5.0))
     elif corner == "over-acceleration":
-        ego[2] = -draw(_floats(config.a_max * 1.001, config.a_max + 4.0))
+        ego[2] = -draw(_floats(config.problem.a_max * 1.001, config.problem.a_max + 4.0))
     elif corner == "outside-lanes":
         shift = draw(_floats(0.1, 2.0)) * draw(st.sampled_from((1.0, -1.0)))
         width = upper - lower
@@ -259,10 +259,10 @@ def _scene(draw, corner: str, kinds: Sequence[str], min_obstacles: int, max_obst
     free_max = max_obstacles - len(special)
     others = draw(st.lists(_obstacle(lower, upper, feasible, config), min_size=free_min, max_size=free_max))
     obstacles = special + others  # the corner's obstacles come first (easy to spot in the JSON)
-    v_des = draw(_floats(0.0, config.v_max))
+    v_des = draw(_floats(0.0, config.problem.v_max))
     name = f"hyp-{kind}-lane-{corner}"
     scene = make_scene(lanes=(lower, upper), ego=tuple(ego), obstacles=obstacles, v_des=v_des,
-                       max_obstacles=config.max_obstacles, name=name)
+                       max_obstacles=config.problem.max_obstacles, name=name)
     out = GeneratedScene(*draw(_scrambled(scene)))
     out.name = name
     return out
@@ -299,8 +299,8 @@ def scenes(min_obstacles: int = 0, max_obstacles: int = 10, lanes: Sequence[str]
     the examples); corners that need more obstacle slots than allowed are left out.
     config: supplies the ellipse, v_max, a_max and the number of slots (max_obstacles).
     """
-    if not 0 <= min_obstacles <= max_obstacles <= config.max_obstacles:
-        raise ValueError(f"need 0 <= min_obstacles <= max_obstacles <= {config.max_obstacles}, "
+    if not 0 <= min_obstacles <= max_obstacles <= config.problem.max_obstacles:
+        raise ValueError(f"need 0 <= min_obstacles <= max_obstacles <= {config.problem.max_obstacles}, "
                          f"got {min_obstacles}, {max_obstacles}")
     unknown = sorted(set(lanes) - set(LANE_HALF_WIDTH))
     if unknown or not lanes:
@@ -335,7 +335,7 @@ def _to_cruise(scene: GeneratedScene, config: ProjectionConfig, basis_config: Ba
     name = f"{scene.name}-cruise"
     out = GeneratedScene(*make_scene(lanes=tuple(np.asarray(scene.lanes, dtype=np.float64)),
                                      ego=tuple(cruising.ego), obstacles=np.asarray(scene.obstacles)[keep],
-                                     v_des=float(np.asarray(scene.v_des)), max_obstacles=config.max_obstacles,
+                                     v_des=float(np.asarray(scene.v_des)), max_obstacles=config.problem.max_obstacles,
                                      name=name))
     out.name = name
     return out
@@ -410,7 +410,7 @@ V_MIN_CHOICES = (0.0, 1.0)
 def projection_configs(base: ProjectionConfig = ProjectionConfig()) -> st.SearchStrategy[ProjectionConfig]:
     """Projection configs with v_min drawn from V_MIN_CHOICES (v_min > 0 exercises the
     lower speed bound; a standing start is then infeasible at t = 0)."""
-    return st.sampled_from(V_MIN_CHOICES).map(lambda v: base.replace(v_min=v))
+    return st.sampled_from(V_MIN_CHOICES).map(lambda v: base.replace(problem=base.problem.replace(v_min=v)))
 
 
 def examples(n: int) -> int:

@@ -110,7 +110,7 @@ QP_INDEPENDENT_AGREEMENT = 1e-7
 REFERENCE_COVERAGE = 0.95
 
 # The production projection (reference.compare's production table): Planner.project as the
-# planners run it, float32, planner mode (ProjectionConfig(history=False)), batch restarts,
+# planners run it, float32, planner mode (ExecutionConfig(history=False)), batch restarts,
 # at the paper preset's planning step (diffproj/sim/config.py: 100 iterations, batches of
 # 1000; the cpu preset runs 250 x 50): each scene's judged samples in one batch of
 # PRODUCTION_BATCH rows filled up with the default grid.

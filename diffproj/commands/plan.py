@@ -34,14 +34,14 @@ def _plan(args: argparse.Namespace) -> int:
     unless --strict); 1: a non-finite result, or --strict and an infeasible start; 2: bad
     input (one line each) or nothing to plan; 3: a bug (traceback), or the results could
     not be written (one line; the previous results are kept)."""
-    from ..config import PlannerConfig, ProjectionConfig
+    from ..config import AdmmConfig, PlannerConfig, ProjectionConfig
     from ..io import JsonlWriter, OutputPathError
     from ..scene import SceneError
     from ..scene_json import builtin_scenes, load_scenes
 
-    proj = ProjectionConfig(iterations=args.iterations) if args.iterations is not None else ProjectionConfig()
+    proj = ProjectionConfig(admm=AdmmConfig(iterations=args.iterations)) if args.iterations is not None else ProjectionConfig()
     cfg = PlannerConfig(projection=proj)
-    kwargs = dict(max_obstacles=proj.max_obstacles, num_segments=cfg.behaviour.num_segments,
+    kwargs = dict(max_obstacles=proj.problem.max_obstacles, num_segments=cfg.behaviour.num_segments,
                   default_v_des=cfg.selection.v_des)
     source = args.scenes or "built-in scenes"
     skipped: list[tuple[str, str]] = []
@@ -62,8 +62,8 @@ def _plan(args: argparse.Namespace) -> int:
         batch = spec.behaviour.shape[0] if spec.behaviour is not None else args.batch
         what = (f"scene {spec.name!r}: field 'behaviour' has {batch} entries" if spec.behaviour is not None
                 else f"--batch {batch}")
-        problem = memory_problem(batch, args.dtype, what=what, iterations=proj.iterations, history=proj.history,
-                                 max_obstacles=proj.max_obstacles, num_samples=num_samples)
+        problem = memory_problem(batch, args.dtype, what=what, iterations=proj.admm.iterations, history=proj.execution.history,
+                                 max_obstacles=proj.problem.max_obstacles, num_samples=num_samples)
         if problem:
             raise PlanInputError(f"{source}: {problem}")
     writer = None
@@ -142,7 +142,7 @@ def _plan_scenes(args, cfg, specs, skipped, source, writer) -> int:
         except FloatingPointError:  # the planner's guard: non-finite xi
             finite_xi, out, first, solve = False, None, 0.0, 0.0
         record: dict[str, Any] = {"scene": spec.name, "batch": int(behaviours.shape[0]),
-                                  "iterations": cfg.projection.iterations, "dtype": args.dtype}
+                                  "iterations": cfg.projection.admm.iterations, "dtype": args.dtype}
         if out is not None:
             idx = int(out.selection.index)
             res = out.residual

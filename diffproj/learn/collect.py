@@ -56,7 +56,7 @@ def collect_episode(lanes: int, density: float, seed: int, settings: BenchSettin
         if plan is None:
             return
         scene = observed.scene
-        obs, mask = to_observation(scene, planner.config.projection.max_obstacles)
+        obs, mask = to_observation(scene, planner.config.projection.problem.max_obstacles)
         xy = np.asarray(positions(plan.xi, planner.config.basis))
         values = {"observation": obs, "mask": mask, "expert": np.concatenate([xy[:, 0], xy[:, 1]]),
                   "behaviour": plan.info["behaviour"], "multipliers": plan.info["multipliers"],

@@ -28,8 +28,8 @@ from .observation import observation_size
 
 def dataset_fields(config: PlannerConfig = PlannerConfig()) -> dict[str, tuple[tuple[int, ...], Any]]:
     """name: (per-row shape, dtype) of the rows collected with planner configuration
-    ``config``: K = projection.max_obstacles slots, m segments, n coefficients, num samples."""
-    k = config.projection.max_obstacles
+    ``config``: K = projection.problem.max_obstacles slots, m segments, n coefficients, num samples."""
+    k = config.projection.problem.max_obstacles
     return {
         "observation": ((observation_size(k),), np.float32),
         "mask": ((k,), np.float32),

@@ -63,7 +63,7 @@ def behaviour_anchor(p, scene: Scene, solver: ProjectionSolver, *, clip: bool = 
     p = jnp.asarray(p)
     scene = scene.astype(p.dtype)
     if clip:
-        p = clip_behaviour(p, scene.lanes, solver.config.v_max, solver.behaviour_config.num_segments)
+        p = clip_behaviour(p, scene.lanes, solver.config.problem.v_max, solver.behaviour_config.num_segments)
     return solver.qp.solve(p, scene.ego), scene
 
 

@@ -38,8 +38,8 @@ class ModelConfig(ConfigMixin):
                          "behavioural inputs p: 2 x behaviour.num_segments")
     num_multipliers: int = unit_field(2 * _DEFAULT.basis.num_coefficients, "-",
                               "projection multipliers lam: 2 x basis.num_coefficients")
-    observation_size: int = unit_field(observation_size(_DEFAULT.projection.max_obstacles), "-",
-                               "observation entries: 5 x (projection.max_obstacles + 1)")
+    observation_size: int = unit_field(observation_size(_DEFAULT.projection.problem.max_obstacles), "-",
+                               "observation entries: 5 x (projection.problem.max_obstacles + 1)")
     trajectory_size: int = unit_field(2 * _DEFAULT.basis.num_samples, "-",
                               "expert trajectory entries: basis.num_samples x, then as many y (m)")
 
@@ -64,8 +64,8 @@ class ModelConfig(ConfigMixin):
         or trained with that planner configuration must have)."""
         return self.replace(num_inputs=planner.behaviour.num_inputs,
                             num_multipliers=2 * planner.basis.num_coefficients,
-                            observation_size=observation_size(planner.projection.max_obstacles),
-                            trajectory_size=2 * planner.basis.num_samples, v_max=planner.projection.v_max)
+                            observation_size=observation_size(planner.projection.problem.max_obstacles),
+                            trajectory_size=2 * planner.basis.num_samples, v_max=planner.projection.problem.v_max)
 
     def shape_mismatch(self, planner: PlannerConfig) -> list[str]:
         """'field: network N, planner M' for every size that differs from ``planner``'s."""

@@ -33,7 +33,7 @@ def _heading(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
 
 def to_observation(scene: Scene, max_obstacles: int = DEFAULT_SLOTS) -> tuple[np.ndarray, np.ndarray]:
     """(observation (5 (K + 1),), neighbour mask (K,)) float64 for a scene with exactly
-    K = ``max_obstacles`` obstacle slots (the planner's ``projection.max_obstacles``)."""
+    K = ``max_obstacles`` obstacle slots (the planner's ``projection.problem.max_obstacles``)."""
     obs = np.asarray(scene.obstacles, dtype=np.float64)
     if obs.shape[0] != max_obstacles:
         raise SceneError(f"to_observation needs {max_obstacles} obstacle slots, got {obs.shape[0]}")

@@ -203,6 +203,20 @@ def _compiled_steps(planner_config: PlannerConfig, cfg: TrainConfig):
     return opt, train_step, eval_loss
 
 
+def same_run(stored: Any, run_id: dict[str, Any]) -> bool:
+    """Whether a checkpoint's stored run id is ``run_id``; its planner config is read through
+    ``PlannerConfig.from_dict``, so the flat projection form of stored files matches too."""
+    if stored == run_id:
+        return True
+    if not isinstance(stored, dict) or set(stored) != set(run_id):
+        return False
+    try:
+        planner = json.loads(json.dumps(PlannerConfig.from_dict(stored["planner"]).to_dict()))
+    except (ValueError, TypeError, AttributeError):
+        return False
+    return {**stored, "planner": planner} == run_id
+
+
 def train(data_dir: str | Path, out: str | Path, cfg: TrainConfig, planner_config: PlannerConfig, *,
           progress: bool = True, steps: int | None = None) -> dict[str, Any]:
     """Train (or resume) into ``out``; ``steps`` stops early (for tests) without changing cfg.
@@ -260,7 +274,7 @@ def _train_locked(data_dir, out: Path, cfg: TrainConfig, planner_config: Planner
         except (ValueError, UnicodeDecodeError) as exc:
             raise ValueError(f"{meta_path} is not a valid checkpoint file ({exc}): delete it (and "
                              f"{state_path.name}) to start the run again") from None
-        if meta.get("run") != run_id:
+        if not same_run(meta.get("run"), run_id):
             raise ValueError(f"{out} holds a checkpoint of another run (different config or data); "
                              "use another --out directory")
         state_bytes = _checked_bytes(state_path, meta.get("state_sha256"), meta_path)

@@ -70,7 +70,7 @@ class MotionPlanner(abc.ABC):
         from ..scene import make_scene
 
         scene = make_scene(lanes=(-1.0, 13.0), ego=(10.0, 0.0, 0.0, 0.0), obstacles=[(30.0, 0.0, 10.0, 0.0)],
-                           max_obstacles=self.config.projection.max_obstacles)
+                           max_obstacles=self.config.projection.problem.max_obstacles)
         for step in range(2):  # the first step, and one with the previous plan to warm start from
             self.plan(scene, StepContext(step=step, dt=0.2, displacement=np.array([2.0, 0.0]) * step))
         self.reset(self.seed)
@@ -78,7 +78,7 @@ class MotionPlanner(abc.ABC):
     def describe(self) -> dict[str, Any]:
         """Settings that define this planner's results (stored with every record)."""
         return {"name": self.name, "batch": self.batch, "dtype": self.dtype.name,
-                "iterations": self.config.projection.iterations}
+                "iterations": self.config.projection.admm.iterations}
 
 
 @eqx.filter_jit
@@ -137,7 +137,7 @@ class ProjectionPlanner(MotionPlanner):
         return safety_behaviours(scene, self.config.safety, self.config.behaviour)
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
-        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
+        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.problem.max_obstacles)
         proposal = self.anchors(scene, context)
         # behavioural inputs: their QP runs inside the step's jit
         from_behaviour = proposal.behaviour is not None

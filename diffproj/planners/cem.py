@@ -60,9 +60,9 @@ class CEMPlanner(MotionPlanner):
         self.planner = Planner(config)
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
-        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
+        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.problem.max_obstacles)
         m = self.config.behaviour.num_segments
-        v_max = self.config.projection.v_max
+        v_max = self.config.projection.problem.v_max
         tol = self.config.selection.feasible_residual
         p = clip_behaviour(grid_inputs(scene, self.batch, self.sampler, v_max, config=self.config.behaviour),
                            scene.lanes, v_max, m)

@@ -36,9 +36,9 @@ class GridPlanner(ProjectionPlanner):
         self.speed_span = grid.speed_span
 
     def anchors(self, scene: Scene, context: StepContext) -> Proposal:
-        p = grid_inputs(scene, self.batch, self.grid.sampler, self.config.projection.v_max,
+        p = grid_inputs(scene, self.batch, self.grid.sampler, self.config.projection.problem.v_max,
                         speed_span=self.speed_span, config=self.config.behaviour)
-        p = clip_behaviour(p, scene.lanes, self.config.projection.v_max, self.config.behaviour.num_segments)
+        p = clip_behaviour(p, scene.lanes, self.config.projection.problem.v_max, self.config.behaviour.num_segments)
         # the QP runs inside the planning step's jit (ProjectionPlanner.plan, _plan_behaviour_jit)
         return Proposal(xi_star=None, behaviour=p)
 

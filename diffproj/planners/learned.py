@@ -100,7 +100,7 @@ class _LearnedPlanner(ProjectionPlanner):
         return np.zeros(self.config.behaviour.num_inputs)
 
     def _inputs(self, scene: Scene, context: StepContext):
-        obs, _ = self.observe(scene, self.config.projection.max_obstacles)
+        obs, _ = self.observe(scene, self.config.projection.problem.max_obstacles)
         return jnp.asarray(obs, jnp.float32), jnp.asarray([self.seed, context.step], jnp.uint32)
 
     def anchors(self, scene: Scene, context: StepContext) -> Proposal:
@@ -111,7 +111,7 @@ class _LearnedPlanner(ProjectionPlanner):
         return Proposal(*jax.device_get((xi_star, lam)))
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
-        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.max_obstacles)
+        validate_scene(scene, name=self.name, max_obstacles=self.config.projection.problem.max_obstacles)
         obs, seed_step = self._inputs(scene, context)
         last = self.warm_anchor(scene, context, self.batch)
         safety = self.safety_inputs(scene)

@@ -100,14 +100,14 @@ class _Core(eqx.Module):
         w = self.discount / jnp.sum(self.discount)  # (num,) sums to 1
         # obstacles: penetration depth 1 - r of the normalised ellipse distance, at every sample
         ox, oy = predict_obstacles(scene.obstacles, t)  # (K, num)
-        dx = (x[:, None, :] - ox[None]) / proj.ellipse_a
-        dy = (y[:, None, :] - oy[None]) / proj.ellipse_b
+        dx = (x[:, None, :] - ox[None]) / proj.problem.ellipse_a
+        dy = (y[:, None, :] - oy[None]) / proj.problem.ellipse_b
         r = jnp.sqrt(dx * dx + dy * dy + 1e-12)
         collision = jnp.sum(scene.mask[None, :, None] * jnp.maximum(1.0 - r, 0.0), axis=1)  # (S, num)
         speed = jnp.sqrt(xd * xd + yd * yd + 1e-12)
         accel = jnp.sqrt(xdd * xdd + ydd * ydd + 1e-12)
-        bounds = (jnp.maximum(speed - proj.v_max, 0.0) + jnp.maximum(proj.v_min - speed, 0.0)
-                  + jnp.maximum(accel - proj.a_max, 0.0)
+        bounds = (jnp.maximum(speed - proj.problem.v_max, 0.0) + jnp.maximum(proj.problem.v_min - speed, 0.0)
+                  + jnp.maximum(accel - proj.problem.a_max, 0.0)
                   + jnp.maximum(y - scene.lanes[1], 0.0) + jnp.maximum(scene.lanes[0] - y, 0.0))
         penalty = (cfg.w_collision * collision + cfg.w_bounds * bounds) @ w
         tracking = cfg.w_speed * ((xd - scene.v_des) ** 2) @ w + cfg.w_accel * (xdd * xdd + ydd * ydd) @ w

@@ -108,14 +108,14 @@ class ProjectionSolver(eqx.Module):
 
     def penalty_factor(self, iteration, ramp, dtype=jnp.float32):
         """s_k: geometric from rho_growth[0] at k = 0 to rho_growth[1] at k >= ramp."""
-        s0, s1 = (float(v) for v in self.config.rho_growth)
+        s0, s1 = (float(v) for v in self.config.admm.rho_growth)
         if s0 == s1:
             return jnp.asarray(s0, dtype)
         frac = jnp.clip(jnp.asarray(iteration, dtype) / jnp.maximum(jnp.asarray(ramp, dtype), 1.0), 0.0, 1.0)
         return jnp.asarray(s0, dtype) * jnp.asarray(s1 / s0, dtype) ** frac
 
     def zero_duals(self, dtype=jnp.float32) -> Duals:
-        K, num = self.config.max_obstacles, self.basis_config.num_samples
+        K, num = self.config.problem.max_obstacles, self.basis_config.num_samples
         return Duals(jnp.zeros((K, num), dtype), jnp.zeros((K, num), dtype),
                      *(jnp.zeros(num, dtype) for _ in range(5)))
 
@@ -127,7 +127,7 @@ class ProjectionSolver(eqx.Module):
              ramp: int | None = None) -> SolverState:
         """Starting state for anchor xi* (2n,): iterate ``xi0`` (default xi*); duals from
         ``dual0`` (exact) or ``lam0`` (2n,) coefficient-space multipliers (lifted), else 0.
-        ``ramp``: iterations over which the penalty grows (default ``config.iterations``)."""
+        ``ramp``: iterations over which the penalty grows (default ``config.admm.iterations``)."""
         xi_star = as_floating(xi_star)
         dtype = xi_star.dtype
         n = self.num_coefficients
@@ -141,7 +141,7 @@ class ProjectionSolver(eqx.Module):
             # derived from c0 (not fresh constants) so that the carry has the same type as
             # the scan's output under shard_map, where the batch axis is "varying"
             y0 = jax.tree_util.tree_map(lambda a: a + jnp.zeros_like(c0[0, 0]), self.zero_duals(dtype))
-        ramp = self.config.iterations if ramp is None else int(ramp)
+        ramp = self.config.admm.iterations if ramp is None else int(ramp)
         zero = jnp.zeros((), jnp.int32) + jnp.zeros_like(c0[0, 0]).astype(jnp.int32)
         return SolverState(xi=c0.reshape(-1), dual=y0, iteration=zero, ramp=zero + ramp)
 
@@ -169,13 +169,13 @@ class ProjectionSolver(eqx.Module):
         check_warm_start(state, lam0, xi0, dual0)
         xi_star = as_floating(xi_star)
         dtype = xi_star.dtype
-        num_iter = self.config.iterations if iterations is None else int(iterations)
+        num_iter = self.config.admm.iterations if iterations is None else int(iterations)
         if state is None:
             state = self.init(xi_star, scene, xi0=xi0, dual0=dual0, lam0=lam0,
                               ramp=num_iter if ramp is None else int(ramp))
         prob = build_problem(self, xi_star, scene)
 
-        record = self.config.history
+        record = self.config.execution.history
 
         def body(carry, _):
             c, y, k = carry
@@ -187,7 +187,7 @@ class ProjectionSolver(eqx.Module):
         c0 = state.xi.reshape(2, -1).astype(dtype)
         s0 = self.penalty_factor(state.iteration, state.ramp, dtype)
         (c, yc, k), hist = _scan(body, (c0, pack(self, state.dual, prob, s0), state.iteration), num_iter,
-                                 self.config.checkpoint)
+                                 self.config.execution.checkpoint)
         y = unpack(self, yc)
         _, _, pos, vel, acc = blocks(self, c)
         final = violation(self, pos, vel, acc, prob)
@@ -204,7 +204,7 @@ class ProjectionSolver(eqx.Module):
               lam0=None, polish: bool = False) -> SolveResult:
         """Iterate until the violation c_res <= ``tol`` and the relative step <= ``step_tol``
         (defaults: diffproj.tolerances for the dtype), or ``max_iterations`` (default
-        3 x config.iterations). The penalty ramp spans ``config.iterations``. Under vmap
+        3 x config.admm.iterations). The penalty ramp spans ``config.admm.iterations``. Under vmap
         every sample stops on its own (finished samples are frozen). With ``polish``, the
         answer is then refined by ``polish.polish`` (float64 recommended); the status becomes
         CONVERGED when the polished answer meets ``tol``. ``dual`` and ``lam`` stay those
@@ -214,15 +214,15 @@ class ProjectionSolver(eqx.Module):
         tols = tolerances_for(dtype)
         tol = tols.projection_residual if tol is None else float(tol)
         step_tol = tols.projection_step if step_tol is None else float(step_tol)
-        max_iterations = 3 * max(self.config.iterations, 1) if max_iterations is None else int(max_iterations)
+        max_iterations = 3 * max(self.config.admm.iterations, 1) if max_iterations is None else int(max_iterations)
         init = self.init(xi_star, scene, xi0=xi0, dual0=dual0, lam0=lam0)
         prob = build_problem(self, xi_star, scene)
         c0 = init.xi.reshape(2, -1)
         big = jnp.asarray(jnp.inf, dtype)
 
         # ADMM iterates kept as extra polish starts (POLISH_STARTS before the ramp's end)
-        cuts = jnp.asarray([i for i in _start_iterations(self.config.iterations, POLISH_STARTS)
-                            if i < self.config.iterations] if polish else [], jnp.int32)
+        cuts = jnp.asarray([i for i in _start_iterations(self.config.admm.iterations, POLISH_STARTS)
+                            if i < self.config.admm.iterations] if polish else [], jnp.int32)
 
         def cond(carry):
             _, _, k, _, status, _ = carry

@@ -34,11 +34,11 @@ def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, lam0=None,
     scalars shared by the batch (then the penalty factor is one scalar per iteration, as in
     a fresh run, which XLA folds into the loop; batched counts cost a pass per iteration).
     ``ramp`` as in ``run``.
-    With ``config.chunk_size`` > 0, larger batches are processed in chunks of that size
+    With ``config.execution.chunk_size`` > 0, larger batches are processed in chunks of that size
     (vmapped within a chunk, sequential across chunks), which bounds memory; on the 2-core
     development machine it was not faster, so it is off by default.
 
-    With ``config.shard_batch`` and several host CPU devices (diffproj asks XLA for one per
+    With ``config.execution.shard_batch`` and several host CPU devices (diffproj asks XLA for one per
     core, ``diffproj/_xla.py``), the batch is split across them (``jax.shard_map``; padded
     to a multiple by repeating its last sample), so that each core runs its part as one
     single-threaded program. The samples are independent, so the answers are those of the
@@ -51,7 +51,7 @@ def project_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, lam0=None,
         state = state._replace(iteration=None, ramp=None)
     args = (xi_star, lam0, xi0, dual0, state)
     size = xi_star.shape[0]
-    shards = _host_shards(size) if solver.config.shard_batch else 1
+    shards = _host_shards(size) if solver.config.execution.shard_batch else 1
     if shards == 1:
         return _project_unsplit(solver, scene, args, shared, iterations, ramp)
     pad = -size % shards
@@ -72,7 +72,7 @@ def _split_projection(solver: ProjectionSolver, iterations: int | None, ramp: in
 
 
 def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, shared, iterations, ramp):
-    """project_batch on one device: vmapped, or in chunks of ``config.chunk_size``;
+    """project_batch on one device: vmapped, or in chunks of ``config.execution.chunk_size``;
     ``shared`` None or the (iteration, ramp) scalars of a batched state."""
     def one(a, sh):
         x, l0, x0, d0, st = a
@@ -80,7 +80,7 @@ def _project_unsplit(solver: ProjectionSolver, scene: Scene, args, shared, itera
             st = st._replace(iteration=sh[0], ramp=sh[1])
         return solver.run(x, scene, lam0=l0, xi0=x0, iterations=iterations, dual0=d0, state=st, ramp=ramp)
 
-    chunk = solver.config.chunk_size
+    chunk = solver.config.execution.chunk_size
     if chunk and args[0].shape[0] > chunk:
         return jax.lax.map(lambda a: one(a, shared), args, batch_size=chunk)
     return jax.vmap(one, in_axes=(0, None))(args, shared)

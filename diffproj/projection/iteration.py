@@ -42,9 +42,9 @@ def iterate(solver, prob: _Problem, c, y: _Carry, s):
     cfg = solver.config
     F, num, pos, vel, acc = blocks(solver, c)
     norms = violation(solver, pos, vel, acc, prob)
-    a, b = cfg.ellipse_a, cfg.ellipse_b
+    a, b = cfg.problem.ellipse_a, cfg.problem.ellipse_b
     wx, wy = obstacle_metric(cfg)
-    r_ox, r_oy = s * cfg.rho_obstacle * wx, s * cfg.rho_obstacle * wy
+    r_ox, r_oy = s * cfg.admm.rho_obstacle * wx, s * cfg.admm.rho_obstacle * wy
     # obstacles, in normalised coordinates: z = F xi + y / rho is (pos / (a, b) + ratio U)
     # with U the carried scaled duals; the exterior projection of z is radial there, so
     # the new scaled dual is z - Pi(z) = -z max(1/|z| - 1, 0) (exact: constraints.py's
@@ -56,7 +56,7 @@ def iterate(solver, prob: _Problem, c, y: _Carry, s):
     # the speed, acceleration and lane rows in one pass, x and y per row of F xi:
     # per row a norm bound lo <= ||(x, y)|| <= hi and a lane clip of y (each inactive
     # where it does not apply)
-    r_v, r_a, r_l = s * cfg.rho_velocity, s * cfg.rho_acceleration, s * cfg.rho_lane
+    r_v, r_a, r_l = s * cfg.admm.rho_velocity, s * cfg.admm.rho_acceleration, s * cfg.admm.rho_lane
     big = 1e30
     dtype = c.dtype
     block = lambda p, v, q: jnp.concatenate([jnp.full(num, p, dtype), jnp.full(num, v, dtype),  # noqa: E731
@@ -68,8 +68,8 @@ def iterate(solver, prob: _Problem, c, y: _Carry, s):
     Z = jnp.concatenate([pos, vel, acc], axis=1)  # (2, 3 num)
     zx = Z[0] + y.rows[0] * inv_row
     zy = Z[1] + y.rows[1] * inv_row
-    qx, qy = norm_bound_residual(zx, zy, block(0.0, cfg.v_min, 0.0), block(big, cfg.v_max, cfg.a_max),
-                                 block(0.0, 1.0 if cfg.v_min > 0 else 0.0, 0.0))
+    qx, qy = norm_bound_residual(zx, zy, block(0.0, cfg.problem.v_min, 0.0), block(big, cfg.problem.v_max, cfg.problem.a_max),
+                                 block(0.0, 1.0 if cfg.problem.v_min > 0 else 0.0, 0.0))
     rows = (rho_row * qx, rho_row * (qy + (zy - jnp.clip(zy, lane_lo, lane_hi))))
     total = jnp.sum(obstacle, axis=0)
     # F^T y_{k+1}, (2, n): the rows' pull plus the obstacles' (their rows are W's)
@@ -78,7 +78,7 @@ def iterate(solver, prob: _Problem, c, y: _Carry, s):
                       rows[1] @ F + (r_oy * b * jnp.imag(total)) @ W])
     # gradient of the xi-step's objective at xi_k: w (xi - xi*) + F^T (2 y_{k+1} - y_k);
     # then the null-space step with the equality defect r = b - A xi_k (diffproj/projection/admm.py)
-    w = cfg.rho_anchor
+    w = cfg.admm.rho_anchor
     g = (w * (c - prob.anchor) + 2.0 * pull - y.pull).reshape(-1)
     cf = c.reshape(-1)
     rb = prob.rhs - cf @ prob.equality
@@ -95,8 +95,8 @@ def pack(solver, y: Duals, prob: _Problem, s) -> _Carry:
     rows = (jnp.concatenate([jnp.zeros_like(y.lane), y.velocity_x, y.acceleration_x]),
             jnp.concatenate([y.lane, y.velocity_y, y.acceleration_y]))
     lam = coefficient_multiplier(solver, y, prob, y.lane.dtype)
-    ux = y.obstacle_x * prob.mask / (s * cfg.rho_obstacle * wx * cfg.ellipse_a)
-    uy = y.obstacle_y * prob.mask / (s * cfg.rho_obstacle * wy * cfg.ellipse_b)
+    ux = y.obstacle_x * prob.mask / (s * cfg.admm.rho_obstacle * wx * cfg.problem.ellipse_a)
+    uy = y.obstacle_y * prob.mask / (s * cfg.admm.rho_obstacle * wy * cfg.problem.ellipse_b)
     return _Carry(jax.lax.complex(ux, uy), rows, -lam, jnp.asarray(s, y.lane.dtype))
 
 
@@ -106,7 +106,7 @@ def unpack(solver, y: _Carry) -> Duals:
     wx, wy = obstacle_metric(cfg)
     rx, ry = y.rows
     num = rx.shape[-1] // 3
-    sx, sy = y.scale * cfg.rho_obstacle * wx * cfg.ellipse_a, y.scale * cfg.rho_obstacle * wy * cfg.ellipse_b
+    sx, sy = y.scale * cfg.admm.rho_obstacle * wx * cfg.problem.ellipse_a, y.scale * cfg.admm.rho_obstacle * wy * cfg.problem.ellipse_b
     return Duals(sx * jnp.real(y.obstacle), sy * jnp.imag(y.obstacle), rx[num:2 * num], ry[num:2 * num],
                  rx[2 * num:], ry[2 * num:], ry[:num])
 
@@ -130,12 +130,12 @@ def lift(solver, lam, prob: _Problem, dtype) -> Duals:
     num = F.shape[0] // 3
     d = jnp.stack([prob.lift_x @ lam[0], prob.lift_y @ lam[1]])  # (2, n)
     pos, vel, acc = -d @ F[:num].T, -d @ F[num:2 * num].T, -d @ F[2 * num:].T
-    K = cfg.max_obstacles
+    K = cfg.problem.max_obstacles
     wx, wy = obstacle_metric(cfg)
-    ox = jnp.broadcast_to(cfg.rho_obstacle * wx * pos[0][None], (K, num)) * prob.mask
-    oy = jnp.broadcast_to(cfg.rho_obstacle * wy * pos[1][None], (K, num)) * prob.mask
-    return Duals(ox, oy, cfg.rho_velocity * vel[0], cfg.rho_velocity * vel[1],
-                 cfg.rho_acceleration * acc[0], cfg.rho_acceleration * acc[1], cfg.rho_lane * pos[1])
+    ox = jnp.broadcast_to(cfg.admm.rho_obstacle * wx * pos[0][None], (K, num)) * prob.mask
+    oy = jnp.broadcast_to(cfg.admm.rho_obstacle * wy * pos[1][None], (K, num)) * prob.mask
+    return Duals(ox, oy, cfg.admm.rho_velocity * vel[0], cfg.admm.rho_velocity * vel[1],
+                 cfg.admm.rho_acceleration * acc[0], cfg.admm.rho_acceleration * acc[1], cfg.admm.rho_lane * pos[1])
 
 
 def _scan(step, carry, length: int, checkpoint: bool):

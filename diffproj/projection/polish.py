@@ -78,7 +78,7 @@ def run_polished(solver, xi_star, scene: Scene, *, starts=POLISH_STARTS, iterati
     final iterate), keeping the best answer. Returns (the polished result, the ADMM
     run's final state). compare's default solver; float64 recommended."""
     xi_star = as_floating(xi_star)
-    num_iter = solver.config.iterations if iterations is None else int(iterations)
+    num_iter = solver.config.admm.iterations if iterations is None else int(iterations)
     state = solver.init(xi_star, scene, ramp=num_iter)
     done, points, out = 0, [], None
     for k in _start_iterations(num_iter, starts) or (0,):
@@ -105,7 +105,7 @@ def _half_planes(solver, z, prob: _Problem, frame):
     x, y = x0 + Bx @ zx, y0 + By @ zy
     vx, vy = vx0 + Dx @ zx, vy0 + Dy @ zy
     ax, ay = ax0 + Ex @ zx, ay0 + Ey @ zy
-    a, b = cfg.ellipse_a, cfg.ellipse_b
+    a, b = cfg.problem.ellipse_a, cfg.problem.ellipse_b
     u, v = (x - prob.obs_x) / a, (y - prob.obs_y) / b  # (K, num)
     ok, inv_r = safe_inverse_norm(u, v)
     u, v = jnp.where(ok, u * inv_r, 1.0), jnp.where(ok, v * inv_r, 0.0)  # on the unit circle
@@ -128,10 +128,10 @@ def _half_planes(solver, z, prob: _Problem, frame):
         h = sign * (radius - ux * px0 - uy * py0)
         return G, h
 
-    blocks = [(G_obs, h_obs), circle(vx, vy, Dx, Dy, vx0, vy0, cfg.v_max),
-              circle(ax, ay, Ex, Ey, ax0, ay0, cfg.a_max)]
-    if cfg.v_min > 0:
-        blocks.append(circle(vx, vy, Dx, Dy, vx0, vy0, cfg.v_min, outer=False))
+    blocks = [(G_obs, h_obs), circle(vx, vy, Dx, Dy, vx0, vy0, cfg.problem.v_max),
+              circle(ax, ay, Ex, Ey, ax0, ay0, cfg.problem.a_max)]
+    if cfg.problem.v_min > 0:
+        blocks.append(circle(vx, vy, Dx, Dy, vx0, vy0, cfg.problem.v_min, outer=False))
     zeros = jnp.zeros_like(Bx)
     blocks.append((jnp.concatenate([zeros, By], axis=1), prob.lanes[1] - y0))
     blocks.append((jnp.concatenate([zeros, -By], axis=1), y0 - prob.lanes[0]))
@@ -259,7 +259,7 @@ def _polish_start(solver, xi_star, scene: Scene, xi, *, steps, qp_iterations, el
                                       (c1, res1, obj1, jnp.asarray(True), k + 1, sol.gap, mult1), best)
         return (z1, mult1, best), None
 
-    m_rows = (K + 2 + (1 if solver.config.v_min > 0 else 0) + 2) * num_s
+    m_rows = (K + 2 + (1 if solver.config.problem.v_min > 0 else 0) + 2) * num_s
     best0 = (xi, res0, obj0, jnp.asarray(False), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
              jnp.zeros(m_rows, dtype))
     (_, _, best), _ = jax.lax.scan(body, (z0, jnp.zeros(m_rows, dtype), best0),

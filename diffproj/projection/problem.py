@@ -19,7 +19,7 @@ import numpy as np
 import scipy.linalg
 
 from ..basis import make_basis
-from ..config import BasisConfig, BehaviourConfig, ProjectionConfig
+from ..config import AdmmConfig, BasisConfig, BehaviourConfig, ProblemConfig, ProjectionConfig
 from ..constraints import (
     acceleration_residual,
     lane_residual,
@@ -76,27 +76,38 @@ class ProjectionMatrices(NamedTuple):
 
 def obstacle_metric(config: ProjectionConfig) -> tuple[float, float]:
     """Penalty weights (x, y) of the obstacle rows: (b/a, a/b), the ellipse's own metric."""
-    return config.ellipse_b / config.ellipse_a, config.ellipse_a / config.ellipse_b
+    return _metric(config.problem)
+
+
+def _metric(problem: ProblemConfig) -> tuple[float, float]:
+    return problem.ellipse_b / problem.ellipse_a, problem.ellipse_a / problem.ellipse_b
+
+
+def projection_matrices(basis_config: BasisConfig, behaviour_config: BehaviourConfig,
+                        config: ProjectionConfig) -> ProjectionMatrices:
+    """The xi-step's constants, cached on what they depend on: the basis, the QP, the
+    problem and the ADMM part (execution settings do not rebuild them)."""
+    return _matrices(basis_config, behaviour_config, config.problem, config.admm)
 
 
 @functools.lru_cache(maxsize=32)
-def projection_matrices(basis_config: BasisConfig, behaviour_config: BehaviourConfig,
-                        config: ProjectionConfig) -> ProjectionMatrices:
+def _matrices(basis_config: BasisConfig, behaviour_config: BehaviourConfig, problem: ProblemConfig,
+              admm: AdmmConfig) -> ProjectionMatrices:
     basis = make_basis(basis_config)
     qpm = qp_matrices(basis_config, behaviour_config)
     n = basis.num_coefficients
     A_x = np.asarray(qpm.A[: qpm.num_eq_x, :n])
     A_y = np.asarray(qpm.A[qpm.num_eq_x:, n:])
     W, Wd, Wdd = basis.W, basis.Wd, basis.Wdd
-    wx, wy = obstacle_metric(config)
-    base = config.rho_velocity * Wd.T @ Wd + config.rho_acceleration * Wdd.T @ Wdd
+    wx, wy = _metric(problem)
+    base = admm.rho_velocity * Wd.T @ Wd + admm.rho_acceleration * Wdd.T @ Wdd
     WtW = W.T @ W
     out: dict = {k: [] for k in ("NV_x", "NV_y", "eig_x", "eig_y", "P_x", "P_y", "lift_x", "lift_y")}
     pinv = {"x": np.linalg.pinv(A_x), "y": np.linalg.pinv(A_y)}
     null = {"x": scipy.linalg.null_space(A_x), "y": scipy.linalg.null_space(A_y)}
-    for count in range(config.max_obstacles + 1):
-        G = {"x": base + count * config.rho_obstacle * wx * WtW,
-             "y": base + count * config.rho_obstacle * wy * WtW + config.rho_lane * WtW}
+    for count in range(problem.max_obstacles + 1):
+        G = {"x": base + count * admm.rho_obstacle * wx * WtW,
+             "y": base + count * admm.rho_obstacle * wy * WtW + admm.rho_lane * WtW}
         for axis in ("x", "y"):
             N = null[axis]
             S = N.T @ G[axis] @ N
@@ -158,7 +169,7 @@ def build_problem(solver, xi_star, scene: Scene) -> _Problem:
     b = solver.qp.rhs(scene.ego)
     t = jnp.asarray(mats.t, dtype)
     obs_x, obs_y = predict_obstacles(scene.obstacles, t)
-    count = jnp.clip(jnp.round(jnp.sum(scene.mask)).astype(jnp.int32), 0, solver.config.max_obstacles)
+    count = jnp.clip(jnp.round(jnp.sum(scene.mask)).astype(jnp.int32), 0, solver.config.problem.max_obstacles)
     cast = functools.partial(jnp.asarray, dtype=dtype)
     mx = mats.A_x.shape[0]
     NV_x, NV_y = cast(mats.NV_x)[count], cast(mats.NV_y)[count]
@@ -167,8 +178,8 @@ def build_problem(solver, xi_star, scene: Scene) -> _Problem:
     block = jax.scipy.linalg.block_diag
     return _Problem(
         anchor=xi_star.reshape(2, n), b_x=b[:mx], b_y=b[mx:], obs_x=obs_x, obs_y=obs_y,
-        far_x=jnp.where(scene.mask[:, None] > 0, obs_x / solver.config.ellipse_a, _FAR),
-        far_y=jnp.where(scene.mask[:, None] > 0, obs_y / solver.config.ellipse_b, _FAR),
+        far_x=jnp.where(scene.mask[:, None] > 0, obs_x / solver.config.problem.ellipse_a, _FAR),
+        far_y=jnp.where(scene.mask[:, None] > 0, obs_y / solver.config.problem.ellipse_b, _FAR),
         mask=scene.mask[:, None], lanes=scene.lanes,
         NV_x=NV_x, NV_y=NV_y, eig_x=eig_x, eig_y=eig_y, P_x=P_x, P_y=P_y,
         lift_x=cast(mats.lift_x)[count], lift_y=cast(mats.lift_y)[count],
@@ -190,9 +201,9 @@ def blocks(solver, c):
 def violation(solver, pos, vel, acc, prob: _Problem) -> Residuals:
     """Norms of F xi - Pi_C(F xi) per constraint type: the constraint violation."""
     cfg = solver.config
-    rox, roy = obstacle_residual(pos[0], pos[1], prob.obs_x, prob.obs_y, cfg.ellipse_a, cfg.ellipse_b)
-    rvx, rvy = velocity_residual(vel[0], vel[1], cfg.v_min, cfg.v_max)
-    rax, ray = acceleration_residual(acc[0], acc[1], cfg.a_max)
+    rox, roy = obstacle_residual(pos[0], pos[1], prob.obs_x, prob.obs_y, cfg.problem.ellipse_a, cfg.problem.ellipse_b)
+    rvx, rvy = velocity_residual(vel[0], vel[1], cfg.problem.v_min, cfg.problem.v_max)
+    rax, ray = acceleration_residual(acc[0], acc[1], cfg.problem.a_max)
     above, below = lane_residual(pos[1], prob.lanes[0], prob.lanes[1])
     return Residuals(
         obstacle=safe_norm(jnp.sum(prob.mask * (rox * rox + roy * roy))),
@@ -240,10 +251,10 @@ def constraint_functions(solver, xi, scene: Scene, *, at=None):
 
     def parts(c):
         _, _, pos, vel, acc = blocks(solver, c.reshape(2, -1))
-        u = (pos[0][None] - prob.obs_x) / cfg.ellipse_a
-        v = (pos[1][None] - prob.obs_y) / cfg.ellipse_b
+        u = (pos[0][None] - prob.obs_x) / cfg.problem.ellipse_a
+        v = (pos[1][None] - prob.obs_y) / cfg.problem.ellipse_b
         r = jnp.sqrt(jnp.maximum(u * u + v * v, tiny))
-        grad_norm = jnp.sqrt(jnp.maximum((u / cfg.ellipse_a) ** 2 + (v / cfg.ellipse_b) ** 2, tiny)) / r
+        grad_norm = jnp.sqrt(jnp.maximum((u / cfg.problem.ellipse_a) ** 2 + (v / cfg.problem.ellipse_b) ** 2, tiny)) / r
         return pos, vel, acc, r, grad_norm
 
     pos, vel, acc, r, _ = parts(xi)
@@ -251,8 +262,8 @@ def constraint_functions(solver, xi, scene: Scene, *, at=None):
     obstacle = jnp.where(prob.mask > 0, (1.0 - r) / scale, -1.0).reshape(-1)
     speed = jnp.sqrt(jnp.maximum(vel[0] ** 2 + vel[1] ** 2, tiny))
     accel = jnp.sqrt(jnp.maximum(acc[0] ** 2 + acc[1] ** 2, tiny))
-    rows = [obstacle, speed - cfg.v_max, accel - cfg.a_max]
-    if cfg.v_min > 0:
-        rows.append(cfg.v_min - speed)
+    rows = [obstacle, speed - cfg.problem.v_max, accel - cfg.problem.a_max]
+    if cfg.problem.v_min > 0:
+        rows.append(cfg.problem.v_min - speed)
     rows += [pos[1] - prob.lanes[1], prob.lanes[0] - pos[1]]
     return jnp.concatenate(rows)

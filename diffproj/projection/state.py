@@ -70,7 +70,7 @@ class ProjectionState(NamedTuple):
     lam: (2n,) coefficient-space multipliers -F^T y (warm start for a next run);
     history: Residuals with fields (N + 1,): entry k is the constraint violation
       ||F xi_k - Pi_C(F xi_k)|| of iterate k per constraint type (0 = the start, e.g. the QP
-      output; N = the returned xi); with ``ProjectionConfig.history=False`` only the last
+      output; N = the returned xi); with ``ExecutionConfig.history=False`` only the last
       entry, fields (1,);
     dual: the ADMM duals (exact warm start);
     state: the SolverState to continue from.

@@ -125,10 +125,11 @@ def vehicle_dimensions() -> tuple[float, float]:
 
 
 def projection_for(sim: SimConfig, base: ProjectionConfig = ProjectionConfig(), **changes) -> ProjectionConfig:
-    """The projection config used when driving: ellipse from the simulator's vehicles."""
+    """The projection config used when driving: ellipse from the simulator's vehicles;
+    ``changes`` set other fields in the part that owns each (``ProjectionConfig.updated``)."""
     length, width = vehicle_dimensions()
     a, b = collision_ellipse(length, width, sim.collision_margin, sim.longitudinal_margin)
-    return base.replace(ellipse_a=a, ellipse_b=b, **changes)
+    return base.updated(ellipse_a=a, ellipse_b=b, **changes)
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ FOLLOW_WINDOW_S = 1.0  # s: a collision this soon after an infeasible start (or 
 def _overlaps_at_start(scene, proj) -> bool:
     """A neighbour's centre is inside the ego's collision ellipse at t = 0."""
     obs = np.asarray(scene.obstacles, dtype=np.float64)
-    inside = (obs[:, 0] / proj.ellipse_a) ** 2 + (obs[:, 1] / proj.ellipse_b) ** 2 < 1.0
+    inside = (obs[:, 0] / proj.problem.ellipse_a) ** 2 + (obs[:, 1] / proj.problem.ellipse_b) ** 2 < 1.0
     return bool(np.any(inside & (np.asarray(scene.mask) > 0)))
 
 
@@ -65,7 +65,7 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
     ``infeasible_steps``.
     """
     config: PlannerConfig = planner.config
-    a_max, steer_max = config.projection.a_max, config.vehicle.steer_max
+    a_max, steer_max = config.projection.problem.a_max, config.vehicle.steer_max
     self_driven = bool(getattr(planner, "drives_itself", False))
     env = make_env(sim, a_max=a_max, steer_max=steer_max, render=render)
     try:
@@ -82,7 +82,7 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
         feasible_counts: list[int | None] = []
         trace = StepTrace(config, sim.dt)
         predictor = Predictor(sim, sim.dt)
-        ellipse = (config.projection.ellipse_a, config.projection.ellipse_b)
+        ellipse = (config.projection.problem.ellipse_a, config.projection.problem.ellipse_b)
         infeasible_log: list[dict[str, Any]] = []
         infeasible_at: list[int] = []
         off_road_steps = infeasible_steps = overlap_steps = brake_steps = clipped = failures = 0
@@ -92,7 +92,7 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
         start_y = float(last_position[1])
         steps = sim.steps
         for k in range(steps):
-            observed = observe(base, sim, max_obstacles=config.projection.max_obstacles,
+            observed = observe(base, sim, max_obstacles=config.projection.problem.max_obstacles,
                                ego_acceleration=accel_road, predictor=predictor, ellipse=ellipse)
             displacement = observed.ego_position - last_position
             last_position = observed.ego_position.copy()

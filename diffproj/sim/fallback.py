@@ -59,15 +59,15 @@ def residual_norms(pos, vel, acc, scene, proj, t) -> tuple[float, float, float, 
     mask = np.asarray(scene.mask, dtype=np.float64) > 0
     ox, oy = predict_obstacles(obs, t)
     wc, ws = pos[0][None, :] - ox, pos[1][None, :] - oy
-    r = np.hypot(wc / proj.ellipse_a, ws / proj.ellipse_b)
+    r = np.hypot(wc / proj.problem.ellipse_a, ws / proj.problem.ellipse_b)
     with np.errstate(divide="ignore", invalid="ignore"):
         push = np.where(r > 1e-6, np.maximum(1.0 / np.where(r > 1e-6, r, 1.0) - 1.0, 0.0), 0.0)
-    rx = np.where(r > 1e-6, -wc * push, wc - proj.ellipse_a)
+    rx = np.where(r > 1e-6, -wc * push, wc - proj.problem.ellipse_a)
     ry = np.where(r > 1e-6, -ws * push, ws)
     obstacle = float(np.sqrt(np.sum(mask[:, None] * (rx * rx + ry * ry))))
     speed = np.hypot(vel[0], vel[1])
-    velocity = float(np.sqrt(np.sum(np.maximum(speed - proj.v_max, 0.0) ** 2 + np.maximum(proj.v_min - speed, 0.0) ** 2)))
-    acceleration = float(np.sqrt(np.sum(np.maximum(np.hypot(acc[0], acc[1]) - proj.a_max, 0.0) ** 2)))
+    velocity = float(np.sqrt(np.sum(np.maximum(speed - proj.problem.v_max, 0.0) ** 2 + np.maximum(proj.problem.v_min - speed, 0.0) ** 2)))
+    acceleration = float(np.sqrt(np.sum(np.maximum(np.hypot(acc[0], acc[1]) - proj.problem.a_max, 0.0) ** 2)))
     lower, upper = np.asarray(scene.lanes, dtype=np.float64)
     lane = float(np.sqrt(np.sum(np.maximum(pos[1] - upper, 0.0) ** 2 + np.maximum(lower - pos[1], 0.0) ** 2)))
     return obstacle, velocity, acceleration, lane
@@ -109,5 +109,5 @@ def brake_samples(scene, a_max: float, t) -> tuple[np.ndarray, np.ndarray, np.nd
 def score_brake(scene, config: PlannerConfig) -> Scored:
     """Meta-cost of braking straight at a_max in ``scene``."""
     basis = make_basis(config.basis)
-    pos, vel, acc = brake_samples(scene, config.projection.a_max, basis.t)
+    pos, vel, acc = brake_samples(scene, config.projection.problem.a_max, basis.t)
     return _score(pos, vel, acc, scene, config, basis.t)

@@ -55,7 +55,7 @@ def plan_danger(xi, scene, config: PlannerConfig) -> tuple[float | None, float]:
         return None, math.inf
     ox, oy = predict_obstacles(obs[mask], basis.t)
     proj = config.projection
-    radius = np.hypot((x[None] - ox) / proj.ellipse_a, (y[None] - oy) / proj.ellipse_b).min(axis=0)
+    radius = np.hypot((x[None] - ox) / proj.problem.ellipse_a, (y[None] - oy) / proj.problem.ellipse_b).min(axis=0)
     inside = np.flatnonzero(radius < 1.0)
     first = float(basis.t[inside[0]]) if inside.size else None
     near = basis.t <= NEAR_S + 1e-9
