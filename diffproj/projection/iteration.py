@@ -68,7 +68,8 @@ def iterate(solver, prob: _Problem, c, y: _Carry, s):
     Z = jnp.concatenate([pos, vel, acc], axis=1)  # (2, 3 num)
     zx = Z[0] + y.rows[0] * inv_row
     zy = Z[1] + y.rows[1] * inv_row
-    qx, qy = norm_bound_residual(zx, zy, block(0.0, cfg.problem.v_min, 0.0), block(big, cfg.problem.v_max, cfg.problem.a_max),
+    qx, qy = norm_bound_residual(zx, zy, block(0.0, cfg.problem.v_min, 0.0),
+                                 block(big, cfg.problem.v_max, cfg.problem.a_max),
                                  block(0.0, 1.0 if cfg.problem.v_min > 0 else 0.0, 0.0))
     rows = (rho_row * qx, rho_row * (qy + (zy - jnp.clip(zy, lane_lo, lane_hi))))
     total = jnp.sum(obstacle, axis=0)
@@ -106,7 +107,8 @@ def unpack(solver, y: _Carry) -> Duals:
     wx, wy = obstacle_metric(cfg)
     rx, ry = y.rows
     num = rx.shape[-1] // 3
-    sx, sy = y.scale * cfg.admm.rho_obstacle * wx * cfg.problem.ellipse_a, y.scale * cfg.admm.rho_obstacle * wy * cfg.problem.ellipse_b
+    sx = y.scale * cfg.admm.rho_obstacle * wx * cfg.problem.ellipse_a
+    sy = y.scale * cfg.admm.rho_obstacle * wy * cfg.problem.ellipse_b
     return Duals(sx * jnp.real(y.obstacle), sy * jnp.imag(y.obstacle), rx[num:2 * num], ry[num:2 * num],
                  rx[2 * num:], ry[2 * num:], ry[:num])
 
