@@ -219,6 +219,35 @@ def study_batch() -> None:
               f"{r['off_road_episodes']}/{r['episodes']} | {_speed(r)} | {pair} | {speed} | {_causes(r)} |")
 
 
+def study_margin() -> None:
+    """Grid and Batch-MPC with the collision margin 0.6 m against the shipped 0.3 m, every cell
+    of both roads that the study has run, paired on the same seeds."""
+    print("| road | planner | density | margin 0.6 m: collisions [95 % CI] | shipped 0.3 m | off-road 0.6 / 0.3 | "
+          "speed m/s 0.6 [95 % CI] (n) | shipped | collided: 0.6 / 0.3, only 0.6 / only 0.3 (McNemar p) | "
+          "speed 0.6 - 0.3 m/s [95 % CI] (n) | collision causes (0.6 m) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for lanes in (4, 2):
+        for planner in ("grid", "batch"):
+            variant = records(f"step-study/margin-0.6-{planner}-{lanes}-lane")
+            shipped_all = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == planner]
+            for density in (1.5, 2.5, 3.0):
+                rs = [r for r in variant if r["density"] == density]
+                if not rs:
+                    continue
+                seeds = {r["seed"] for r in rs}
+                base = [r for r in shipped_all if r["density"] == density and r["seed"] in seeds]
+                (r,) = summarise(rs)
+                (b,) = summarise(base)
+                (p,) = paired_rows(rs, base)
+                pair = (f"{p['collided_a']} / {p['collided_b']}, {p['only_a']} / {p['only_b']} "
+                        f"({p['mcnemar_exact_p']:.2g})")
+                print(f"| {lanes} lanes | {planner} | {density} | "
+                      f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+                      f"{_rate(b['collisions'], b['episodes'], b['collision_ci_low'], b['collision_ci_high'])} | "
+                      f"{r['off_road_episodes']} / {b['off_road_episodes']} of {r['episodes']} | {_speed(r)} | {_speed(b)} | "
+                      f"{pair} | {_speed_diff(p)} | {_causes(r)} |")
+
+
 def sweep() -> None:
     print("| batch x iterations | collisions [95 % CI] | speed m/s [95 % CI] (n) | steps driving c_res > 0.01 (%) | "
           "plan ms median / p95 (one core) | planning s per episode (75 steps) |")
@@ -264,7 +293,7 @@ def forensic(suffix: str, planners=("grid", "batch", "supervised", "self-supervi
 SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe": lambda: forensic(""),"main-4": lambda: main_table(4), "main-2": lambda: main_table(2), "criteria-4": lambda: criteria(4),
             "criteria-2": lambda: criteria(2), "paired-4": lambda: paired(4), "paired-2": lambda: paired(2),
             "learned-4": lambda: learned_vs_grid(4), "learned-2": lambda: learned_vs_grid(2), "study": study,
-            "study-batch": study_batch,
+            "study-batch": study_batch, "study-margin": study_margin,
             "sweep": sweep}
 
 

@@ -6,6 +6,8 @@
 #
 #   sh docs/driving/step_study.sh            # grid, both roads, density 3.0, 20 episodes per setting
 #   sh docs/driving/step_study.sh batch      # Batch-MPC, four lanes, density 2.5, 50 episodes per setting
+#   sh docs/driving/step_study.sh margin     # grid and Batch-MPC with a 0.6 m collision margin, every
+#                                            # cell of both roads, 50 episodes per cell, one core
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving/step-study}
@@ -51,6 +53,23 @@ batch_cell() {
     batch_variant constant-velocity --sim prediction=constant-velocity
 }
 
+# The collision margin of 0.6 m (shipped: 0.3 m) in every cell of grid and Batch-MPC, the four-lane
+# road first: seeds 0-49 like the tables, one core.
+margin_study() {
+    pin=""
+    if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then pin="taskset -c 0"; fi
+    for lanes in 4 2; do
+        for planner in grid batch; do
+            $pin $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 --seed 0 \
+                --preset cpu --out "$OUT/margin-0.6-$planner-$lanes-lane" --quiet --sim collision_margin=0.6
+        done
+    done
+}
+
+if [ "${1:-}" = "margin" ]; then
+    margin_study
+    exit 0
+fi
 if [ "${1:-}" = "batch" ]; then
     batch_cell
     exit 0
