@@ -1,7 +1,8 @@
 """Projection benchmark: batch x iterations, float32 and float64, compile time apart.
 
     python benchmarks/projection.py [--batches 100 1000 5000] [--iterations 100] [--no-history]
-                                    [--repeats 10] [--out benchmarks/results/projection.json]
+                                    [--chunk-size 0] [--repeats 10]
+                                    [--out benchmarks/results/projection.json]
 
 Each configuration is compiled once (timed separately), then run ``--repeats`` times with
 ``block_until_ready``; the median and min are reported. Results are written after every
@@ -33,7 +34,12 @@ def main(argv=None) -> int:
     ap.add_argument("--fresh", action="store_true", help="ignore results already in --out")
     ap.add_argument("--no-history", action="store_true",
                     help="planner mode: ProjectionConfig().updated(history=False), as the driving planners run it")
+    ap.add_argument("--chunk-size", type=int, default=0,
+                    help="ExecutionConfig.chunk_size: all iterations on chunks of this many samples (0: the whole batch)")
     args = ap.parse_args(argv)
+    if args.chunk_size < 0:
+        print("projection.py: --chunk-size must be >= 0", file=sys.stderr)
+        return 2
 
     import jax
 
@@ -57,11 +63,13 @@ def main(argv=None) -> int:
                           "device": str(jax.devices()[0]), "devices": len(jax.devices()),
                           "python": sys.version.split()[0]}
     spec = next(s for s in builtin_scenes() if s.name == args.scene)
-    solver = ProjectionSolver(ProjectionConfig().updated(iterations=args.iterations, history=not args.no_history))
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=args.iterations, history=not args.no_history,
+                                                         chunk_size=args.chunk_size))
     qp = BehaviouralQP()
     todo = [(b, d) for d in args.dtypes for b in args.batches]
     for batch, dtype in tqdm(todo, desc="projection benchmark", file=sys.stderr):
-        key = f"{dtype}/batch{batch}/iter{args.iterations}" + ("/planner-mode" if args.no_history else "")
+        key = (f"{dtype}/batch{batch}/iter{args.iterations}" + ("/planner-mode" if args.no_history else "")
+               + (f"/chunk{args.chunk_size}" if args.chunk_size else ""))
         if key in results["runs"]:
             continue
         grid = default_grid(spec.scene, batch)

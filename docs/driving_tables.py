@@ -226,7 +226,10 @@ def study_margin() -> None:
           "speed m/s 0.6 [95 % CI] (n) | shipped | collided: 0.6 / 0.3, only 0.6 / only 0.3 (McNemar p) | "
           "speed 0.6 - 0.3 m/s [95 % CI] (n) | collision causes (0.6 m) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
+    from scipy.stats import binomtest
+
     for lanes in (4, 2):
+        pooled = collections.Counter()
         for planner in ("grid", "batch"):
             variant = records(f"step-study/margin-0.6-{planner}-{lanes}-lane")
             shipped_all = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == planner]
@@ -246,6 +249,14 @@ def study_margin() -> None:
                       f"{_rate(b['collisions'], b['episodes'], b['collision_ci_low'], b['collision_ci_high'])} | "
                       f"{r['off_road_episodes']} / {b['off_road_episodes']} of {r['episodes']} | {_speed(r)} | {_speed(b)} | "
                       f"{pair} | {_speed_diff(p)} | {_causes(r)} |")
+                pooled.update(episodes=r["episodes"], a=p["collided_a"], b=p["collided_b"], only_a=p["only_a"],
+                              only_b=p["only_b"])
+        if pooled["episodes"]:
+            discordant = pooled["only_a"] + pooled["only_b"]
+            pval = float(binomtest(pooled["only_a"], discordant, 0.5).pvalue) if discordant else 1.0
+            print(f"| {lanes} lanes | grid and batch, the cells above pooled | - | {pooled['a']}/{pooled['episodes']} | "
+                  f"{pooled['b']}/{pooled['episodes']} | - | - | - | {pooled['a']} / {pooled['b']}, {pooled['only_a']} / "
+                  f"{pooled['only_b']} ({pval:.2g}) | - | - |")
 
 
 def sweep() -> None:
