@@ -81,7 +81,10 @@ class AdmmConfig(ConfigMixin):
 @dataclass(frozen=True)
 class ExecutionConfig(ConfigMixin):
     """How a projection executes: what it records, its memory in reverse mode, its batch split.
-    These settings leave the answers unchanged (the batch split up to rounding)."""
+    None changes the problem. ``history`` and ``checkpoint`` left the answers' bits as they
+    were on the built-in scenes; ``chunk_size`` and ``shard_batch`` compile for smaller
+    batches, which changes float32 rounding, and many iterations can amplify that on some
+    samples (benchmarks/README.md)."""
 
     history: bool = unit_field(True, "-", "record the violation of every iterate (False: of the final "
                        "iterate only, which saves a full constraint pass per iteration: planner mode)")
