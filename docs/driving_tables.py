@@ -165,7 +165,7 @@ def learned_vs_grid(lanes: int) -> None:
 
 
 def study() -> None:
-    variants = [("shipped (braking, margin 2 m, headway 1 s, clearance 1.5 m, approach slots)", None),
+    variants = [("shipped (braking, collision margin 0.6 m, longitudinal margin 2 m, headway 1 s, clearance 1.5 m, approach slots)", None),
                 ("prediction: constant velocity", "constant-velocity"), ("prediction: lane-following", "lane-following"),
                 ("prediction: braking + lane-following", "braking-lane"), ("longitudinal margin 0 m", "margin-0"),
                 ("longitudinal margin 4 m", "margin-4"), ("no headway", "headway-0"), ("no clearance preference", "clearance-0"),
@@ -190,48 +190,19 @@ def study() -> None:
         print(f"| {label} | {cells[0]} | {cells[1]} |")
 
 
-BATCH_VARIANTS = [("clearance preference 2.5 m", "clearance-2.5"), ("collision margin 0.6 m", "collision-margin-0.6"),
-                  ("prediction: constant velocity", "constant-velocity")]
-
-
-def study_batch() -> None:
-    """Batch-MPC, four lanes, density 2.5 (the one cell above its collision limit): each setting
-    changed alone, seeds 0-49, paired with the shipped step's cell of the tables."""
-    shipped = [r for r in records("cpu-4-lane") if r["planner"] == "batch" and r["density"] == 2.5]
-    print("| setting (one change from the shipped step) | collisions [95 % CI] | off-road | speed m/s [95 % CI] (n) | "
-          "collided: variant / shipped, only variant / only shipped (McNemar p) | speed variant - shipped m/s "
-          "[95 % CI] (n) | collision causes |")
-    print("|---|---|---|---|---|---|---|")
-    for label, name in [("shipped", None)] + BATCH_VARIANTS:
-        rs = shipped if name is None else records(f"step-study/batch-4-lane-d2.5-{name}")
-        row = summarise(rs)
-        if not row:
-            print(f"| {label} | - | - | - | - | - | - |")
-            continue
-        (r,) = row
-        pair, speed = "-", "-"
-        if name is not None:
-            (p,) = paired_rows(rs, shipped)
-            pair = (f"{p['collided_a']} / {p['collided_b']}, {p['only_a']} / {p['only_b']} "
-                    f"({p['mcnemar_exact_p']:.2g})")
-            speed = _speed_diff(p)
-        print(f"| {label} | {_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
-              f"{r['off_road_episodes']}/{r['episodes']} | {_speed(r)} | {pair} | {speed} | {_causes(r)} |")
-
-
 def study_margin() -> None:
-    """Grid and Batch-MPC with the collision margin 0.6 m against the shipped 0.3 m, every cell
-    of both roads that the study has run, paired on the same seeds."""
-    print("| road | planner | density | margin 0.6 m: collisions [95 % CI] | shipped 0.3 m | off-road 0.6 / 0.3 | "
-          "speed m/s 0.6 [95 % CI] (n) | shipped | collided: 0.6 / 0.3, only 0.6 / only 0.3 (McNemar p) | "
-          "speed 0.6 - 0.3 m/s [95 % CI] (n) | collision causes (0.6 m) |")
+    """Grid and Batch-MPC with the shipped collision margin 0.6 m (the tables' cells) against
+    0.3 m, every cell of both roads that the study has run, paired on the same seeds."""
+    print("| road | planner | density | margin 0.6 m (shipped): collisions [95 % CI] | 0.3 m | off-road 0.6 / 0.3 | "
+          "speed m/s 0.6 [95 % CI] (n) | 0.3 m | collided: 0.6 / 0.3, only 0.6 / only 0.3 (McNemar p) | "
+          "speed 0.6 - 0.3 m/s [95 % CI] (n) | collision causes (0.3 m) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     from scipy.stats import binomtest
 
     for lanes in (4, 2):
         pooled = collections.Counter()
         for planner in ("grid", "batch"):
-            variant = records(f"step-study/margin-0.6-{planner}-{lanes}-lane")
+            variant = records(f"step-study/margin-0.3-{planner}-{lanes}-lane")
             shipped_all = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == planner]
             for density in (1.5, 2.5, 3.0):
                 rs = [r for r in variant if r["density"] == density]
@@ -239,15 +210,17 @@ def study_margin() -> None:
                     continue
                 seeds = {r["seed"] for r in rs}
                 base = [r for r in shipped_all if r["density"] == density and r["seed"] in seeds]
+                if not base:
+                    continue
                 (r,) = summarise(rs)
                 (b,) = summarise(base)
-                (p,) = paired_rows(rs, base)
+                (p,) = paired_rows(base, rs)
                 pair = (f"{p['collided_a']} / {p['collided_b']}, {p['only_a']} / {p['only_b']} "
                         f"({p['mcnemar_exact_p']:.2g})")
                 print(f"| {lanes} lanes | {planner} | {density} | "
-                      f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
                       f"{_rate(b['collisions'], b['episodes'], b['collision_ci_low'], b['collision_ci_high'])} | "
-                      f"{r['off_road_episodes']} / {b['off_road_episodes']} of {r['episodes']} | {_speed(r)} | {_speed(b)} | "
+                      f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+                      f"{b['off_road_episodes']} / {r['off_road_episodes']} of {r['episodes']} | {_speed(b)} | {_speed(r)} | "
                       f"{pair} | {_speed_diff(p)} | {_causes(r)} |")
                 pooled.update(episodes=r["episodes"], a=p["collided_a"], b=p["collided_b"], only_a=p["only_a"],
                               only_b=p["only_b"])
@@ -304,7 +277,7 @@ def forensic(suffix: str, planners=("grid", "batch", "supervised", "self-supervi
 SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe": lambda: forensic(""),"main-4": lambda: main_table(4), "main-2": lambda: main_table(2), "criteria-4": lambda: criteria(4),
             "criteria-2": lambda: criteria(2), "paired-4": lambda: paired(4), "paired-2": lambda: paired(2),
             "learned-4": lambda: learned_vs_grid(4), "learned-2": lambda: learned_vs_grid(2), "study": study,
-            "study-batch": study_batch, "study-margin": study_margin,
+            "study-margin": study_margin,
             "sweep": sweep}
 
 

@@ -52,14 +52,15 @@ def test_protocol_env_is_registered_under_its_own_id_and_spawns_slow_traffic():
 
 
 def test_collision_ellipse_covers_the_two_vehicle_box():
-    a, b = collision_ellipse(5.0, 2.0, 0.3)
-    assert (5.3 / a) ** 2 + (2.3 / b) ** 2 == pytest.approx(1.0)
-    assert b < 4.0  # a car in the next lane does not block the ego's lane
-    proj = projection_for(SimConfig(longitudinal_margin=0.0))
+    a, b = collision_ellipse(5.0, 2.0, 0.6)
+    assert (5.6 / a) ** 2 + (2.6 / b) ** 2 == pytest.approx(1.0)
+    assert b < 4.0  # a car at the next lane's centre does not block the ego's lane
+    proj = projection_for(SimConfig(longitudinal_margin=0.0))  # the default margin, 0.6 m
     assert (proj.problem.ellipse_a, proj.problem.ellipse_b) == pytest.approx((a, b))
     # the driving default adds 2 m to the length half-size only: a longer gap, the same width
     longer = projection_for(SimConfig())
-    assert (longer.problem.ellipse_a, longer.problem.ellipse_b) == pytest.approx((2 ** 0.5 * 7.3, b))
+    assert (longer.problem.ellipse_a, longer.problem.ellipse_b) == pytest.approx((2 ** 0.5 * 7.6, b))
+    assert collision_ellipse(5.0, 2.0, 0.3) == pytest.approx((2 ** 0.5 * 5.3, 2 ** 0.5 * 2.3))
 
 
 @pytest.mark.parametrize("lanes, bounds", [(4, (-1.0, 13.0)), (2, (-1.0, 5.0))])

@@ -350,11 +350,13 @@ def test_bench_settings_give_the_safe_or_the_published_step(capsys):
 
     safe = planner_config(BenchSettings(preset=get_preset("cpu")), 2, 3.0)
     assert safe.selection.rule == "safe" and safe.safety.candidates
-    assert safe.projection.problem.ellipse_a == pytest.approx(math.sqrt(2) * 7.3) and safe.safety.bound_inset == 1.0
+    assert safe.projection.problem.ellipse_a == pytest.approx(math.sqrt(2) * 7.6) and safe.safety.bound_inset == 1.0
+    assert safe.projection.problem.ellipse_b == pytest.approx(math.sqrt(2) * 2.6)
     published = BenchSettings(preset=get_preset("cpu"), step="published")
     config = planner_config(published, 2, 3.0)
     assert config.selection.rule == "meta-cost" and not config.safety.candidates
     assert config.projection.problem.ellipse_a == pytest.approx(math.sqrt(2) * 5.3)
+    assert config.projection.problem.ellipse_b == pytest.approx(math.sqrt(2) * 2.3)  # the published step's 0.3 m
     sim = published.sim(2, 3.0)
     assert (sim.obstacle_ranking, sim.prediction) == ("distance", "constant-velocity")
     assert (BenchSettings(preset=get_preset("cpu")).sampler, published.sampler) == ("road", "published")

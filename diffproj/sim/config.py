@@ -40,8 +40,9 @@ class SimConfig(ConfigMixin):
     brake_when_safer: bool = unit_field(True, "-", "at a step whose start violates a constraint, brake straight "
                                            "instead of the plan when braking has the lower meta-cost")
     v_des: float = unit_field(20.0, "m/s", "desired speed given to every planner")
-    collision_margin: float = unit_field(0.3, "m", "added to each half-size of the two-vehicle box "
-                                            "before fitting the collision ellipse")
+    collision_margin: float = unit_field(0.6, "m", "added to each half-size of the two-vehicle box "
+                                            "before fitting the collision ellipse (chosen against 0.3 m by "
+                                            "the paired margin study of docs/driving.md)")
     lane_margin: float = unit_field(0.0, "m", "extra distance kept from the road edges")
     off_road_tolerance: float = unit_field(0.1, "m", "a centre this far beyond the lane bounds is off-road")
     longitudinal_margin: float = unit_field(2.0, "m", "added to the length half-size only before fitting the "
@@ -110,9 +111,9 @@ def collision_ellipse(length: float, width: float, margin: float, longitudinal: 
     Two such boxes touch when their centres' offset lies in a box of half-sizes
     (length + margin, width + margin); the smallest-area axis-aligned ellipse containing
     that box scales both half-sizes by sqrt(2). For highway-env's 5 m x 2 m vehicles and a
-    0.3 m margin this gives a = 7.50 m, b = 3.25 m: below the 4 m lane width, so a car in
-    the next lane does not block the ego's lane. ``longitudinal`` m is added to the length
-    half-size only (``SimConfig.longitudinal_margin``, 2 m when driving: a = 10.32 m).
+    0.6 m margin this gives a = 7.92 m, b = 3.68 m: below the 4 m lane width, so a car at
+    the next lane's centre does not block the ego's lane. ``longitudinal`` m is added to the
+    length half-size only (``SimConfig.longitudinal_margin``, 2 m when driving: a = 10.75 m).
     """
     return math.sqrt(2.0) * (length + margin + longitudinal), math.sqrt(2.0) * (width + margin)
 

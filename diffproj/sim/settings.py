@@ -19,10 +19,10 @@ from .config import Preset, SimConfig, projection_for, vehicle_dimensions
 STEPS = ("safe", "published")
 
 #: what ``--step published`` changes in the simulation settings: the published code's obstacle
-#: slots (the nearest cars now), constant-velocity prediction, the unpadded ellipse, no headway
-#: and no clearance preference
+#: slots (the nearest cars now), constant-velocity prediction, the ellipse without the longitudinal
+#: padding and with a 0.3 m margin (a = 7.50 m, b = 3.25 m), no headway and no clearance preference
 PUBLISHED_SIM = {"obstacle_ranking": "distance", "prediction": "constant-velocity", "longitudinal_margin": 0.0,
-                 "headway": 0.0, "clearance": 0.0}
+                 "collision_margin": 0.3, "headway": 0.0, "clearance": 0.0}
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,8 @@
 #   sh docs/driving/full_table.sh
 #   OUT=results/tables sh docs/driving/full_table.sh
 #
-# Cost on the 2-core development machine (AMD EPYC, one core per road, the other road's run on the
-# other core): about 13 s per grid or Batch-MPC episode (150 episodes, the three densities of a
-# road, in about 33 min).
+# Cost on a 2-core AMD EPYC host with AVX-512 (one core per road): the whole script, 2,100
+# episodes, in 32 min (about 2 s per episode).
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving}
