@@ -4,9 +4,9 @@
 docs/figures/compare_random.jsonl is compare's run on those scenes (command in
 docs/convergence.md): it stores each sample's behavioural input. Here only the production
 projection (``Planner.project``, float32, planner mode, restarts) is re-run on them and judged
-by verify/judge.py with float32 bounds. Measured on the 2-core AMD EPYC VM: 61 of the 104
-obstacle samples feasible (58.7 %), against the goal PRODUCTION_FEASIBLE (78 %) met on the
-built-in suite. The floor leaves 5 samples of margin: on the suite, 9 of 32 infeasible samples
+by verify/judge.py with float32 bounds. Measured on the 2-core AMD EPYC host with AVX-512: 61 of
+the 104 obstacle samples feasible (58.7 %), against the goal PRODUCTION_FEASIBLE (78 %) met on
+the built-in suite. The floor leaves 5 samples of margin: on the suite, 9 of 32 infeasible samples
 missed the float32 bound by less than 1.8x, so rounding on another CPU may move a few.
 """
 
