@@ -9,9 +9,10 @@ Measured in one process, on every host CPU device at once (one per core,
 
 - **peak compute**: a 1024 x 1024 x 1024 matrix product on each device, concurrently
   (``jax.shard_map``): 2 n^3 flops per device per call;
-- **memory bandwidth**: ``x <- x + 1`` repeated in one compiled loop over 256 KiB, 4 MiB and
-  256 MiB per device, concurrently: 8 bytes per element and pass (one read, one write), i.e.
-  within L2, within L3 and beyond every cache of the development machine;
+- **memory bandwidth**: ``x <- x + 1`` repeated in one compiled loop over 256 KiB, 4 MiB,
+  16 MiB and 256 MiB per device, concurrently: 8 bytes per element and pass (one read, one
+  write), i.e. within L2, within an 8 MiB L3, within a 32 MiB L3 and beyond every cache of the
+  hosts measured;
 - **the projection**: ``project_batch`` in planner mode (``history=False``) at
   ``--batch`` x ``--iterations`` on the built-in four-lane-dense scene, the default grid's
   inputs, as ``benchmarks/projection.py --no-history`` times it; per iteration = median / iterations;
@@ -91,9 +92,9 @@ def bandwidth(repeats: int, kib: int) -> dict:
             "bytes_per_s": 8.0 * size * passes * d / med}
 
 
-# working sets of the bandwidth measurement: within the L2 of one core of the development
-# machine (1 MiB), within its shared L3 (8 MiB), and far beyond every cache
-BANDWIDTH_KIB = (256, 4096, 262144)
+# working sets of the bandwidth measurement: within a 1 MiB L2, within an 8 MiB shared L3 (the
+# AVX2 host), within a 32 MiB L3 (the AVX-512 host), and far beyond every cache
+BANDWIDTH_KIB = (256, 4096, 16384, 262144)
 
 
 def projection_work(batch: int, iterations: int, repeats: int) -> dict:
