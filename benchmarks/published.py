@@ -82,8 +82,9 @@ def diffproj_worker(batch: int, iterations: int, repeats: int) -> dict:
     from diffproj.projection import ProjectionSolver, project_batch
     from diffproj.qp import BehaviouralQP
 
-    scene = _scene().astype("float32")
-    grid = default_grid(_scene(), batch)  # v_des +- 16 m/s x offsets across the lane bounds: the published grid
+    scene64 = _scene()
+    scene = scene64.astype("float32")
+    grid = default_grid(scene64, batch)  # v_des +- 16 m/s x offsets across the lane bounds: the published grid
     if grid.shape[0] != batch:
         raise SystemExit(f"published.py: the published grid has {grid.shape[0]} samples, not --batch {batch}")
     solver = ProjectionSolver(ProjectionConfig().updated(iterations=iterations, history=False))

@@ -165,7 +165,8 @@ def learned_vs_grid(lanes: int) -> None:
 
 
 def study() -> None:
-    variants = [("shipped (braking, collision margin 0.6 m, longitudinal margin 2 m, headway 1 s, clearance 1.5 m, approach slots)", None),
+    variants = [("shipped (braking, collision margin 0.6 m, longitudinal margin 2 m, headway 1 s, clearance 1.5 m, "
+                 "approach slots)", None),
                 ("prediction: constant velocity", "constant-velocity"), ("prediction: lane-following", "lane-following"),
                 ("prediction: braking + lane-following", "braking-lane"), ("longitudinal margin 0 m", "margin-0"),
                 ("longitudinal margin 4 m", "margin-4"), ("no headway", "headway-0"), ("no clearance preference", "clearance-0"),
@@ -291,6 +292,29 @@ def render(name: str) -> str:
     return buf.getvalue()
 
 
+def _split(text: str, name: str) -> tuple[str, str, str] | None:
+    """(head, the block between ``<!-- BEGIN name -->`` and ``<!-- END name -->``, tail) of
+    ``text``, the markers kept in head and tail; None when ``text`` has no such block."""
+    begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
+    if begin not in text:
+        return None
+    head, rest = text.split(begin, 1)
+    block, tail = rest.split(end, 1)
+    return head + begin, block, end + tail
+
+
+def stale(paths=DOCS) -> list[str]:
+    """The ``file:section`` blocks whose text is not what the records give now."""
+    out = []
+    for path in paths:
+        text = path.read_text()
+        for name in SECTIONS:
+            parts = _split(text, name)
+            if parts is not None and parts[1] != "\n" + render(name):
+                out.append(f"{path.name}:{name}")
+    return out
+
+
 def write(paths=DOCS) -> list[str]:
     """Replace the block between ``<!-- BEGIN name -->`` and ``<!-- END name -->`` in the docs
     with the section ``name`` (each section at most once per file); returns those written."""
@@ -298,12 +322,10 @@ def write(paths=DOCS) -> list[str]:
     for path in paths:
         text = path.read_text()
         for name in SECTIONS:
-            begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
-            if begin not in text:
+            parts = _split(text, name)
+            if parts is None:
                 continue
-            head, rest = text.split(begin, 1)
-            _, tail = rest.split(end, 1)
-            text = head + begin + "\n" + render(name) + end + tail
+            text = parts[0] + "\n" + render(name) + parts[2]
             done.append(f"{path.name}:{name}")
         path.write_text(text)
     return done

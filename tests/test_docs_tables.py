@@ -20,14 +20,7 @@ def _tables_module():
 
 def test_stored_tables_match_the_records():
     tables = _tables_module()
-    checked = 0
-    for path in tables.DOCS:
-        text = path.read_text()
-        for name in tables.SECTIONS:
-            begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
-            if begin not in text:
-                continue
-            stored = text.split(begin, 1)[1].split(end, 1)[0]
-            assert stored == "\n" + tables.render(name), f"{path.name}: table {name!r} differs from the records"
-            checked += 1
-    assert checked >= 10  # the main, criteria, paired, learned, forensic, study and sweep tables
+    written = [f"{path.name}:{name}" for path in tables.DOCS for name in tables.SECTIONS
+               if f"<!-- BEGIN {name} -->" in path.read_text()]
+    assert len(written) >= 10  # the main, criteria, paired, learned, forensic, study and sweep tables
+    assert tables.stale() == []

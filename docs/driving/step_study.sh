@@ -12,14 +12,17 @@ set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving/step-study}
 
+# "taskset -c CORE" where taskset exists and there are two cores or more, else nothing
+pin() {
+    if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then echo "taskset -c $1"; fi
+}
+
 variant() {
     name=$1
     lanes=$2
     core=$3
     shift 3
-    pin=""
-    if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then pin="taskset -c $core"; fi
-    $pin $PYTHON -m diffproj bench --planner grid --lanes "$lanes" --density 3.0 --episodes 20 --seed 0 \
+    $(pin "$core") $PYTHON -m diffproj bench --planner grid --lanes "$lanes" --density 3.0 --episodes 20 --seed 0 \
         --preset cpu --out "$OUT/$name-$lanes-lane" --quiet "$@"
 }
 
@@ -41,10 +44,8 @@ study() {
 margin_road() {
     lanes=$1
     core=$2
-    pin=""
-    if command -v taskset >/dev/null 2>&1 && [ "$(nproc)" -ge 2 ]; then pin="taskset -c $core"; fi
     for planner in grid batch; do
-        $pin $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 --seed 0 \
+        $(pin "$core") $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 --seed 0 \
             --preset cpu --out "$OUT/margin-0.3-$planner-$lanes-lane" --quiet --sim collision_margin=0.3
     done
 }
