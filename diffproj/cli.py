@@ -66,6 +66,9 @@ def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner:
     if planner:
         p.add_argument("--planner", nargs=nargs, choices=_planner_names(), required=True,
                        help="planner(s): " + ", ".join(_planner_names()))
+        p.add_argument("--weights", metavar="FILE", default=None,
+                       help="learned planners: the network file (.eqx with its .json, written by diffproj "
+                            "train) to load instead of the shipped one; its checksum is stored in run.json")
     p.add_argument("--lanes", nargs=nargs, type=int, choices=(2, 4), default=[4] if multiple else 4,
                    help="road type(s): 2 or 4 lanes (default 4)")
     p.add_argument("--density", nargs=nargs, type=_positive_float, default=[1.5] if multiple else 1.5,
@@ -170,6 +173,15 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--lane-weight", type=float, default=None,
                     help="MLP only: weight (1/m^2) of the lane-keeping term, which penalises planned "
                          "positions within 1 m of a road edge (default 0: none)")
+    tr.add_argument("--objective", choices=("residual-sum", "meta-cost"), default=None,
+                    help="MLP only: residual-sum (default): c_res summed over the unrolled iterations + 0.5 "
+                         "x RMS speed deviation; meta-cost: the paper's c_res of the last iterate + w x "
+                         "||xd - v_des||_2 (w: --meta-weight)")
+    tr.add_argument("--meta-weight", type=float, default=None,
+                    help="MLP, meta-cost objective: w (s/m) on ||xd - v_des||_2 (default 0.01)")
+    tr.add_argument("--residual-weight", type=float, default=None,
+                    help="CVAE only: s (1/m), weight of the residuals summed over the unrolled iterations "
+                         "(default 0.05; 0: reconstruction and KL only)")
     tr.add_argument("--gradient", choices=("unrolled", "implicit"), default=None,
                     help="unrolled (default): differentiate through the unrolled iterations; implicit: the "
                          "data term at the polished fixed point, by implicit differentiation (slower)")

@@ -2,6 +2,7 @@
 
     python docs/learned_convergence.py                       # the figure of docs/results.md
     python docs/learned_convergence.py --episodes 1 --every 25 --out /tmp/quick   # a smoke run
+    python docs/learned_convergence.py --weights self-supervised=runs/mlp/mlp.eqx --out /tmp/mlp
 
 The paper's mechanism (its Table I): learned behavioural inputs aid the optimizer's
 convergence. Measured here directly, with no driving in the loop:
@@ -10,7 +11,8 @@ convergence. Measured here directly, with no driving in the loop:
   both roads at densities 1.5 / 2.5 / 3.0, seeds 0, 1, ... (the benchmark seeds; the
   networks' data came from seeds 1000-1031), every ``--every``-th planning step.
 - **Samplers**: ``grid`` (the road-wide grid of the safe step), ``supervised`` (the shipped
-  CVAE) and ``self-supervised`` (the shipped MLP), ``--batch`` samples each, as their planners
+  CVAE) and ``self-supervised`` (the shipped MLP; ``--weights NAME=FILE`` measures another
+  network, e.g. one of a training sweep), ``--batch`` samples each, as their planners
   propose them (``ProjectionPlanner.anchors``; no safety candidates, no warm start: the
   sampler's own samples), float32, the cpu preset's planner configuration of the road.
 - **Projection**: ``Planner.project`` for K = 25 / 50 / 75 / 100 iterations (the penalty ramp
@@ -57,8 +59,17 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=15, help="a snapshot every this many planning steps (default 15)")
     ap.add_argument("--batch", type=int, default=250, help="samples per sampler and scene (default 250)")
     ap.add_argument("--out", default="docs/figures/learned_convergence", help="OUT.json and OUT.png")
+    ap.add_argument("--weights", action="append", default=[], metavar="NAME=FILE",
+                    help="the network file for learned sampler NAME (supervised or self-supervised) instead of "
+                         "the shipped one (repeatable)")
     ap.add_argument("--summarise", action="store_true", help="only recompute the summary and figure from OUT.json")
     args = ap.parse_args(argv)
+    weights = {}
+    for item in args.weights:
+        name, _, path = item.partition("=")
+        if name not in SAMPLERS[1:] or not path:
+            ap.error(f"--weights {item}: expected NAME=FILE with NAME one of {list(SAMPLERS[1:])}")
+        weights[name] = path
     out = Path(args.out)
     if args.summarise:
         stored = json.loads(out.with_suffix(".json").read_text())
@@ -85,7 +96,7 @@ def main(argv=None) -> int:
         return total, cost
 
     settings = BenchSettings(preset=get_preset("cpu"))
-    models = {name: load_planner_model(name) for name in SAMPLERS if name != "grid"}
+    models = {name: load_planner_model(name, weights.get(name)) for name in SAMPLERS if name != "grid"}
     snapshots = scenes(args.episodes, args.every)
     rows = []
     for lanes, density, spec in tqdm(snapshots, desc="scenes", unit="scene", file=sys.stderr):
@@ -113,7 +124,9 @@ def main(argv=None) -> int:
                                               "median_residual": float(np.median(total))}
             row["samplers"][name] = result
         rows.append(row)
-    settings_used = {k: v for k, v in vars(args).items() if k != "summarise"}
+    settings_used = {k: v for k, v in vars(args).items() if k not in ("summarise", "weights")} | {
+        "weights": {name: {"file": Path(model.path).name, "sha256": model.meta.get("sha256", "")[:16]}
+                    for name, model in models.items()}}
     return finish(settings_used, rows, out)
 
 

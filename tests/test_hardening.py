@@ -157,6 +157,51 @@ def test_records_of_other_settings_or_without_run_json_are_refused(tmp_path):
         run_bench(jobs, settings, fresh, progress=False, executor=_fake_executor)
 
 
+def test_weights_are_part_of_the_settings_and_a_directory_never_mixes_networks(tmp_path, capsys):
+    """--weights: the file's checksum enters the settings id; records of a learned planner made
+    with another network (the shipped weights replaced since) are refused, not resumed; bad
+    --weights are one line, exit 2."""
+    import shutil
+
+    from diffproj.learn.weights import load_planner_model, shipped_weights
+
+    shipped = shipped_weights("self-supervised")
+    copy = tmp_path / "copy" / "mlp.eqx"
+    copy.parent.mkdir()
+    for suffix in (".eqx", ".json"):
+        shutil.copy(shipped.with_suffix(suffix), copy.with_suffix(suffix))
+    plain, given = BenchSettings(TINY), BenchSettings(TINY, weights=str(copy))
+    assert given.fingerprint() != plain.fingerprint()
+    assert given.to_dict()["weights"]["sha256"] == load_planner_model("self-supervised").meta["sha256"]
+    assert "weights" not in plain.to_dict()  # the stored runs' settings ids do not change
+    sha = load_planner_model("self-supervised").meta["sha256"][:12]
+
+    def executor(job, settings):
+        return _fake_record(settings, job.planner, job.seed) | {"planner_settings": {"weights_sha256": sha}}
+
+    jobs = jobs_for(["self-supervised"], [4], [1.5], 2, 0)
+    run_bench(jobs, plain, tmp_path / "run", progress=False, executor=executor)
+    run_bench(jobs_for(["self-supervised"], [4], [1.5], 3, 0), plain, tmp_path / "run", progress=False,
+              executor=executor)  # the same network: resumed
+    path = tmp_path / "run" / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    lines[0] = lines[0].replace(sha, "0123456789ab")
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(RunDirectoryError, match="self-supervised episodes made with weights .*0123456789ab"):
+        run_bench(jobs_for(["self-supervised"], [4], [1.5], 4, 0), plain, tmp_path / "run", progress=False,
+                  executor=executor)
+    capsys.readouterr()
+    for argv, words in ((["--planner", "grid", "--weights", str(copy)], ("--weights", "learned", "grid")),
+                        (["--planner", "supervised", "--weights", str(copy)], ("'mlp'", "'cvae'")),
+                        (["--planner", "supervised", "--weights", str(tmp_path / "none.eqx")],
+                         ("--weights", "none.eqx", "cannot be read"))):
+        rc, _, err = _main(["bench", *argv, "--out", str(tmp_path / "b"), "--quiet"], capsys)
+        assert rc == 2
+        _one_error_line(err, *words)
+    with pytest.raises(ValueError, match="cannot be read"):
+        BenchSettings(TINY, weights=str(tmp_path / "none.eqx"))
+
+
 def test_a_record_outside_the_seed_range_is_refused_not_summarised(tmp_path, capsys):
     settings = BenchSettings(TINY)
     jobs = jobs_for(["grid"], [4], [1.5], 2, 0)

@@ -374,3 +374,44 @@ def test_lane_keeping_weight_is_checked_and_adds_a_loss_part(dataset):
     plain, plain_parts = jitted(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg.replace(lane_weight=0.0))
     assert "edge" in parts and "edge" not in plain_parts
     np.testing.assert_allclose(float(loss), float(plain) + 10.0 * float(parts["edge"]), rtol=1e-5)
+
+
+def test_meta_cost_objective_is_the_selection_meta_cost_of_the_last_iterate(dataset):
+    """The paper's self-supervised loss: per sample, c_res of the K-th iterate plus w times the
+    selection's speed deviation of that iterate (``selection.meta_cost``), recomputed here from
+    the projection's own output; checked at the config and one step lowers it."""
+    from diffproj.learn.losses import behaviour_anchor
+    from diffproj.learn.train import _scenes
+    from diffproj.config import SelectionConfig
+    from diffproj.selection import meta_cost
+
+    with pytest.raises(ValueError, match="objective"):
+        TrainConfig(kind="cvae", objective="meta-cost")
+    with pytest.raises(ValueError, match="objective"):
+        TrainConfig(kind="mlp", objective="mean")
+    with pytest.raises(ValueError, match="meta_weight"):
+        TrainConfig(kind="mlp", objective="meta-cost", meta_weight=-0.1)
+    planner = Planner(_pconf())
+    rows = _batch(dataset)
+    cfg = TrainConfig(kind="mlp", objective="meta-cost", meta_weight=0.05, learning_rate=3e-3, **SMALL_MODEL)
+    model = init_model(cfg, planner.config)
+    loss, parts = eqx.filter_jit(loss_fn)(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
+    assert set(parts) == {"residual", "speed_deviation_l2"}
+    p, lam = jax.vmap(model)(rows["observation"])
+    solver = planner.solver
+
+    def one(pp, ll, sc):
+        xi_star, sc = behaviour_anchor(pp, sc, solver)
+        state = solver.run(xi_star, sc, lam0=ll, iterations=cfg.unroll)
+        return meta_cost(state.xi[None], state.history.total[-1][None], sc.v_des,
+                         SelectionConfig(speed_weight=0.05), solver.basis_config)[0]
+
+    expected = jnp.mean(jax.vmap(one)(p, lam, _scenes(rows)))
+    np.testing.assert_allclose(float(loss), float(expected), rtol=1e-5)
+    assert float(parts["residual"]) > 0 and float(parts["speed_deviation_l2"]) > 0
+    value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(loss_fn, has_aux=True))
+    (loss0, _), grads = value_and_grad(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
+    opt = make_optimizer(cfg)
+    updates, _ = opt.update(grads, opt.init(eqx.filter(model, eqx.is_array)), eqx.filter(model, eqx.is_array))
+    (loss1, _), _ = value_and_grad(eqx.apply_updates(model, updates), rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
+    assert float(loss1) < float(loss0)

@@ -48,14 +48,15 @@ def jobs_for(planners: Sequence[str], lanes: Sequence[int], densities: Sequence[
 
 
 def build_planner(name: str, settings: BenchSettings, lanes: int, density: float):
-    """Planner ``name`` for one road, compiled; learned planners get the shipped weights."""
+    """Planner ``name`` for one road, compiled; learned planners get ``settings.weights`` or the
+    shipped weights."""
     from ..planners import LEARNED_NAMES, make_planner
 
     model = None
     if name in LEARNED_NAMES:
         from ..learn.weights import load_planner_model
 
-        model = load_planner_model(name)
+        model = load_planner_model(name, settings.weights)
     planner = make_planner(name, planner_config(settings, lanes, density, history=False), settings.planner_batch,
                            mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model,
                            sampler=settings.sampler)
@@ -140,6 +141,24 @@ def check_run_file(out: Path, settings: BenchSettings, seeds: Sequence[int] = ()
     return new
 
 
+def check_weights(path: Path, settings: BenchSettings, planners, records: Sequence[dict[str, Any]]) -> None:
+    """Refuse (``RunDirectoryError``) to add episodes of a learned planner to ``path`` when its
+    records there were made with another network than the one this run loads (the shipped
+    weights were replaced since, for example)."""
+    from ..learn.weights import load_planner_model
+    from ..planners import LEARNED_NAMES
+
+    for name in sorted(set(planners) & set(LEARNED_NAMES)):
+        theirs = {r.get("planner_settings", {}).get("weights_sha256") for r in records if r["planner"] == name}
+        if not theirs:
+            continue
+        mine = load_planner_model(name, settings.weights).meta.get("sha256", "")[:12]
+        if theirs != {mine}:
+            raise RunDirectoryError(f"{path} holds {name} episodes made with weights {sorted(map(str, theirs))}, "
+                                    f"not with {mine} that this run loads: use another --out, or remove those "
+                                    "records first")
+
+
 def _local_runner(settings: BenchSettings, executor: Callable | None) -> Callable:
     """``run(job, settings)`` for this process, reusing one planner per (name, road, density)."""
     planners: dict[tuple, Any] = {}
@@ -186,6 +205,7 @@ def _run_bench_locked(jobs: list[Job], settings: BenchSettings, out: Path, *, pr
     path = out / "episodes.jsonl"
     records = read_records(path, repair=True)
     check_run_file(out, settings, [j.seed for j in jobs], records)
+    check_weights(path, settings, {j.planner for j in jobs}, records)
     write_summary(out, summarise(records))  # rebuilt from the records, whatever the file held
     done = {Job(r["planner"], r["lanes"], r["density"], r["seed"]).key for r in records}
     todo = pending(jobs, done, key=lambda j: j.key, where=str(path))

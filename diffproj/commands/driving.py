@@ -17,7 +17,7 @@ def _settings(args: argparse.Namespace):
 
     return BenchSettings(preset=get_preset(args.preset), traffic=args.traffic, batch=args.batch,
                          iterations=args.iterations, duration=args.duration, dtype=args.dtype,
-                         step=args.step, sim_changes=tuple(args.sim))
+                         step=args.step, sim_changes=tuple(args.sim), weights=getattr(args, "weights", None))
 
 
 def _size_problem(args: argparse.Namespace, settings, episodes: int | None = None) -> str | None:
@@ -28,6 +28,23 @@ def _size_problem(args: argparse.Namespace, settings, episodes: int | None = Non
     return problem or (seed_problem(args.seed, episodes) if episodes is not None else None)
 
 
+def _weights_problem(planners, weights: str) -> str | None:
+    """One line when ``--weights`` is given for a planner that is not learned or whose network
+    kind the file does not hold, else None."""
+    from ..learn.weights import WeightsError, load_planner_model
+    from ..planners import LEARNED_NAMES
+
+    others = [p for p in planners if p not in LEARNED_NAMES]
+    if others:
+        return f"--weights applies to the learned planners {list(LEARNED_NAMES)} only, not to {others}"
+    for name in planners:
+        try:
+            load_planner_model(name, weights)
+        except WeightsError as exc:
+            return f"--weights for {name}: {exc}"
+    return None
+
+
 def bench_command(args: argparse.Namespace) -> int:
     set_dtype(args.dtype)
     from ..bench.records import RecordFileError
@@ -35,7 +52,16 @@ def bench_command(args: argparse.Namespace) -> int:
     from ..bench.summary import format_table, summarise
     from ..jobs import RayUnavailableError
 
-    settings = _settings(args)
+    try:
+        settings = _settings(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if settings.weights is not None:
+        problem = _weights_problem(args.planner, settings.weights)
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return 2
     episodes = args.episodes or settings.preset.episodes
     problem = _size_problem(args, settings, episodes)
     if problem:
@@ -84,8 +110,13 @@ def render_command(args: argparse.Namespace) -> int:
     from ..bench.render import render_episode
     from ..bench.runner import build_planner
 
-    settings = _settings(args)
-    problem = _size_problem(args, settings)
+    try:
+        settings = _settings(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    problem = _size_problem(args, settings) or (
+        _weights_problem([args.planner], settings.weights) if settings.weights is not None else None)
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
@@ -136,7 +167,8 @@ def train_command(args: argparse.Namespace) -> int:
     cfg = TRAIN_PRESETS[args.preset].replace(kind=args.model, projection=not args.no_projection, seed=args.seed)
     changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("batch_size", args.batch_size),
                                  ("learning_rate", args.learning_rate), ("gradient", args.gradient),
-                                 ("lane_weight", args.lane_weight))
+                                 ("lane_weight", args.lane_weight), ("objective", args.objective),
+                                 ("meta_weight", args.meta_weight), ("residual_weight", args.residual_weight))
                if v is not None}
     try:
         cfg = cfg.replace(**changes)

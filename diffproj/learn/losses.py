@@ -8,8 +8,12 @@ k-th iterate (xi_0 = xi*, the QP output), c_res(xi) the residual ``Residuals.tot
 
 CVAE (supervised), z = mean + std eps from the encoder:
     ||W xi_K - tau_e||^2 / (2 num) + beta KL(q || N(0, I)) + s residual_sum
-MLP (self-supervised), the meta-cost with its residual part summed over the iterations:
+MLP (self-supervised), ``objective="residual-sum"`` (the default): the meta-cost with its
+residual part summed over the iterations,
     residual_sum + w_speed ||xd_K - v_des|| / sqrt(num) [+ w_lane edge_term(xi_K)]
+``objective="meta-cost"``: the paper's meta-cost of the last iterate, the selection's own
+``selection.meta_cost`` with weight w (s/m) on the L2 speed deviation over the num samples,
+    c_res(xi_K) + w ||xd_K - v_des||_2 [+ w_lane edge_term(xi_K)]
 where the optional lane-keeping term edge_term (m^2) is the mean squared depth by which the
 lateral positions of xi_K enter a band of width ``band`` inside either lane bound.
 
@@ -149,15 +153,27 @@ def cvae_loss(mean, std, p, lam0, scene: Scene, expert_xy, solver: ProjectionSol
     return recon + beta * kl + residual_weight * res, {"reconstruction": recon, "kl": kl, "residual_sum": res}
 
 
+MLP_OBJECTIVES = ("residual-sum", "meta-cost")
+
+
 def mlp_loss(p, lam0, scene: Scene, solver: ProjectionSolver, *, speed_weight: float,
              iterations: int | None = None, gradient: str = "unrolled", lane_weight: float = 0.0,
-             lane_band: float = 1.0) -> tuple[jax.Array, dict]:
-    """(loss, parts) of one sample: residual_sum + speed_weight speed_term (of xi_K), plus
-    lane_weight edge_term (of xi_K, band lane_band m) when lane_weight > 0."""
+             lane_band: float = 1.0, objective: str = "residual-sum",
+             meta_weight: float = 0.01) -> tuple[jax.Array, dict]:
+    """(loss, parts) of one sample. ``residual-sum``: residual_sum + speed_weight speed_term
+    (of xi_K). ``meta-cost``: c_res(xi_K) + meta_weight ||xd_K - v_des||_2 (``meta_cost``).
+    Either plus lane_weight edge_term (of xi_K, band lane_band m) when lane_weight > 0."""
+    if objective not in MLP_OBJECTIVES:
+        raise ValueError(f"objective must be one of {MLP_OBJECTIVES}, got {objective!r}")
     state, point = _projections(p, lam0, scene, solver, iterations, gradient)
-    res = residual_sum(state.history.total)
-    speed = speed_term(point, scene.v_des, solver)
-    loss, parts = res + speed_weight * speed, {"residual_sum": res, "speed_deviation": speed}
+    if objective == "meta-cost":
+        res = state.history.total[-1]
+        dev = speed_deviation(point, scene.v_des, solver.basis_config)
+        loss, parts = res + meta_weight * dev, {"residual": res, "speed_deviation_l2": dev}
+    else:
+        res = residual_sum(state.history.total)
+        speed = speed_term(point, scene.v_des, solver)
+        loss, parts = res + speed_weight * speed, {"residual_sum": res, "speed_deviation": speed}
     if lane_weight > 0:
         edge = edge_term(point, scene.lanes, solver, lane_band)
         loss, parts = loss + lane_weight * edge, parts | {"edge": edge}

@@ -2,7 +2,7 @@
 
 The losses (``learn.losses``, per sample, vmapped here): CVAE (supervised)
 reconstruction + beta KL + s residual_sum, MLP (self-supervised) residual_sum + w_speed
-speed_term, where residual_sum adds c_res over the K unrolled projection iterations, started
+speed_term, or with ``objective="meta-cost"`` the paper's c_res(xi_K) + w ||xd_K - v_des||, where residual_sum adds c_res over the K unrolled projection iterations, started
 from the network's multipliers, and the projection uses the driving configuration (same
 ellipse and limits as inference). ``projection=False`` is the ablation: K = 0, the losses see
 the QP output only. The network's sizes come from the planner configuration
@@ -39,7 +39,7 @@ from ..io import OutputPathError, RunLock, atomic_write_bytes, atomic_write_json
 from ..planner import Planner
 from ..scene import Scene
 from .data import load_dataset, read_manifest
-from .losses import GRADIENTS, cvae_loss, mlp_loss
+from .losses import GRADIENTS, MLP_OBJECTIVES, cvae_loss, mlp_loss
 from .models import CVAE, BehaviourMLP, ModelConfig
 from .weights import model_bytes, save_weights
 
@@ -63,7 +63,12 @@ class TrainConfig(ConfigMixin):
     beta: float = unit_field(1.0, "-", "final KL weight")
     beta_warmup: float = unit_field(0.3, "-", "fraction of the steps over which beta rises from 0")
     residual_weight: float = unit_field(0.05, "1/m", "s: weight of the summed residuals (CVAE)")
-    speed_weight: float = unit_field(0.5, "s/m", "weight of the speed term (MLP)")
+    speed_weight: float = unit_field(0.5, "s/m", "weight of the RMS speed term (MLP, objective 'residual-sum')")
+    objective: str = unit_field("residual-sum", "-", "MLP loss: 'residual-sum' (c_res summed over the unrolled "
+                                "iterations + speed_weight x RMS speed deviation) or 'meta-cost' (the paper's: "
+                                "c_res of the last iterate + meta_weight x L2 speed deviation)")
+    meta_weight: float = unit_field(0.01, "s/m", "w of the meta-cost objective: weight of ||xd - v_des||_2 over "
+                                    "the trajectory's samples (MLP, objective 'meta-cost')")
     lane_weight: float = unit_field(0.0, "1/m^2", "weight of the lane-keeping term (MLP; 0: none)")
     lane_band: float = unit_field(1.0, "m", "the lane-keeping term penalises positions this close to a "
                                             "road edge")
@@ -84,6 +89,13 @@ class TrainConfig(ConfigMixin):
         require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
         require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
         require(self.gradient in GRADIENTS, cls, "gradient", f"must be one of {GRADIENTS}, got {self.gradient!r}")
+        require(self.objective in MLP_OBJECTIVES, cls, "objective",
+                f"must be one of {MLP_OBJECTIVES}, got {self.objective!r}")
+        require(self.objective == "residual-sum" or self.kind == "mlp", cls, "objective",
+                "the meta-cost objective belongs to the MLP (self-supervised) loss")
+        for name in ("meta_weight", "residual_weight", "speed_weight"):
+            value = getattr(self, name)
+            require(np.isfinite(value) and value >= 0.0, cls, name, f"must be a finite number >= 0, got {value!r}")
         require(self.lane_weight >= 0.0, cls, "lane_weight", f"must be >= 0, got {self.lane_weight}")
         require(self.lane_band > 0.0, cls, "lane_band", f"must be > 0 m, got {self.lane_band}")
         require(self.lane_weight == 0.0 or self.kind == "mlp", cls, "lane_weight",
@@ -135,7 +147,8 @@ def loss_fn(model, rows, key, beta, planner: Planner, cfg: TrainConfig):
         p, lam = jax.vmap(model)(obs)
         loss, parts = jax.vmap(lambda pp, ll, sc: mlp_loss(
             pp, ll, sc, solver, speed_weight=cfg.speed_weight, iterations=unroll,
-            gradient=cfg.gradient, lane_weight=cfg.lane_weight, lane_band=cfg.lane_band))(p, lam, scenes)
+            gradient=cfg.gradient, lane_weight=cfg.lane_weight, lane_band=cfg.lane_band,
+            objective=cfg.objective, meta_weight=cfg.meta_weight))(p, lam, scenes)
     return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
 

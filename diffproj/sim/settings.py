@@ -8,6 +8,7 @@ fingerprint guards a resumed run against mixing settings.
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 import json
 from dataclasses import dataclass
 from typing import Any
@@ -32,7 +33,10 @@ class BenchSettings:
     ``step``: ``safe`` (the default) is the planning step with the safety candidates, the safe
     selection rule and the road-wide samplers; ``published`` is the published code's step (its
     samplers, the meta-cost rule, no safety candidates, ``PUBLISHED_SIM``). ``sim_changes``:
-    (field, value) pairs that override ``SimConfig`` fields after the step's."""
+    (field, value) pairs that override ``SimConfig`` fields after the step's. ``weights``: a
+    weights file (.eqx, with its .json) every learned planner of the run loads instead of the
+    shipped one; its checksum is part of the settings (``to_dict``), so a run directory never
+    mixes networks."""
 
     preset: Preset
     traffic: str = "protocol"
@@ -42,10 +46,18 @@ class BenchSettings:
     dtype: str = "float32"
     step: str = "safe"
     sim_changes: tuple = ()
+    weights: str | None = None  # None: the shipped weights
 
     def __post_init__(self) -> None:
         if self.step not in STEPS:
             raise ValueError(f"BenchSettings.step: must be one of {STEPS}, got {self.step!r}")
+        if self.weights is not None:
+            object.__setattr__(self, "weights", str(Path(self.weights).with_suffix(".eqx")))
+            try:
+                digest = hashlib.sha256(Path(self.weights).read_bytes()).hexdigest()
+            except OSError as exc:
+                raise ValueError(f"--weights {self.weights}: cannot be read ({exc.strerror})") from None
+            object.__setattr__(self, "_weights_sha256", digest)
         object.__setattr__(self, "sim_changes", tuple(tuple(kv) for kv in self.sim_changes))
         self.preset.sim.replace(**dict(self.sim_changes))  # unknown fields and bad values fail here
 
@@ -75,7 +87,9 @@ class BenchSettings:
     def to_dict(self) -> dict[str, Any]:
         return {"preset": self.preset.to_dict(), "traffic": self.traffic, "batch": self.planner_batch,
                 "iterations": self.planner_iterations, "duration": self.duration, "dtype": self.dtype,
-                "step": self.step, "sim_changes": [list(kv) for kv in self.sim_changes]}
+                "step": self.step, "sim_changes": [list(kv) for kv in self.sim_changes]} | (
+                    {} if self.weights is None else
+                    {"weights": {"file": Path(self.weights).name, "sha256": self._weights_sha256}})
 
     def fingerprint(self) -> str:
         text = json.dumps(self.to_dict(), sort_keys=True)

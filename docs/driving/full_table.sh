@@ -3,7 +3,10 @@
 # densities 1.5 / 2.5 / 3.0, 50 episodes per cell (seeds 0-49, the same for every planner), at
 # the cpu preset's own sizes (250 samples x 50 iterations), with the safe planning step; and
 # grid and batch again with the published planning step (--step published), for the paired
-# comparison on the same seeds.
+# comparison on the same seeds. Then, at density 3.0 only: grid and the four learned planners on
+# seeds 50-99 (cpu-{4,2}-lane-extra: with the tables' seeds 0-49, 100 episodes per cell), and the
+# grid and the two learned planners at 25 and 75 projection iterations (cpu-{4,2}-lane-iter25, -iter75: the
+# paper's Table I with the tables' 50).
 #
 # Resumable: each `diffproj bench` skips the episodes already in its --out, so an interrupted run
 # is continued by running this script again. The two roads run as two processes, one core each
@@ -12,14 +15,15 @@
 #   sh docs/driving/full_table.sh
 #   OUT=results/tables sh docs/driving/full_table.sh
 #
-# Cost on a 2-core AMD EPYC host with AVX-512 (one core per road): the whole script, 2,100
-# episodes, in 32 min (about 2 s per episode).
+# Cost on a 2-core AMD EPYC host with AVX-512 (one core per road): about 2 s per episode; the
+# first part (2,100 episodes before the learned ablations were added) took 32 min.
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving}
 # Runs in this order, so that an interrupted run has the safe step's grid and batch first, then the
 # IDM anchor and MPPI, then grid and batch with the published step, then the learned planners.
-RUNS=${RUNS:-"grid:safe batch:safe idm:safe mppi:safe grid:published batch:published supervised:safe self-supervised:safe"}
+RUNS=${RUNS:-"grid:safe batch:safe idm:safe mppi:safe grid:published batch:published supervised:safe self-supervised:safe supervised-noproj:safe self-supervised-noproj:safe"}
+LEARNED="supervised self-supervised supervised-noproj self-supervised-noproj"
 
 road() {
     lanes=$1
@@ -33,6 +37,12 @@ road() {
         if [ "$step" = published ]; then out="$OUT/cpu-$lanes-lane-published"; fi
         $pin $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 \
             --seed 0 --preset cpu --step "$step" --out "$out" --quiet
+    done
+    $pin $PYTHON -m diffproj bench --planner grid $LEARNED --lanes "$lanes" --density 3.0 --seed 50 \
+        --preset cpu --out "$OUT/cpu-$lanes-lane-extra" --quiet
+    for iterations in 25 75; do
+        $pin $PYTHON -m diffproj bench --planner grid supervised self-supervised --lanes "$lanes" --density 3.0 \
+            --seed 0 --preset cpu --iterations $iterations --out "$OUT/cpu-$lanes-lane-iter$iterations" --quiet
     done
 }
 
