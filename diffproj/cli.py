@@ -174,9 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="MLP only: weight (1/m^2) of the lane-keeping term, which penalises planned "
                          "positions within 1 m of a road edge (default 0: none)")
     tr.add_argument("--objective", choices=("residual-sum", "meta-cost"), default=None,
-                    help="MLP only: residual-sum (default): c_res summed over the unrolled iterations + 0.5 "
-                         "x RMS speed deviation; meta-cost: the paper's c_res of the last iterate + w x "
-                         "||xd - v_des||_2 (w: --meta-weight)")
+                    help="MLP only: meta-cost (default): the paper's c_res of the last iterate + w x "
+                         "||xd - v_des||_2 (w: --meta-weight); residual-sum: c_res summed over the unrolled "
+                         "iterations + 0.5 x RMS speed deviation")
     tr.add_argument("--meta-weight", type=float, default=None,
                     help="MLP, meta-cost objective: w (s/m) on ||xd - v_des||_2 (default 0.01)")
     tr.add_argument("--residual-weight", type=float, default=None,

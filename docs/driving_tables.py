@@ -3,8 +3,8 @@
     python docs/driving_tables.py [--section NAME]     # print
     python docs/driving_tables.py --write              # into docs/driving.md and docs/results.md
 
-Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane and
-cpu-{4,2}-lane-published), docs/driving/step_study.sh (docs/driving/step-study) and the preset
+Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane,
+cpu-{4,2}-lane-published, -extra, -iter25 and -iter75), docs/driving/step_study.sh (docs/driving/step-study) and the preset
 sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
 Rates are counts with 95 % Wilson intervals, speeds collision-free means with 95 % t intervals
 (``diffproj.bench.summary``); paired comparisons use the same seeds and the exact McNemar test
@@ -26,7 +26,8 @@ from diffproj.bench.summary import summarise
 from diffproj.sim.forensic import CATEGORIES, collision_rows
 
 ROOT = Path(__file__).resolve().parent / "driving"
-ORDER = ["grid", "batch", "mppi", "supervised", "self-supervised", "idm"]
+LEARNED = ["supervised", "self-supervised", "supervised-noproj", "self-supervised-noproj"]
+ORDER = ["grid", "batch", "mppi", *LEARNED, "idm"]
 SHORT = {"drove_known_collision_with_feasible_alternative": "drove a known collision", "hit_car_seen_late": "seen late",
          "prediction_wrong": "prediction wrong", "no_feasible_sample": "no feasible sample",
          "infeasible_start": "infeasible start", "tracking_error": "tracking error",
@@ -152,7 +153,7 @@ def learned_vs_grid(lanes: int) -> None:
     print("| planner | density | pairs | collided: planner / grid | only planner | only grid | McNemar p | "
           "speed planner - grid m/s [95 % CI] (n) |")
     print("|---|---|---|---|---|---|---|---|")
-    for name in ("supervised", "self-supervised", "batch", "mppi"):
+    for name in (*LEARNED, "batch", "mppi"):
         mine = [r for r in rs if r["planner"] == name]
         for p in (paired_rows(mine, grid) if mine and grid else []):
             if not p["paired_episodes"]:
@@ -162,6 +163,134 @@ def learned_vs_grid(lanes: int) -> None:
                 f"({p['speed_pairs']})")
             print(f"| {name} | {p['density']} | {p['paired_episodes']} | {p['collided_a']} / {p['collided_b']} | "
                   f"{p['only_a']} | {p['only_b']} | {p['mcnemar_exact_p']:.3g} | {speed} |")
+
+
+def ablation() -> None:
+    """Each learned planner against its ``-noproj`` ablation (the same network trained without
+    the projection layer), paired on the tables' seeds: collisions, off-road episodes (exact
+    McNemar on the discordant pairs) and the speed difference on the episodes both finish."""
+    from scipy.stats import binomtest
+
+    from diffproj.bench.summary import mean_interval
+
+    print("| road | network | density | collided: trained through the projection / ablation | off-road: projection / "
+          "ablation, only projection / only ablation (McNemar p) | speed projection - ablation m/s [95 % CI] (n) |")
+    print("|---|---|---|---|---|---|")
+    for lanes in (4, 2):
+        index = {(r["planner"], float(r["density"]), r["seed"]): r for r in records(f"cpu-{lanes}-lane")}
+        for name in ("supervised", "self-supervised"):
+            pooled = [0, 0]
+            for density in (1.5, 2.5, 3.0):
+                keys = [k for k in index if k[:2] == (name, density) and (f"{name}-noproj", density, k[2]) in index]
+                if not keys:
+                    continue
+                pairs = [(index[k], index[(f"{name}-noproj", density, k[2])]) for k in keys]
+                only_a = sum(a["off_road"] and not b["off_road"] for a, b in pairs)
+                only_b = sum(b["off_road"] and not a["off_road"] for a, b in pairs)
+                pooled[0] += only_a
+                pooled[1] += only_b
+                p = float(binomtest(only_a, only_a + only_b, 0.5).pvalue) if only_a + only_b else 1.0
+                diffs = [a["mean_speed"] - b["mean_speed"] for a, b in pairs if not a["collided"] and not b["collided"]]
+                mean, low, high = mean_interval(diffs)
+                speed = "-" if mean is None else (f"{mean:+.2f}" + ("" if low is None else f" [{low:+.2f}, {high:+.2f}]")
+                                                  + f" ({len(diffs)})")
+                print(f"| {lanes} lanes | {name} | {density} | {sum(a['collided'] for a, _ in pairs)} / "
+                      f"{sum(b['collided'] for _, b in pairs)} of {len(pairs)} | "
+                      f"{sum(a['off_road'] for a, _ in pairs)} / {sum(b['off_road'] for _, b in pairs)}, "
+                      f"{only_a} / {only_b} ({p:.2g}) | {speed} |")
+            if sum(pooled):
+                p = float(binomtest(pooled[0], sum(pooled), 0.5).pvalue)
+                print(f"| {lanes} lanes | {name} | the three pooled | - | only projection / only ablation "
+                      f"{pooled[0]} / {pooled[1]} ({p:.2g}) | - |")
+
+
+def learned_100(lanes: int) -> None:
+    """Density 3.0 with 100 episodes per planner: the tables' seeds 0-49 (cpu-L-lane) and seeds
+    50-99 (cpu-L-lane-extra); each planner alone, then paired with grid on the same seeds."""
+    rs = [r for r in records(f"cpu-{lanes}-lane") + records(f"cpu-{lanes}-lane-extra")
+          if r["density"] == 3.0 and r["planner"] in ("grid", *LEARNED)]
+    grid = [r for r in rs if r["planner"] == "grid"]
+    print("| planner | episodes | collisions [95 % CI] | off-road [95 % CI] | speed m/s [95 % CI] (n) | "
+          "collided: planner / grid, only planner / only grid (McNemar p) | speed planner - grid m/s [95 % CI] (n) |")
+    print("|---|---|---|---|---|---|---|")
+    for name in ("grid", *LEARNED):
+        mine = [r for r in rs if r["planner"] == name]
+        if not mine:
+            continue
+        (r,) = summarise(mine)
+        pair, speed = "-", "-"
+        if name != "grid" and grid:
+            (p,) = paired_rows(mine, grid)
+            pair = (f"{p['collided_a']} / {p['collided_b']}, {p['only_a']} / {p['only_b']} "
+                    f"({p['mcnemar_exact_p']:.3g})")
+            speed = _speed_diff(p)
+        print(f"| {name} | {r['episodes']} | "
+              f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+              f"{_rate(r['off_road_episodes'], r['episodes'], r['off_road_ci_low'], r['off_road_ci_high'])} | "
+              f"{_speed(r)} | {pair} | {speed} |")
+
+
+def iterations_table() -> None:
+    """The paper's Table I: collisions of 50 and collision-free mean speed at density 3.0 with 25 /
+    50 / 75 projection iterations per step (cpu-L-lane-iter25, the tables' cpu-L-lane, -iter75)."""
+    print("| road | planner | 25 iterations: collisions, speed m/s [95 % CI] | 50 | 75 |")
+    print("|---|---|---|---|---|")
+    for lanes in (4, 2):
+        sources = {25: records(f"cpu-{lanes}-lane-iter25"), 50: records(f"cpu-{lanes}-lane"),
+                   75: records(f"cpu-{lanes}-lane-iter75")}
+        for name in ("supervised", "self-supervised", "grid"):
+            cells = []
+            for k, rs in sources.items():
+                mine = [r for r in rs if r["planner"] == name and r["density"] == 3.0]
+                if not mine:
+                    cells.append("-")
+                    continue
+                (r,) = summarise(mine)
+                cells.append(f"{r['collisions']}/{r['episodes']}, {_speed(r)}")
+            print(f"| {lanes} lanes | {name} | " + " | ".join(cells) + " |")
+
+
+VARIANTS = Path(__file__).resolve().parent / "learning" / "variants"
+#: (row label, directory prefix under VARIANTS or None for the shipped network in the tables,
+#: planner, sampler of its convergence summary)
+VARIANT_ROWS = [("MLP, meta-cost, w = 0.003", "mlp-w0.003", "self-supervised"),
+                ("MLP, meta-cost, w = 0.01 (shipped)", "mlp-w0.01", "self-supervised"),
+                ("MLP, meta-cost, w = 0.03", "mlp-w0.03", "self-supervised"),
+                ("MLP, meta-cost, w = 0.1", "mlp-w0.1", "self-supervised"),
+                ("MLP, residual-sum objective", "mlp-residual-sum", "self-supervised"),
+                ("CVAE, s = 0.05 (shipped)", None, "supervised"),
+                ("CVAE, s = 0", "cvae-s0", "supervised")]
+
+
+def variants() -> None:
+    """The training variants of docs/learning/variants.sh: each network's planner at density 3.0
+    on both roads, and its sampler's convergence (docs/learned_convergence.py); the shipped CVAE's
+    row comes from the tables' cells and docs/figures/learned_convergence.json."""
+    import json
+
+    print("| network | four lanes: collisions, off-road, speed m/s [95 % CI] (n) | two lanes: the same | "
+          "its samples with c_res <= 1e-2 after 50 iterations, with restarts (grid) | scenes covered, of 88 (grid) |")
+    print("|---|---|---|---|---|")
+    for label, prefix, sampler in VARIANT_ROWS:
+        cells = []
+        for lanes in (4, 2):
+            if prefix is None:
+                rs = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == sampler and r["density"] == 3.0]
+            else:
+                path = VARIANTS / f"{prefix}-{lanes}-lane" / "episodes.jsonl"
+                rs = read_records(path) if path.exists() else []
+            row = summarise(rs)
+            cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, {_speed(row[0])}"
+                         if row else "-")
+        conv = (ROOT.parent / "figures" / "learned_convergence.json" if prefix is None
+                else VARIANTS / f"convergence-{prefix}.json")
+        share = cover = "-"
+        if conv.exists():
+            summary = json.loads(conv.read_text())["summary"]
+            mine, grid = summary[sampler]["restarts/50"], summary["grid"]["restarts/50"]
+            share = f"{100 * mine['share']:.1f} % ({100 * grid['share']:.1f} %)"
+            cover = f"{mine['covered_scenes']} ({grid['covered_scenes']})"
+        print(f"| {label} | {cells[0]} | {cells[1]} | {share} | {cover} |")
 
 
 def study() -> None:
@@ -278,6 +407,8 @@ def forensic(suffix: str, planners=("grid", "batch", "supervised", "self-supervi
 SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe": lambda: forensic(""),"main-4": lambda: main_table(4), "main-2": lambda: main_table(2), "criteria-4": lambda: criteria(4),
             "criteria-2": lambda: criteria(2), "paired-4": lambda: paired(4), "paired-2": lambda: paired(2),
             "learned-4": lambda: learned_vs_grid(4), "learned-2": lambda: learned_vs_grid(2), "study": study,
+            "learned-100-4": lambda: learned_100(4), "learned-100-2": lambda: learned_100(2),
+            "iterations": iterations_table, "ablation": ablation, "variants": variants,
             "study-margin": study_margin,
             "sweep": sweep}
 

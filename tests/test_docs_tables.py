@@ -24,3 +24,47 @@ def test_stored_tables_match_the_records():
                if f"<!-- BEGIN {name} -->" in path.read_text()]
     assert len(written) >= 10  # the main, criteria, paired, learned, forensic, study and sweep tables
     assert tables.stale() == []
+
+
+def test_the_shipped_networks_drove_the_tables_and_the_variant_runs_repeat_them():
+    """Every learned episode in the tables was driven by the shipped network (its checksum in
+    the record), and the variants' run of the shipped MLP (docs/learning/variants, w = 0.01)
+    gave the same episodes as the tables' self-supervised cells at density 3.0, seed by seed."""
+    import json
+
+    tables = _tables_module()
+    weights = DOCS.parent / "diffproj" / "data" / "weights"
+    shipped = {name: json.loads((weights / f"{kind}-cpu.json").read_text())["sha256"][:12]
+               for name, kind in (("supervised", "cvae"), ("self-supervised", "mlp"),
+                                  ("supervised-noproj", "cvae-noproj"), ("self-supervised-noproj", "mlp-noproj"))}
+    seen = set()
+    for directory in ("cpu-4-lane", "cpu-2-lane", "cpu-4-lane-extra", "cpu-2-lane-extra", "cpu-4-lane-iter25",
+                      "cpu-2-lane-iter25", "cpu-4-lane-iter75", "cpu-2-lane-iter75"):
+        for r in tables.records(directory):
+            if r["planner"] in shipped:
+                assert r["planner_settings"]["weights_sha256"] == shipped[r["planner"]], (directory, r["seed"])
+                seen.add((directory, r["planner"]))
+    assert len(seen) >= 16
+    for lanes in (4, 2):
+        variant = tables.read_records(tables.VARIANTS / f"mlp-w0.01-{lanes}-lane" / "episodes.jsonl")
+        table = {r["seed"]: r for r in tables.records(f"cpu-{lanes}-lane")
+                 if r["planner"] == "self-supervised" and r["density"] == 3.0}
+        assert len(variant) == 50 and set(table) == {r["seed"] for r in variant}
+        for r in variant:
+            assert r["planner_settings"]["weights_sha256"] == shipped["self-supervised"]
+            other = table[r["seed"]]
+            assert (r["collided"], r["off_road"], r["mean_speed"]) == (other["collided"], other["off_road"],
+                                                                       other["mean_speed"]), r["seed"]
+
+
+def test_the_weights_readme_states_the_shipped_checksums():
+    import json
+    import re
+
+    weights = DOCS.parent / "diffproj" / "data" / "weights"
+    text = (weights / "README.md").read_text()
+    rows = re.findall(r"\| `([a-z-]+-cpu)\.eqx` \| `([0-9a-f]{16})` \| (\d+) \|", text)
+    assert {name for name, _, _ in rows} == {"cvae-cpu", "mlp-cpu", "cvae-noproj-cpu", "mlp-noproj-cpu"}
+    for name, sha, step in rows:
+        meta = json.loads((weights / f"{name}.json").read_text())
+        assert meta["sha256"].startswith(sha) and meta["selected"]["step"] == int(step), name

@@ -513,3 +513,13 @@ def test_file_level_scene_errors_name_the_file(tmp_path, capsys, text, words):
         rc = main(["--scenes", str(path)])
         assert rc == 2
         _one_error_line(capsys.readouterr().err, str(path), *words)
+
+
+@pytest.mark.parametrize("model,flag,value", [("cvae", "--objective", "meta-cost"), ("cvae", "--meta-weight", "0.1"),
+                                              ("cvae", "--lane-weight", "1"), ("mlp", "--residual-weight", "0")])
+def test_a_loss_flag_of_the_other_network_is_one_line_exit_2(tmp_path, capsys, model, flag, value):
+    rc, _, err = _main(["train", model, "--data", str(tmp_path / "none"), "--out", str(tmp_path / "run"), flag, value],
+                       capsys)
+    assert rc == 2
+    _one_error_line(err, flag, "belong", model)
+    assert not (tmp_path / "run").exists()

@@ -385,8 +385,7 @@ def test_meta_cost_objective_is_the_selection_meta_cost_of_the_last_iterate(data
     from diffproj.config import SelectionConfig
     from diffproj.selection import meta_cost
 
-    with pytest.raises(ValueError, match="objective"):
-        TrainConfig(kind="cvae", objective="meta-cost")
+    assert TrainConfig(kind="mlp").objective == "meta-cost"  # what the shipped MLP was trained with
     with pytest.raises(ValueError, match="objective"):
         TrainConfig(kind="mlp", objective="mean")
     with pytest.raises(ValueError, match="meta_weight"):

@@ -164,6 +164,14 @@ def train_command(args: argparse.Namespace) -> int:
     from ..sim.config import get_preset
     from ..sim.settings import BenchSettings, planner_config
 
+    only = {"mlp": ("--objective", "--meta-weight", "--lane-weight"), "cvae": ("--residual-weight",)}
+    given = {"--objective": args.objective, "--meta-weight": args.meta_weight, "--lane-weight": args.lane_weight,
+             "--residual-weight": args.residual_weight}
+    for kind, flags in only.items():
+        wrong = [f for f in flags if given[f] is not None and args.model != kind]
+        if wrong:
+            print(f"error: {', '.join(wrong)} belong(s) to the {kind} loss, not to {args.model}", file=sys.stderr)
+            return 2
     cfg = TRAIN_PRESETS[args.preset].replace(kind=args.model, projection=not args.no_projection, seed=args.seed)
     changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("batch_size", args.batch_size),
                                  ("learning_rate", args.learning_rate), ("gradient", args.gradient),

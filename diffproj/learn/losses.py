@@ -8,10 +8,11 @@ k-th iterate (xi_0 = xi*, the QP output), c_res(xi) the residual ``Residuals.tot
 
 CVAE (supervised), z = mean + std eps from the encoder:
     ||W xi_K - tau_e||^2 / (2 num) + beta KL(q || N(0, I)) + s residual_sum
-MLP (self-supervised), ``objective="residual-sum"`` (the default): the meta-cost with its
-residual part summed over the iterations,
+MLP (self-supervised), ``objective="residual-sum"``: the meta-cost with its residual part
+summed over the iterations,
     residual_sum + w_speed ||xd_K - v_des|| / sqrt(num) [+ w_lane edge_term(xi_K)]
-``objective="meta-cost"``: the paper's meta-cost of the last iterate, the selection's own
+``objective="meta-cost"`` (what ``diffproj train`` uses by default and the shipped MLP was
+trained with): the paper's meta-cost of the last iterate, the selection's own
 ``selection.meta_cost`` with weight w (s/m) on the L2 speed deviation over the num samples,
     c_res(xi_K) + w ||xd_K - v_des||_2 [+ w_lane edge_term(xi_K)]
 where the optional lane-keeping term edge_term (m^2) is the mean squared depth by which the

@@ -1,8 +1,8 @@
 """``diffproj train {cvae,mlp}``: training through the unrolled projection.
 
 The losses (``learn.losses``, per sample, vmapped here): CVAE (supervised)
-reconstruction + beta KL + s residual_sum, MLP (self-supervised) residual_sum + w_speed
-speed_term, or with ``objective="meta-cost"`` the paper's c_res(xi_K) + w ||xd_K - v_des||, where residual_sum adds c_res over the K unrolled projection iterations, started
+reconstruction + beta KL + s residual_sum, MLP (self-supervised) the paper's meta-cost c_res(xi_K) + w ||xd_K - v_des|| (``objective="meta-cost"``,
+the default) or residual_sum + w_speed speed_term (``"residual-sum"``), where residual_sum adds c_res over the K unrolled projection iterations, started
 from the network's multipliers, and the projection uses the driving configuration (same
 ellipse and limits as inference). ``projection=False`` is the ablation: K = 0, the losses see
 the QP output only. The network's sizes come from the planner configuration
@@ -64,9 +64,9 @@ class TrainConfig(ConfigMixin):
     beta_warmup: float = unit_field(0.3, "-", "fraction of the steps over which beta rises from 0")
     residual_weight: float = unit_field(0.05, "1/m", "s: weight of the summed residuals (CVAE)")
     speed_weight: float = unit_field(0.5, "s/m", "weight of the RMS speed term (MLP, objective 'residual-sum')")
-    objective: str = unit_field("residual-sum", "-", "MLP loss: 'residual-sum' (c_res summed over the unrolled "
-                                "iterations + speed_weight x RMS speed deviation) or 'meta-cost' (the paper's: "
-                                "c_res of the last iterate + meta_weight x L2 speed deviation)")
+    objective: str = unit_field("meta-cost", "-", "MLP loss: 'meta-cost' (the paper's: c_res of the last iterate + "
+                                "meta_weight x L2 speed deviation) or 'residual-sum' (c_res summed over the "
+                                "unrolled iterations + speed_weight x RMS speed deviation); the CVAE ignores it")
     meta_weight: float = unit_field(0.01, "s/m", "w of the meta-cost objective: weight of ||xd - v_des||_2 over "
                                     "the trajectory's samples (MLP, objective 'meta-cost')")
     lane_weight: float = unit_field(0.0, "1/m^2", "weight of the lane-keeping term (MLP; 0: none)")
@@ -91,8 +91,6 @@ class TrainConfig(ConfigMixin):
         require(self.gradient in GRADIENTS, cls, "gradient", f"must be one of {GRADIENTS}, got {self.gradient!r}")
         require(self.objective in MLP_OBJECTIVES, cls, "objective",
                 f"must be one of {MLP_OBJECTIVES}, got {self.objective!r}")
-        require(self.objective == "residual-sum" or self.kind == "mlp", cls, "objective",
-                "the meta-cost objective belongs to the MLP (self-supervised) loss")
         for name in ("meta_weight", "residual_weight", "speed_weight"):
             value = getattr(self, name)
             require(np.isfinite(value) and value >= 0.0, cls, name, f"must be a finite number >= 0, got {value!r}")

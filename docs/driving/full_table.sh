@@ -15,8 +15,8 @@
 #   sh docs/driving/full_table.sh
 #   OUT=results/tables sh docs/driving/full_table.sh
 #
-# Cost on a 2-core AMD EPYC host with AVX-512 (one core per road): about 2 s per episode; the
-# first part (2,100 episodes before the learned ablations were added) took 32 min.
+# Cost on a 2-core AMD EPYC host with AVX-512 (one core per road): 3,800 episodes, about 70 min
+# (about 2 s per episode; the 25-iteration runs about 1.4 s).
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving}
