@@ -8,9 +8,9 @@ fingerprint guards a resumed run against mixing settings.
 from __future__ import annotations
 
 import hashlib
-from pathlib import Path
 import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from ..config import PlannerConfig, SafetyConfig, SelectionConfig
