@@ -34,7 +34,8 @@ from ..behaviour import clip_behaviour
 from ..implicit import project_implicit
 from ..projection import ProjectionSolver, ProjectionState
 from ..scene import Scene
-from ..selection import speed_deviation
+from ..config import SelectionConfig
+from ..selection import meta_cost, speed_deviation
 
 
 def residual_sum(total) -> jax.Array:
@@ -169,8 +170,8 @@ def mlp_loss(p, lam0, scene: Scene, solver: ProjectionSolver, *, speed_weight: f
     state, point = _projections(p, lam0, scene, solver, iterations, gradient)
     if objective == "meta-cost":
         res = state.history.total[-1]
-        dev = speed_deviation(point, scene.v_des, solver.basis_config)
-        loss, parts = res + meta_weight * dev, {"residual": res, "speed_deviation_l2": dev}
+        loss = meta_cost(point, res, scene.v_des, SelectionConfig(speed_weight=meta_weight), solver.basis_config)
+        parts = {"residual": res, "speed_deviation_l2": speed_deviation(point, scene.v_des, solver.basis_config)}
     else:
         res = residual_sum(state.history.total)
         speed = speed_term(point, scene.v_des, solver)
