@@ -4,7 +4,8 @@
     python docs/driving_tables.py --write              # into docs/driving.md and docs/results.md
 
 Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane,
-cpu-{4,2}-lane-published, -extra, -iter25 and -iter75), docs/driving/step_study.sh (docs/driving/step-study) and the preset
+cpu-{4,2}-lane-published, -extra, -iter25 and -iter75), docs/learning/variants.sh
+(docs/learning/variants), docs/driving/step_study.sh (docs/driving/step-study) and the preset
 sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
 Rates are counts with 95 % Wilson intervals, speeds collision-free means with 95 % t intervals
 (``diffproj.bench.summary``); paired comparisons use the same seeds and the exact McNemar test
@@ -192,8 +193,7 @@ def ablation() -> None:
                 p = float(binomtest(only_a, only_a + only_b, 0.5).pvalue) if only_a + only_b else 1.0
                 diffs = [a["mean_speed"] - b["mean_speed"] for a, b in pairs if not a["collided"] and not b["collided"]]
                 mean, low, high = mean_interval(diffs)
-                speed = "-" if mean is None else (f"{mean:+.2f}" + ("" if low is None else f" [{low:+.2f}, {high:+.2f}]")
-                                                  + f" ({len(diffs)})")
+                speed = _speed_diff({"speed_diff_mean": mean, "speed_diff_ci": [low, high], "speed_pairs": len(diffs)})
                 print(f"| {lanes} lanes | {name} | {density} | {sum(a['collided'] for a, _ in pairs)} / "
                       f"{sum(b['collided'] for _, b in pairs)} of {len(pairs)} | "
                       f"{sum(a['off_road'] for a, _ in pairs)} / {sum(b['off_road'] for _, b in pairs)}, "
@@ -252,7 +252,7 @@ def iterations_table() -> None:
 
 VARIANTS = Path(__file__).resolve().parent / "learning" / "variants"
 #: (row label, directory prefix under VARIANTS or None for the shipped network in the tables,
-#: planner, sampler of its convergence summary)
+#: the planner that drove it, which is also the sampler of its convergence summary)
 VARIANT_ROWS = [("MLP, meta-cost, w = 0.003", "mlp-w0.003", "self-supervised"),
                 ("MLP, meta-cost, w = 0.01 (shipped)", "mlp-w0.01", "self-supervised"),
                 ("MLP, meta-cost, w = 0.03", "mlp-w0.03", "self-supervised"),
