@@ -406,7 +406,12 @@ def test_meta_cost_objective_is_the_selection_meta_cost_of_the_last_iterate(data
                          SelectionConfig(speed_weight=0.05), solver.basis_config)[0]
 
     expected = jnp.mean(jax.vmap(one)(p, lam, _scenes(rows)))
-    np.testing.assert_allclose(float(loss), float(expected), rtol=1e-5)
+    # float32, two code paths (the jitted loss and this composition) that fuse the 3 unrolled
+    # iterations differently: each c_res sums about 1,300 squared rows (10 obstacle slots x 100
+    # samples, speed, acceleration, lanes) in another order, worst case m u = 1,300 x 6e-8 =
+    # 7.8e-5 relative per sum, carried on by the iterations: rtol 2e-4 (measured 1.1e-5 on the
+    # AVX2 host, below 1e-5 on the AVX-512 host)
+    np.testing.assert_allclose(float(loss), float(expected), rtol=2e-4)
     assert float(parts["residual"]) > 0 and float(parts["speed_deviation_l2"]) > 0
     value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(loss_fn, has_aux=True))
     (loss0, _), grads = value_and_grad(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
