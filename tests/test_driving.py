@@ -244,3 +244,20 @@ def test_bench_cli_smoke(tmp_path, capsys):
     rc = main(["bench", "--planner", "grid", "--density", "1.5", "--episodes", "1", "--duration", "0.4",
                "--batch", "16", "--iterations", "3", "--out", str(out), "--quiet"])
     assert rc == 0 and len(read_records(out / "episodes.jsonl")) == 1  # resumed: nothing re-run
+
+
+def test_batch_goal_grids_split_speeds_and_positions():
+    """The published goal grid keeps 25 : 40 (25 x 40 at 1000, 12 x 20 at 250); the road sampler
+    has 1.3 speeds per position (18 x 13 at 250: 1.8 m/s between terminal speeds from 0 to 30
+    m/s), and the planner draws its anchors from that grid."""
+    from diffproj.planners.batch_mpc import BatchMPCPlanner, goal_grid, goal_split
+
+    assert goal_split(1000) == (25, 40) and goal_split(250) == (12, 20)
+    assert goal_split(250, 1.3) == (18, 13)
+    speeds, positions = goal_grid(20.0, -2.0, 6.0, 250, sampler="road", speeds_per_position=1.3)
+    assert speeds.shape == positions.shape == (234,)
+    np.testing.assert_allclose(np.unique(speeds), np.linspace(0.0, 30.0, 18))
+    config = PlannerConfig()
+    assert make_planner("batch", config, 250).describe()["goal_grid"] == [18, 13]
+    assert make_planner("batch", config, 250, sampler="published").describe()["goal_grid"] == [12, 20]
+    assert isinstance(make_planner("batch", config, 250), BatchMPCPlanner)

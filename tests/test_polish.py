@@ -10,7 +10,7 @@ import pytest
 from diffproj.config import ProjectionConfig
 from diffproj.projection import POLISH_STARTS, ProjectionSolver, SolveStatus
 from diffproj.projection.ipm import cholesky_solve, solve_inequality_qp
-from diffproj.projection.polish import polish, run_polished
+from diffproj.projection.polish import first_subproblem, polish, run_polished
 from diffproj.qp import BehaviouralQP
 from diffproj.scene import make_scene
 from diffproj.tolerances import tolerances_for
@@ -59,6 +59,53 @@ def test_interior_point_qp_matches_clarabel(x64, shift):
         if shift == 0.0:
             assert float(jnp.sum(sol.elastic)) <= 1e-8
         assert float(jnp.min(sol.multiplier)) >= 0.0
+
+
+DRIVING_SCENE = "drive-2l-d3-s1000-k30"  # docs/figures/random_scenes.json: a two-lane queue at 3.6 m/s
+
+
+def _total(H, g, G, h, z, penalty):
+    z = np.asarray(z, np.float64)
+    return 0.5 * z @ H @ z + g @ z + penalty * np.sum(np.maximum(G @ z - h, 0.0))
+
+
+@pytest.fixture(scope="module")
+def driving_subproblems():
+    """The polish's first subproblem (``first_subproblem``) of two samples of a driving scene,
+    at the anchor (the anchors drive into the queue) and at the answer of ``run_polished``
+    (300 ADMM iterations and the polish), float64."""
+    from reference.scoring import _behaviours_for
+    from diffproj.scene_json import load_scenes
+
+    spec = [s for s in load_scenes("docs/figures/random_scenes.json", strict=False).specs if s.name == DRIVING_SCENE][0]
+    with jax.enable_x64(True):
+        scene = spec.scene.astype(jnp.float64)
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=300))
+        p = _behaviours_for(spec, 4, 0)[1:3]
+        xs = jax.vmap(lambda pp: BehaviouralQP().solve(pp, jnp.asarray(scene.ego)))(jnp.asarray(p, jnp.float64))
+        polished = jax.jit(jax.vmap(lambda x: run_polished(solver, x, scene)[0].xi))(xs)
+        build = jax.jit(lambda x, at: first_subproblem(solver, x, scene, at))
+        out = []
+        for i in range(xs.shape[0]):
+            for label, at in (("anchor", xs[i]), ("polished", polished[i])):
+                out.append((f"{i}-{label}", tuple(np.asarray(a) for a in build(xs[i], at))))
+        return out
+
+
+@pytest.mark.parametrize("penalty", [1e6, 1e9])
+def test_interior_point_qp_solves_the_polish_subproblems_in_40_steps(x64, driving_subproblems, penalty):
+    """At the exact-penalty prices the polishes use (1e6; 1e9 in diffproj.multistart), 40 steps
+    reach Clarabel's optimum of the elastic subproblem at the anchors and at the polished
+    answers of a dense driving scene, to 1e-6 relative (the totals reach 6e10 at 1e9, where Clarabel's
+    own accuracy is about 1e-7 relative: measured 1.8e-7). Starting at t = violation + 1 on every row
+    missed it at the polished answers at 1e9 (by 0.1 %), and t = 1 / mu_t everywhere by
+    18-27 % at the anchors (docs/convergence.md, "The polish's subproblems")."""
+    solve = jax.jit(lambda H, g, G, h, z: solve_inequality_qp(H, g, G, h, z, penalty=penalty, iterations=40))
+    for label, (H, g, G, h, z0) in driving_subproblems:
+        sol = solve(*map(jnp.asarray, (H, g, G, h, z0)))
+        z_ref, _ = _clarabel(H, g, G, h, penalty)
+        got, want = _total(H, g, G, h, sol.z, penalty), _total(H, g, G, h, z_ref, penalty)
+        assert got <= want + 1e-6 * max(1.0, abs(want)), (label, got, want)
 
 
 SCENES = [

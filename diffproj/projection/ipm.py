@@ -75,8 +75,8 @@ def solve_inequality_qp(H, g, G, h, z0, *, penalty: float = 1e4, iterations: int
     largest multiplier they are 0 whenever G z <= h can hold, and then z solves the plain
     QP); from an infeasible point they let the sequential method move towards feasibility
     instead of failing. H (r, r) positive definite. ``iterations`` Mehrotra steps (a fixed
-    count: jit- and vmap-friendly; the state freezes once converged). Starts at z0, centred:
-    lambda = 1, mu_t = penalty - 1, t = 1 / mu_t, s = max(h - G z0, 0) + 1."""
+    count: jit- and vmap-friendly; the state freezes once converged). Starts at z0 with
+    lambda = 1, mu_t = penalty - 1, t = max(G z0 - h, 0) + 1 / mu_t, s = max(h - G z0 + t, 1)."""
     dtype = g.dtype
     m = G.shape[0]
     M = jnp.asarray(penalty, dtype)
@@ -85,13 +85,14 @@ def solve_inequality_qp(H, g, G, h, z0, *, penalty: float = 1e4, iterations: int
     z = z0
     lam = jnp.ones(m, dtype)  # of G z - t + s = h
     mu_t = M - lam  # of t >= 0 (stationarity in t: M = lam + mu_t)
-    # a centred start: t mu_t = 1 and s lam = 1 + the row's slack, the primal residual
-    # G z - t + s - h (at most 1 + the row's violation) left to the Newton steps. Starting at
-    # t = violation + 1 instead put t mu_t near the penalty (1e9 in the multistart polish) on
-    # every row, and 40 steps then often ended with a gap of 10 to 1e3 and a step that raised
-    # the objective (docs/convergence.md, "The polish's subproblems")
-    t = 1.0 / mu_t
-    s = jnp.maximum(h - G @ z, 0.0) + 1.0
+    # t = the row's violation + 1 / mu_t, so that t mu_t = 1 on the rows that hold (t = violation
+    # + 1 put t mu_t near the price on every row: at 1e9, in the multistart polish, 40 steps
+    # then ended with gaps of 10 to 1e3 from feasible starts); s = max(h - G z + t, 1), the
+    # primal residual G z - t + s - h (at most 1, on the rows within 1 of their bound) left to
+    # the Newton steps. t = 1 / mu_t on every row failed from infeasible starts instead (30 %
+    # above the optimum after 40 steps): docs/convergence.md, "The polish's subproblems"
+    t = jnp.maximum(G @ z - h, 0.0) + 1.0 / mu_t
+    s = jnp.maximum(h - G @ z + t, 1.0)
     scale = 1.0 + jnp.max(jnp.abs(g)) + jnp.max(jnp.abs(h))
 
     def residuals(z, s, lam, t, mu_t):

@@ -177,16 +177,14 @@ def _polish_tol(solver, xi_star, tol):
     """``tol``, default ``tolerances.projection_residual`` of xi*'s dtype."""
     return tolerances_for(as_floating(xi_star).dtype).projection_residual if tol is None else float(tol)
 
-def _polish_start(solver, xi_star, scene: Scene, xi, *, steps, qp_iterations, elastic_penalty, tol):
-    """``polish`` from one start xi (2n,): (PolishResult, multipliers)."""
-
+def _reduced(solver, xi_star, scene: Scene):
+    """The polish's coordinates: (problem, frame of ``_half_planes``, z* (r,), (N_x, N_y, xp_x,
+    xp_y)) with xi = xp + N z per axis, N orthonormal bases of null(A)."""
     xi_star = as_floating(xi_star)
-    dtype = xi_star.dtype
-    tol = _polish_tol(solver, xi_star, tol)
     n = solver.num_coefficients
     mats = solver.matrices
     prob = build_problem(solver, xi_star, scene)
-    cast = functools.partial(jnp.asarray, dtype=dtype)
+    cast = functools.partial(jnp.asarray, dtype=xi_star.dtype)
     N, xp = null_space_frame(solver, xi_star, scene)
     rx = mats.NV_x.shape[2]
     N_x, N_y = N[:n, :rx], N[n:, rx:]  # orthonormal bases of null(A) per axis
@@ -197,6 +195,30 @@ def _polish_start(solver, xi_star, scene: Scene, xi, *, steps, qp_iterations, el
     frame = ((W @ N_x, W @ N_y), (Wd @ N_x, Wd @ N_y), (Wdd @ N_x, Wdd @ N_y),
              (W @ xp_x, W @ xp_y, Wd @ xp_x, Wd @ xp_y, Wdd @ xp_x, Wdd @ xp_y))
     z_star = jnp.concatenate([N_x.T @ prob.anchor[0], N_y.T @ prob.anchor[1]])
+    return prob, frame, z_star, (N_x, N_y, xp_x, xp_y)
+
+
+def first_subproblem(solver, xi_star, scene: Scene, xi):
+    """The convex subproblem of the polish's first step at xi (2n,): (H, g, G, h, z) with
+    min 1/2 z'^T H z' + g^T z' s.t. G z' <= h in the null-space coordinates, z the point xi
+    (``ipm.solve_inequality_qp`` solves it from z). No curvature yet: H = I."""
+    prob, frame, z_star, (N_x, N_y, xp_x, xp_y) = _reduced(solver, xi_star, scene)
+    c = jnp.asarray(xi, z_star.dtype).reshape(2, -1)
+    z = jnp.concatenate([N_x.T @ (c[0] - xp_x), N_y.T @ (c[1] - xp_y)])
+    G, h = _half_planes(solver, z, prob, frame)
+    H = jnp.eye(z.shape[0], dtype=z.dtype)
+    return H, z - z_star - H @ z, G, h, z
+
+
+def _polish_start(solver, xi_star, scene: Scene, xi, *, steps, qp_iterations, elastic_penalty, tol):
+    """``polish`` from one start xi (2n,): (PolishResult, multipliers)."""
+
+    xi_star = as_floating(xi_star)
+    dtype = xi_star.dtype
+    tol = _polish_tol(solver, xi_star, tol)
+    n = solver.num_coefficients
+    prob, frame, z_star, (N_x, N_y, xp_x, xp_y) = _reduced(solver, xi_star, scene)
+    rx = N_x.shape[1]
 
     def lift(z):
         return jnp.concatenate([xp_x + N_x @ z[:rx], xp_y + N_y @ z[rx:]])
