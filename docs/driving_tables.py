@@ -321,8 +321,8 @@ def study() -> None:
 
 
 def study_margin() -> None:
-    """Grid and Batch-MPC with the shipped collision margin 0.6 m (the tables' cells) against
-    0.3 m, every cell of both roads that the study has run, paired on the same seeds."""
+    """Grid with the shipped collision margin 0.6 m (the tables' cells) against 0.3 m, every
+    cell of both roads that the study has run, paired on the same seeds."""
     print("| road | planner | density | margin 0.6 m (shipped): collisions [95 % CI] | 0.3 m | off-road 0.6 / 0.3 | "
           "speed m/s 0.6 [95 % CI] (n) | 0.3 m | collided: 0.6 / 0.3, only 0.6 / only 0.3 (McNemar p) | "
           "speed 0.6 - 0.3 m/s [95 % CI] (n) | collision causes (0.3 m) |")
@@ -331,7 +331,7 @@ def study_margin() -> None:
 
     for lanes in (4, 2):
         pooled = collections.Counter()
-        for planner in ("grid", "batch"):
+        for planner in ("grid",):
             variant = records(f"step-study/margin-0.3-{planner}-{lanes}-lane")
             shipped_all = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == planner]
             for density in (1.5, 2.5, 3.0):
@@ -357,7 +357,7 @@ def study_margin() -> None:
         if pooled["episodes"]:
             discordant = pooled["only_a"] + pooled["only_b"]
             pval = float(binomtest(pooled["only_a"], discordant, 0.5).pvalue) if discordant else 1.0
-            print(f"| {lanes} lanes | grid and batch, the cells above pooled | - | {pooled['a']}/{pooled['episodes']} | "
+            print(f"| {lanes} lanes | grid, the cells above pooled | - | {pooled['a']}/{pooled['episodes']} | "
                   f"{pooled['b']}/{pooled['episodes']} | - | - | - | {pooled['a']} / {pooled['b']}, {pooled['only_a']} / "
                   f"{pooled['only_b']} ({pval:.2g}) | - | - |")
 

@@ -41,20 +41,11 @@ def test_the_safe_step_collides_in_at_most_2_of_50_and_never_drives_a_known_coll
             assert r["driven_infeasible_with_feasible_sample"] <= 0.01 * r["planned_steps"], (lanes, d)
 
 
-def test_the_safe_step_speed_floor_against_idm():
-    """Reached: grid >= 1.06 x IDM in every cell, Batch-MPC >= 1.01 in 5 of 6 and 0.95 on two
-    lanes at 3.0 (2.88 against 3.02 m/s). Floor: 0.92 everywhere (3 points of margin, about the
-    half-width of that cell's speed interval relative to its mean, 0.24 / 2.88)."""
-    ratios = _speed_ratios("grid", "idm") | {("batch",) + k: v for k, v in _speed_ratios("batch", "idm").items()}
-    assert min(ratios.values()) >= 0.92
-    assert sum(v >= 1.0 for v in ratios.values()) >= 11
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="Batch-MPC on two lanes at 3.0 drives 2.88 m/s against IDM's 3.02 (0.95)")
-def test_the_safe_step_goal_grid_and_batch_as_fast_as_idm_everywhere():
+def test_the_safe_step_grid_and_batch_as_fast_as_idm_everywhere():
+    """Met: grid >= 1.06 x IDM's collision-free mean speed in every cell, Batch-MPC >= 1.02 (the
+    closest: two lanes at 3.0, 3.10 against 3.02 m/s, with intervals that overlap)."""
     for planner in ("grid", "batch"):
-        assert min(_speed_ratios(planner, "idm").values()) >= 1.0
+        assert min(_speed_ratios(planner, "idm").values()) >= 1.0, planner
 
 
 def _convergence():

@@ -87,10 +87,10 @@ def solve_inequality_qp(H, g, G, h, z0, *, penalty: float = 1e4, iterations: int
     mu_t = M - lam  # of t >= 0 (stationarity in t: M = lam + mu_t)
     # t = the row's violation + 1 / mu_t, so that t mu_t = 1 on the rows that hold (t = violation
     # + 1 put t mu_t near the price on every row: at 1e9, in the multistart polish, 40 steps
-    # then ended with gaps of 10 to 1e3 from feasible starts); s = max(h - G z + t, 1), the
+    # then ended with gaps up to 1.7e3 from feasible starts); s = max(h - G z + t, 1), the
     # primal residual G z - t + s - h (at most 1, on the rows within 1 of their bound) left to
-    # the Newton steps. t = 1 / mu_t on every row failed from infeasible starts instead (30 %
-    # above the optimum after 40 steps): docs/convergence.md, "The polish's subproblems"
+    # the Newton steps. t = 1 / mu_t on every row failed from infeasible starts instead (up to
+    # 30 % above the optimum after 40 steps): docs/convergence.md, "The polish's subproblems"
     t = jnp.maximum(G @ z - h, 0.0) + 1.0 / mu_t
     s = jnp.maximum(h - G @ z + t, 1.0)
     scale = 1.0 + jnp.max(jnp.abs(g)) + jnp.max(jnp.abs(h))

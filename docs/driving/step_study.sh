@@ -5,9 +5,9 @@
 # the first 20 episodes of the density-3.0 cells of full_table.sh. Resumable like every bench run.
 #
 #   sh docs/driving/step_study.sh            # grid, both roads, density 3.0, 20 episodes per setting
-#   sh docs/driving/step_study.sh margin     # grid and Batch-MPC with a 0.3 m collision margin (the
-#                                            # shipped step: 0.6 m), every cell of both roads, 50
-#                                            # episodes per cell, one core per road
+#   sh docs/driving/step_study.sh margin     # grid with a 0.3 m collision margin (the shipped
+#                                            # step: 0.6 m), every cell of both roads, 50 episodes
+#                                            # per cell, one core per road
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving/step-study}
@@ -39,15 +39,13 @@ study() {
     variant distance-slots "$lanes" "$core" --sim obstacle_ranking=distance
 }
 
-# The collision margin of 0.3 m (shipped: 0.6 m) in every cell of grid and Batch-MPC: seeds 0-49 like
+# The collision margin of 0.3 m (shipped: 0.6 m) in every cell of grid: seeds 0-49 like
 # the tables, the four-lane road on core 0, the two-lane road on core 1.
 margin_road() {
     lanes=$1
     core=$2
-    for planner in grid batch; do
-        $(pin "$core") $PYTHON -m diffproj bench --planner "$planner" --lanes "$lanes" --density 1.5 2.5 3.0 --seed 0 \
-            --preset cpu --out "$OUT/margin-0.3-$planner-$lanes-lane" --quiet --sim collision_margin=0.3
-    done
+    $(pin "$core") $PYTHON -m diffproj bench --planner grid --lanes "$lanes" --density 1.5 2.5 3.0 --seed 0 \
+        --preset cpu --out "$OUT/margin-0.3-grid-$lanes-lane" --quiet --sim collision_margin=0.3
 }
 
 margin_study() {
