@@ -198,13 +198,17 @@ def _reduced(solver, xi_star, scene: Scene):
     return prob, frame, z_star, (N_x, N_y, xp_x, xp_y)
 
 
+def _coordinates(c, N_x, N_y, xp_x, xp_y):
+    """Reduced coordinates z (r,) of coefficients c (2, n): xi = xp + N z per axis."""
+    return jnp.concatenate([N_x.T @ (c[0] - xp_x), N_y.T @ (c[1] - xp_y)])
+
+
 def first_subproblem(solver, xi_star, scene: Scene, xi):
     """The convex subproblem of the polish's first step at xi (2n,): (H, g, G, h, z) with
     min 1/2 z'^T H z' + g^T z' s.t. G z' <= h in the null-space coordinates, z the point xi
     (``ipm.solve_inequality_qp`` solves it from z). No curvature yet: H = I."""
     prob, frame, z_star, (N_x, N_y, xp_x, xp_y) = _reduced(solver, xi_star, scene)
-    c = jnp.asarray(xi, z_star.dtype).reshape(2, -1)
-    z = jnp.concatenate([N_x.T @ (c[0] - xp_x), N_y.T @ (c[1] - xp_y)])
+    z = _coordinates(jnp.asarray(xi, z_star.dtype).reshape(2, -1), N_x, N_y, xp_x, xp_y)
     G, h = _half_planes(solver, z, prob, frame)
     H = jnp.eye(z.shape[0], dtype=z.dtype)
     return H, z - z_star - H @ z, G, h, z
@@ -241,7 +245,7 @@ def _polish_start(solver, xi_star, scene: Scene, xi, *, steps, qp_iterations, el
     xi = jnp.asarray(xi, dtype).reshape(-1)
     res0, obj0 = score(xi)
     c = xi.reshape(2, n)
-    z0 = jnp.concatenate([N_x.T @ (c[0] - xp_x), N_y.T @ (c[1] - xp_y)])
+    z0 = _coordinates(c, N_x, N_y, xp_x, xp_y)
 
     K, num_s = prob.obs_x.shape
     r = z_star.shape[0]
