@@ -16,11 +16,14 @@ each of its behavioural inputs:
     from their definitions; what the solver reports about itself is recorded, not used),
     against the reference, and Ipopt warm-started at its answer (a local-optimality check,
     never the reference);
-  * the *production table*: ``diffproj.planner.Planner.project`` as the planners run it
-    (float32, planner mode, the planning step's iterations, batch restarts), judged the
-    same way against the same references.
+  * the *production tables*: ``diffproj.planner.Planner.project`` as the planners run it
+    (float32, planner mode, batch restarts, the judged inputs clipped and placed in a grid
+    planning step's batch with its safety candidates), at the planning step of the paper
+    preset (1000 x 100) and of the cpu preset (250 x 50, the stored driving tables'), judged
+    the same way against the same references.
 
-``--mode both`` (default) prints both tables, ``--mode solver`` or ``--mode planner`` one.
+``--mode both`` (default) prints the solver table and the production tables, ``--mode
+solver`` the first, ``--mode planner`` the others.
 The solver under test is ``--solver NAME`` (``diffproj-polish``, the default: the fixed
 ADMM iterations then ``diffproj.projection.polish.polish`` per sample, then every sample polished again
 from its siblings' answers and a plan grid, ``diffproj.multistart.polish_batch``;
@@ -35,8 +38,8 @@ from its siblings' answers and a plan grid, ``diffproj.multistart.polish_batch``
     sample with a reference;
   * warm start: Ipopt moves converged answers by <= IPOPT_WARM_START_MOVE on at least
     IPOPT_WARM_START_FRACTION of them;
-  * production: the share judged feasible >= PRODUCTION_FEASIBLE (the share within
-    IPOPT_OBJECTIVE_RATIO and the objective ratio are printed, with no goal);
+  * production: per preset, the share judged feasible >= PRODUCTION_FEASIBLE (the share
+    within IPOPT_OBJECTIVE_RATIO and the objective ratio are printed, with no goal);
   * QP: distances within the dtype's qp_solution tolerance.
 A scene infeasible at t = 0 is listed as such and left out of the criteria.
 ``--references FILE`` keeps the references in a JSON Lines file (reused by later runs on
@@ -137,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--mode", choices=("both", "solver", "planner"), default="both",
                     help="tables: both (default), solver (the --solver table) or planner (the production "
-                         "projection: Planner.project, float32, planner mode, restarts)")
+                         "projection at the paper and cpu presets: Planner.project, float32, planner mode, "
+                         "restarts)")
     ap.add_argument("--references", metavar="FILE",
                     help="keep the references in this JSON Lines file: reused when a later run meets the same "
                          "problem (resume, another solver), new ones appended")

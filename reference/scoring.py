@@ -5,7 +5,7 @@ Every verdict comes from the independent judge (verify/judge.py) and from refere
 never saw the answer they judge (reference/multistart.py): what a solver reports about
 itself (its residual) is recorded, never used.
 
-Two tables:
+The tables:
 
 * **solver** (``--solver``, default ``diffproj-polish``: float64, ``--iterations`` ADMM
   iterations then the polish): per obstacle sample the answer is *converged* when the
@@ -14,14 +14,16 @@ Two tables:
   within IPOPT_OBJECTIVE_RATIO of it. Obstacle-free samples must meet the SOCP optimum.
   Ipopt warm-started at a converged answer must barely move it (a local-optimality check).
 * **production** (``diffproj.planner.Planner.project`` as the planners run it: float32,
-  planner mode (``ExecutionConfig.history`` False), the planning step's PRODUCTION_ITERATIONS, batch
-  restarts; each scene's judged samples are projected in one batch of PRODUCTION_BATCH rows
-  filled up with the default grid): share feasible (judge, float32 bounds), share within
-  IPOPT_OBJECTIVE_RATIO of the reference, objective ratio and distance to the reference;
-  the goals are PRODUCTION_* of verify/tolerances_reference.py (None: printed, not judged).
+  planner mode (``ExecutionConfig.history`` False), batch restarts; each scene's judged
+  samples, clipped to their ranges as every sampler clips its inputs, projected in the batch
+  of a grid planning step: the road grid and the safety candidates), one table per preset of
+  TOL.PRODUCTION_PRESETS (paper 1000 x 100, cpu 250 x 50): share feasible (judge, float32
+  bounds), share within IPOPT_OBJECTIVE_RATIO of the reference, objective ratio and distance
+  to the reference; the goals are PRODUCTION_* of verify/tolerances_reference.py (None:
+  printed, not judged).
 
 References: the share of obstacle samples that have one must be >= REFERENCE_COVERAGE; the
-samples without one are named and left out of both tables' criteria.
+samples without one are named and left out of every table's criteria.
 """
 
 from __future__ import annotations
@@ -228,33 +230,57 @@ def scene_references(xi_stars, scene, config, *, obstacle_free: bool, store: Ref
 
 
 # ------------------------------------------------------------------------------ production
-def production_config(config):
-    """The planners' projection: ``config``'s problem (ellipse, limits) at the planning step's
-    PRODUCTION_ITERATIONS in planner mode (no per-iteration history)."""
-    return config.replace(admm=config.admm.replace(iterations=TOL.PRODUCTION_ITERATIONS),
+#: the production tables: summary / record key -> preset (TOL.PRODUCTION_PRESETS)
+PRODUCTION_TABLES = {"production": "paper", "production_cpu": "cpu"}
+
+
+def production_config(config, preset: str = "paper"):
+    """The planners' projection: ``config``'s problem (ellipse, limits) at the iterations of
+    ``preset``'s planning step (TOL.PRODUCTION_PRESETS) in planner mode (no per-iteration history)."""
+    iterations = TOL.PRODUCTION_PRESETS[preset][1]
+    return config.replace(admm=config.admm.replace(iterations=iterations),
                           execution=config.execution.replace(history=False))
 
 
-def production_batch(scene, behaviours: np.ndarray, size: int = TOL.PRODUCTION_BATCH) -> np.ndarray:
-    """The judged inputs (S, 2m) first, then the default grid, repeated to ``size`` rows."""
-    from diffproj.behaviour import default_grid
+def production_batch(scene, behaviours: np.ndarray, config, size: int = TOL.PRODUCTION_PRESETS["paper"][0]):
+    """(inputs (size, 2m), safety (S, 2m) or None, clipped (S_judged,) bool): the batch of a
+    grid planning step (``diffproj.planners.grid``) with the judged inputs in its first rows.
 
+    As every sampler does, the inputs are clipped to their ranges (speeds to [0, v_max], offsets
+    to the lanes: ``clipped`` says which judged inputs that changed); the rows after them are the
+    grid planner's road grid, and the safety candidates (``diffproj.safety``) take the rows
+    before the last one (``Planner.place_rows``), as in every planning step. A snapshot has no
+    previous plan, so there is no warm-start row (the grid planner has none by default either)."""
+    from diffproj.behaviour import clip_behaviour, grid_inputs
+    from diffproj.config import PlannerConfig, SafetyConfig
+    from diffproj.safety import safety_behaviours
+
+    pconf = PlannerConfig(projection=config)
+    m = pconf.behaviour.num_segments
+    v_max = config.problem.v_max
     behaviours = np.asarray(behaviours, np.float64)
+    judged = clip_behaviour(behaviours, scene.lanes, v_max, m)
+    clipped = np.any(judged != behaviours, axis=1)
     rest = size - behaviours.shape[0]
-    if rest <= 0:
-        return behaviours
-    grid = default_grid(scene, rest)
-    grid = grid[np.arange(rest) % grid.shape[0]]
-    return np.concatenate([behaviours, grid], axis=0)
+    if rest > 0:
+        grid = clip_behaviour(grid_inputs(scene, rest, "road", v_max, config=pconf.behaviour), scene.lanes, v_max, m)
+        grid = grid[np.arange(rest) % grid.shape[0]]
+        judged = np.concatenate([judged, grid], axis=0)
+    safety = None
+    # the safety rows replace the grid's last rows, never a judged one
+    if pconf.safety.candidates and rest >= SafetyConfig.count + 1 and judged.shape[0] >= SafetyConfig.count + 2:
+        safety = safety_behaviours(scene, pconf.safety, pconf.behaviour)
+    return judged, safety, clipped
 
 
 _PRODUCTION_FNS: dict = {}
 
 
-def production_projection(scene, behaviours: np.ndarray, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xi (S, 2n) float32 answers, xi* (S, 2n) float32 anchors, restarted (S,)) of the judged
-    ``behaviours`` (S, 2m) by ``Planner.project`` in float32 (x64 off, as when driving), in one
-    batch with the default grid (``production_batch``)."""
+def production_projection(scene, behaviours: np.ndarray, config, preset: str = "paper") -> tuple[np.ndarray, ...]:
+    """(xi (S, 2n) float32 answers, xi* (S, 2n) float32 anchors, restarted (S,), clipped (S,))
+    of the judged ``behaviours`` (S, 2m) by ``Planner.project`` in float32 (x64 off, as when
+    driving), in the batch of a grid planning step (``production_batch``) at ``preset``'s
+    batch and iterations (TOL.PRODUCTION_PRESETS)."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -262,25 +288,28 @@ def production_projection(scene, behaviours: np.ndarray, config) -> tuple[np.nda
     from diffproj.config import PlannerConfig
     from diffproj.planner import Planner
 
-    pconf = production_config(config)
-    batch = production_batch(scene, behaviours)
+    pconf = production_config(config, preset)
+    batch, safety, clipped = production_batch(scene, behaviours, pconf, size=TOL.PRODUCTION_PRESETS[preset][0])
     with jax.enable_x64(False):
-        fn = _PRODUCTION_FNS.get(pconf)
+        key = (pconf, safety is None)
+        fn = _PRODUCTION_FNS.get(key)
         if fn is None:
             planner = Planner(PlannerConfig(projection=pconf))
 
             @eqx.filter_jit
-            def fn(sc, p):
+            def fn(sc, p, safe):
                 xs = planner.behaviour_anchors(sc, p)
+                xs, _ = planner.place_rows(sc, xs, safety=safe)
                 state, restarted = planner.project(sc, xs)
                 return state.xi, xs, restarted
 
-            _PRODUCTION_FNS[pconf] = fn
+            _PRODUCTION_FNS[key] = fn
         sc = type(scene)(*(jnp.asarray(np.asarray(a, np.float64), jnp.float32) for a in scene))
-        xi, xs, restarted = fn(sc, jnp.asarray(batch, jnp.float32))
+        safe = None if safety is None else jnp.asarray(safety, jnp.float32)
+        xi, xs, restarted = fn(sc, jnp.asarray(batch, jnp.float32), safe)
         xi, xs, restarted = (np.asarray(a) for a in jax.block_until_ready((xi, xs, restarted)))
     s = behaviours.shape[0]
-    return xi[:s], xs[:s], restarted[:s]
+    return xi[:s], xs[:s], restarted[:s], clipped
 
 
 # ------------------------------------------------------------------------------ one scene
@@ -359,7 +388,8 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
                             f"expected {xi_star.shape} and ({xi_star.shape[0]},)")
     if "production" in tables:
         t0 = time.perf_counter()
-        prod_xi, prod_star, prod_restarted = production_projection(scene, p_np, config)
+        production = {key: production_projection(scene, p_np, config, preset)
+                      for key, preset in PRODUCTION_TABLES.items()}
         rec["production_time_s"] = time.perf_counter() - t0
 
     references = None
@@ -430,18 +460,21 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
                     s["ipopt_warm"]["below_reference"] = lower_than(warm.objective, reference.objective)
             else:
                 s["ipopt_warm"] = {"verdict": "not_run", "accepted": False}
-        # ---- the production projection
+        # ---- the production projection, at each preset
         if "production" in tables:
-            pv = judge(prod_xi[j], scene, config, dtype="float32", xi_star=xi_star64[j])
-            pr: dict[str, Any] = {"judge": _verdict_record(pv), "feasible": pv.feasible, "objective": pv.objective,
-                                  "restarted": bool(prod_restarted[j]),
-                                  "anchor_distance": _rel(prod_star[j], xi_star64[j])}
-            if reference.solved:
-                pr.update(objective_ratio=ratio(pv.objective, reference.objective),
-                          distance=_rel(prod_xi[j], reference.xi),
-                          within=pv.feasible and within_ratio(pv.objective, reference.objective),
-                          better=pv.feasible and lower_than(pv.objective, reference.objective))
-            s["production"] = pr
+            for key, (prod_xi, prod_star, prod_restarted, prod_clipped) in production.items():
+                pv = judge(prod_xi[j], scene, config, dtype="float32", xi_star=xi_star64[j])
+                pr: dict[str, Any] = {"judge": _verdict_record(pv), "feasible": pv.feasible, "objective": pv.objective,
+                                      "restarted": bool(prod_restarted[j]), "clipped": bool(prod_clipped[j]),
+                                      "anchor_distance": _rel(prod_star[j], xi_star64[j])}
+                # a clipped input has another anchor than the reference's problem: feasibility is
+                # judged (the feasible set is the scene's), the distances to the reference are not formed
+                if reference.solved and not prod_clipped[j]:
+                    pr.update(objective_ratio=ratio(pv.objective, reference.objective),
+                              distance=_rel(prod_xi[j], reference.xi),
+                              within=pv.feasible and within_ratio(pv.objective, reference.objective),
+                              better=pv.feasible and lower_than(pv.objective, reference.objective))
+                s[key] = pr
         rec["samples"].append(s)
     return rec
 
@@ -564,44 +597,47 @@ def summarise(records: dict[str, dict], skipped: list[tuple[str, str]] | None = 
                                        f"feasible and within {TOL.SOCP_OBJECTIVE_GAP:g} of the SOCP optimum "
                                        "(needs all)"})
 
-    if "production" in tables:
-        prod = [(n, s, s["production"]) for n, s in with_ref]
+    for key, preset in PRODUCTION_TABLES.items() if "production" in tables else ():
+        prod = [(n, s, s[key]) for n, s in with_ref]
         feas = [x for x in prod if x[2]["feasible"]]
-        within = [x for x in prod if x[2]["within"]]
-        pfree = [(n, s, s["production"]) for n, s in free_ref]
-        out["production"] = {
-            "iterations": TOL.PRODUCTION_ITERATIONS, "batch": TOL.PRODUCTION_BATCH,
+        within = [x for x in prod if x[2].get("within")]
+        pfree = [(n, s, s[key]) for n, s in free_ref]
+        batch, iterations = TOL.PRODUCTION_PRESETS[preset]
+        out[key] = {
+            "preset": preset, "iterations": iterations, "batch": batch,
             "obstacle_samples_with_reference": len(prod), "feasible": len(feas), "within": len(within),
             "feasible_fraction": _fraction(len(feas), len(prod)), "within_fraction": _fraction(len(within), len(prod)),
-            "objective_ratio": _stats([x[2]["objective_ratio"] for x in feas]),
-            "distance": _stats([x[2]["distance"] for x in feas]),
+            "objective_ratio": _stats([x[2].get("objective_ratio") for x in feas]),
+            "distance": _stats([x[2].get("distance") for x in feas]),
             "violation": _stats([x[2]["judge"]["violation"] for x in prod]),
             "restarted": sum(x[2]["restarted"] for x in prod),
-            "better": [_name(n, s) for n, s, p in prod if p["better"]],
+            "clipped": sum(x[2].get("clipped", False) for x in prod),
+            "better": [_name(n, s) for n, s, p in prod if p.get("better")],
             "obstacle_free": {"samples": len(pfree), "feasible": sum(p["feasible"] for _, _, p in pfree),
-                              "objective_ratio": _stats([p["objective_ratio"] for _, _, p in pfree if p["feasible"]]),
-                              "distance": _stats([p["distance"] for _, _, p in pfree if p["feasible"]])},
-            "time_s": _stats([r["production_time_s"] for r in judged.values() if "production_time_s" in r]),
+                              "objective_ratio": _stats([p.get("objective_ratio") for _, _, p in pfree if p["feasible"]]),
+                              "distance": _stats([p.get("distance") for _, _, p in pfree if p["feasible"]])},
         }
-        pd = out["production"]
+        if key == "production":  # both presets' projections, per scene
+            out[key]["time_s"] = _stats([r["production_time_s"] for r in judged.values() if "production_time_s" in r])
+        pd = out[key]
         if prod:  # a goal of None is no criterion: the figure is printed, not judged
             med = pd["objective_ratio"].get("median")
-            if TOL.PRODUCTION_FEASIBLE is not None:
+            goal = TOL.PRODUCTION_FEASIBLE.get(preset)
+            if goal is not None:
                 criteria.append(
-                    {"table": "production", "name": "feasible",
-                     "held": pd["feasible_fraction"] >= TOL.PRODUCTION_FEASIBLE,
-                     "detail": f"{len(feas)} of {len(prod)} obstacle samples with a reference "
+                    {"table": key, "name": "feasible", "held": pd["feasible_fraction"] >= goal,
+                     "detail": f"{preset} preset: {len(feas)} of {len(prod)} obstacle samples with a reference "
                                f"({100 * pd['feasible_fraction']:.1f} %) feasible (judge, float32) (goal "
-                               f"{100 * TOL.PRODUCTION_FEASIBLE:.0f} %)"})
+                               f"{100 * goal:.0f} %)"})
             if TOL.PRODUCTION_WITHIN is not None:
                 criteria.append(
-                    {"table": "production", "name": "within", "held": pd["within_fraction"] >= TOL.PRODUCTION_WITHIN,
+                    {"table": key, "name": "within", "held": pd["within_fraction"] >= TOL.PRODUCTION_WITHIN,
                      "detail": f"{len(within)} of {len(prod)} ({100 * pd['within_fraction']:.1f} %) feasible and "
                                f"within {TOL.IPOPT_OBJECTIVE_RATIO:g} x the reference (goal "
                                f"{100 * TOL.PRODUCTION_WITHIN:.0f} %)"})
             if TOL.PRODUCTION_RATIO_MEDIAN is not None:
                 criteria.append(
-                    {"table": "production", "name": "ratio",
+                    {"table": key, "name": "ratio",
                      "held": med is not None and med <= TOL.PRODUCTION_RATIO_MEDIAN,
                      "detail": f"median objective ratio of the feasible answers "
                                f"{'n/a' if med is None else f'{med:.3f}'} (goal <= {TOL.PRODUCTION_RATIO_MEDIAN:g})"})
@@ -690,15 +726,19 @@ def print_summary(summary: dict[str, Any], solver_label: str, dtype: str = "floa
         if s["jax_time_s"] is not None:
             print(f"  solver time per problem (batched): {s['jax_time_s']:.3e} s")
         _criteria(summary, "solver")
-    if "production" in summary:
-        pd = summary["production"]
+    for key in PRODUCTION_TABLES:
+        if key not in summary:
+            continue
+        pd = summary[key]
         n = pd["obstacle_samples_with_reference"]
-        print(f"Production table: Planner.project, float32, planner mode, {pd['iterations']} iterations, batch "
-              f"restarts, batches of {pd['batch']} (judged samples + default grid); feasible = judge, float32 bounds")
+        print(f"Production table, {pd['preset']} preset: Planner.project, float32, planner mode, {pd['iterations']} "
+              f"iterations, batch restarts, batches of {pd['batch']} (judged samples + road grid + safety "
+              "candidates); feasible = judge, float32 bounds")
         pct = lambda x: "n/a" if x is None else f"{100 * x:.1f} %"  # noqa: E731
         print(f"  obstacle samples with a reference: {n}; feasible {pd['feasible']} ({pct(pd['feasible_fraction'])}), "
               f"feasible and within {TOL.IPOPT_OBJECTIVE_RATIO:g} x {pd['within']} ({pct(pd['within_fraction'])}); "
-              f"restarted {pd['restarted']}")
+              f"restarted {pd['restarted']}; inputs clipped to their ranges {pd.get('clipped', 0)} (no ratio or "
+              "distance formed)")
         print(_row("objective ratio (feasible)", pd["objective_ratio"]))
         print(_row("distance to the reference (rel)", pd["distance"]))
         print(_row("constraint violation (judge)", pd["violation"]))
@@ -706,8 +746,9 @@ def print_summary(summary: dict[str, Any], solver_label: str, dtype: str = "floa
         print(f"  obstacle-free: {of['feasible']} of {of['samples']} feasible")
         print(_row("obstacle-free objective ratio", of["objective_ratio"]))
         print(f"  better than the reference: {_names(pd['better'])}")
-        print(_row("projection time per scene", pd["time_s"], "s"))
-        _criteria(summary, "production")
+        if "time_s" in pd:
+            print(_row("projection time per scene (both presets)", pd["time_s"], "s"))
+        _criteria(summary, key)
     for item in summary["infeasible_start"]:
         print(f"infeasible at t = 0 (not judged): {item['scene']}: "
               + "; ".join(c["message"] for c in item["conflicts"]))

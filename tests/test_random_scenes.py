@@ -3,11 +3,15 @@
 
 docs/figures/compare_random.jsonl is compare's run on those scenes (command in
 docs/convergence.md): it stores each sample's behavioural input. Here only the production
-projection (``Planner.project``, float32, planner mode, restarts) is re-run on them and judged
-by verify/judge.py with float32 bounds. Measured on the 2-core AMD EPYC host with AVX-512: 61 of
-the 104 obstacle samples feasible (58.7 %), against the goal PRODUCTION_FEASIBLE (78 %) met on
-the built-in suite. The floor leaves 5 samples of margin: on the suite, 9 of 32 infeasible samples
-missed the float32 bound by less than 1.8x, so rounding on another CPU may move a few.
+projection (``Planner.project``, float32, planner mode, restarts, the judged inputs in a grid
+planning step's batch) is re-run on them at both presets and judged by verify/judge.py with
+float32 bounds. Measured on the 2-core AMD EPYC host with AVX2, of the 104 obstacle samples:
+- paper preset (1000 x 100): 81 feasible (77.9 %), one sample under the goal
+  PRODUCTION_FEASIBLE (78 %: 82 of 104) set on the built-in suite; 5 of the 23 infeasible
+  samples miss the float32 bound by less than 1.8x;
+- cpu preset (250 x 50): 70 feasible (67.3 %), above its goal (56 %: 59 of 104); 4 of the 34
+  infeasible within 1.8x of the bound.
+The floors leave 5 samples of margin, as many as rounding on another CPU may move.
 """
 
 import json
@@ -21,16 +25,17 @@ from verify import judge as J
 from verify import tolerances_reference as TOL
 
 FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"
-FEASIBLE_MEASURED = 61
+FEASIBLE_MEASURED = {"paper": 81, "cpu": 70}
 OBSTACLE_SAMPLES = 104
 MARGIN = 5
 
 
-@pytest.fixture(scope="module")
-def production_feasible() -> int:
+@pytest.fixture(scope="module", params=["paper", "cpu"])
+def production_feasible(request) -> tuple[str, int]:
     from diffproj.scene_json import load_scenes
     from reference.scoring import production_projection
 
+    preset = request.param
     specs = {s.name: s for s in load_scenes(str(FIGURES / "random_scenes.json")).specs}
     cfg = ProjectionConfig()
     feasible = total = 0
@@ -40,22 +45,26 @@ def production_feasible() -> int:
             continue
         scene = specs[rec["scene"]].scene
         beh = np.asarray([s["behaviour"] for s in rec["samples"]], np.float64)
-        xi, xs, _ = production_projection(scene, beh, cfg)
+        xi, xs, _, _ = production_projection(scene, beh, cfg, preset)
         for j in range(beh.shape[0]):
             total += 1
             feasible += bool(J.judge(xi[j], scene, cfg, dtype="float32",
                                      xi_star=np.asarray(xs[j], np.float64)).feasible)
     assert total == OBSTACLE_SAMPLES
-    return feasible
+    return preset, feasible
 
 
-@pytest.mark.slow  # 34 scenes, one production batch of 1000 each: about 1 min
+@pytest.mark.slow  # 34 scenes, one production batch each per preset: about 30 s
 def test_production_projection_on_driving_scenes_floor(production_feasible):
-    assert production_feasible >= FEASIBLE_MEASURED - MARGIN
+    preset, feasible = production_feasible
+    assert feasible >= FEASIBLE_MEASURED[preset] - MARGIN
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="61 of 104 (58.7 %) feasible on scenes from driving, under the 78 % reached on the suite")
-def test_production_projection_on_driving_scenes_goal(production_feasible):
-    assert production_feasible >= TOL.PRODUCTION_FEASIBLE * OBSTACLE_SAMPLES
+def test_production_projection_on_driving_scenes_goal(production_feasible, request):
+    preset, feasible = production_feasible
+    if preset == "paper":  # the one production goal not met on these scenes
+        request.applymarker(pytest.mark.xfail(
+            strict=True, raises=AssertionError,
+            reason="paper preset: 81 of 104 (77.9 %) feasible on scenes from driving, under the 78 % goal"))
+    assert feasible >= TOL.PRODUCTION_FEASIBLE[preset] * OBSTACLE_SAMPLES

@@ -286,9 +286,10 @@ def test_a_solvers_own_residual_is_not_a_verdict(tmp_path, capsys):
 
 
 def test_the_planner_mode_table_judges_the_production_projection(tmp_path, capsys):
-    """``--mode planner``: Planner.project as the planners run it (float32, planner mode,
-    PRODUCTION_ITERATIONS, restarts), judged with float32 bounds against the same references;
-    no solver table. Its answers are the production projection's, whatever ``--solver`` says."""
+    """``--mode planner``: Planner.project as the planners run it (float32, planner mode, the
+    paper and cpu presets' planning steps, restarts), judged with float32 bounds against the
+    same references; no solver table. Its answers are the production projection's, whatever
+    ``--solver`` says."""
     from reference.scoring import production_projection
 
     path = tmp_path / "car.json"
@@ -298,20 +299,55 @@ def test_the_planner_mode_table_judges_the_production_projection(tmp_path, capsy
                        "--references", str(tmp_path / "r.jsonl"), "--solver", f"{__name__}:anchors_with_zero_residual"])
     out = capsys.readouterr().out
     assert rc in (0, 1), out  # 1 only if a goal of the production table is missed
-    assert "Production table: Planner.project, float32" in out and "Solver table" not in out
+    assert "Production table, paper preset: Planner.project, float32" in out and "Solver table" not in out
     rec = json.loads(out_json.read_text().splitlines()[0])
     summary = json.loads(out_json.with_name(out_json.name + ".summary.json").read_text())
     assert summary["production"]["obstacle_samples_with_reference"] == 2
+    assert summary["production_cpu"]["obstacle_samples_with_reference"] == 2
+    assert "Production table, paper preset" in out and "Production table, cpu preset" in out
     from diffproj.scene_json import load_scenes
 
     spec = load_scenes(str(path)).specs[0]
-    xi, xs, _ = production_projection(spec.scene, spec.behaviour, CFG)
-    assert xi.dtype == np.float32 and xi.shape == (2, 22)
-    for j, s in enumerate(rec["samples"]):
-        assert "converged" not in s  # no solver table
-        v = J.judge(xi[j], spec.scene, CFG, dtype="float32", xi_star=np.asarray(xs[j], np.float64))
-        assert s["production"]["feasible"] == v.feasible
-        assert s["production"]["judge"]["violation"] == pytest.approx(v.violation, rel=1e-3, abs=1e-6)
+    for key, preset in (("production", "paper"), ("production_cpu", "cpu")):
+        xi, xs, _, _ = production_projection(spec.scene, spec.behaviour, CFG, preset)
+        assert xi.dtype == np.float32 and xi.shape == (2, 22)
+        for j, s in enumerate(rec["samples"]):
+            assert "converged" not in s  # no solver table
+            v = J.judge(xi[j], spec.scene, CFG, dtype="float32", xi_star=np.asarray(xs[j], np.float64))
+            assert s[key]["feasible"] == v.feasible
+            assert s[key]["judge"]["violation"] == pytest.approx(v.violation, rel=1e-3, abs=1e-6)
+
+
+def test_the_production_presets_are_the_planning_steps():
+    """The production tables' (batch, iterations) are the presets' planning steps."""
+    from diffproj.sim.config import PRESETS
+
+    assert TOL.PRODUCTION_PRESETS == {name: (p.batch, p.iterations) for name, p in PRESETS.items()}
+    assert set(TOL.PRODUCTION_FEASIBLE) == set(PRESETS)
+
+
+def test_the_production_batch_is_a_grid_planning_steps_batch():
+    """The production table's batch is what a grid planning step projects: the judged inputs
+    first, clipped to their ranges as every sampler clips its inputs (speeds to [0, v_max],
+    offsets to the lanes), then the grid planner's road grid, with the safety candidates in the
+    rows before the last (``Planner.place_rows``)."""
+    from diffproj.behaviour import clip_behaviour, road_grid
+    from diffproj.safety import safety_behaviours
+    from reference.scoring import production_batch
+
+    # two lanes (centres 0 and 4 m), a car 25 m ahead in the ego's lane at 8 m/s
+    scene = make_scene(lanes=(-1.0, 5.0), ego=(10.0, 0.0, 0.0, 0.0), obstacles=[(25.0, 0.0, 8.0, 0.0)])
+    judged = np.array([[10.0] * 4 + [0.0] * 4, [35.0, 12.0, -1.0, 12.0, 0.0, 9.0, -5.0, 2.0]])
+    batch, safety, clipped = production_batch(scene, judged, CFG, size=1000)
+    assert batch.shape == (1000, 8) and clipped.tolist() == [False, True]
+    np.testing.assert_array_equal(batch[1], [30.0, 12.0, 0.0, 12.0, 0.0, 5.0, -1.0, 2.0])
+    grid = clip_behaviour(road_grid(scene, 998, CFG.problem.v_max), scene.lanes, CFG.problem.v_max, 4)
+    assert grid.shape == (980, 8)  # 20 speeds x 49 offsets: the grid's rows repeat to fill the batch
+    np.testing.assert_array_equal(batch[2:], grid[np.arange(998) % 980])
+    np.testing.assert_array_equal(safety, safety_behaviours(scene))
+    assert np.isclose(safety[0, 0], 8.0) and safety[2, 0] == 0.0  # follow the car ahead at 8 m/s; stop
+    # a batch with no room besides the judged rows has no safety candidates
+    assert production_batch(scene, judged, CFG, size=2)[1] is None
 
 
 # ---------------------------------------------------------------- a broken diffproj fails the verification

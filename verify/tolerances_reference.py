@@ -109,22 +109,26 @@ QP_INDEPENDENT_AGREEMENT = 1e-7
 # too few samples. The samples without one are named and left out of the criteria.
 REFERENCE_COVERAGE = 0.95
 
-# The production projection (reference.compare's production table): Planner.project as the
-# planners run it, float32, planner mode (ExecutionConfig(history=False)), batch restarts,
-# at the paper preset's planning step (diffproj/sim/config.py: 100 iterations, batches of
-# 1000; the cpu preset runs 250 x 50): each scene's judged samples in one batch of
-# PRODUCTION_BATCH rows filled up with the default grid.
-PRODUCTION_ITERATIONS = 100
-PRODUCTION_BATCH = 1000
-# Goals of the production table. A planner needs feasible samples among which to choose;
+# The production projection (reference.compare's production tables): Planner.project as the
+# planners run it, float32, planner mode (ExecutionConfig(history=False)), batch restarts, at
+# a preset's planning step (diffproj/sim/config.py, batch x iterations): each scene's judged
+# samples, clipped to their ranges as every sampler clips its inputs, in the batch of a grid
+# planning step (the road grid, and the safety candidates in the rows before the last). The
+# cpu preset made every stored driving table; the paper preset is the published setting.
+# tests/test_verification_quick.py checks these against diffproj.sim.config.PRESETS.
+PRODUCTION_PRESETS = {"paper": (1000, 100), "cpu": (250, 50)}
+# Goals of the production tables. A planner needs feasible samples among which to choose;
 # it selects by its own cost, so how close a feasible sample is to the nearest feasible
 # point of its anchor (the objective ratio, "within 5 %") is reported with no goal (None).
 # PRODUCTION_FEASIBLE: share of the obstacle samples with a reference judged feasible with
-# float32 bounds. Measured on the built-in suite (2-core AMD EPYC VM, all 192 obstacle
-# samples, references aside): 160 feasible (83.3 %); 132 of the 192 were restarted. Of the
-# 32 infeasible, 9 miss the 1e-2 bound by less than 1.8x (1.06e-2 to 1.72e-2), so rounding
-# on another CPU may move about as many across it either way: the goal is 150 of 192 (78 %),
-# 10 samples under the level reached.
-PRODUCTION_FEASIBLE = 0.78
+# float32 bounds, per preset. Measured on the built-in suite (2-core AMD EPYC host with AVX2,
+# the 188 obstacle samples with a reference):
+# - paper (1000 x 100): 157 feasible (83.5 %), 128 restarted; of the 31 infeasible, 6 miss the
+#   1e-2 bound by less than 1.8x (1.04e-2 to 1.48e-2), so rounding on another CPU may move
+#   about as many across it either way: the goal is 147 of 188 (78 %), 10 samples under the
+#   level reached;
+# - cpu (250 x 50): 116 feasible (61.7 %); 11 of the 72 infeasible within 1.8x of the bound:
+#   the goal is 106 of 188 (56 %), 10 samples under the level reached.
+PRODUCTION_FEASIBLE = {"paper": 0.78, "cpu": 0.56}
 PRODUCTION_WITHIN = None
 PRODUCTION_RATIO_MEDIAN = None
