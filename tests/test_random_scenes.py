@@ -54,13 +54,12 @@ def production_feasible(request) -> tuple[str, int]:
     return preset, feasible
 
 
-@pytest.mark.slow  # 34 scenes, one production batch each per preset: about 30 s
+# 26 obstacle scenes, one production batch each per preset: about 10 s on 2 cores
 def test_production_projection_on_driving_scenes_floor(production_feasible):
     preset, feasible = production_feasible
     assert feasible >= FEASIBLE_MEASURED[preset] - MARGIN
 
 
-@pytest.mark.slow
 def test_production_projection_on_driving_scenes_goal(production_feasible, request):
     preset, feasible = production_feasible
     if preset == "paper":  # the one production goal not met on these scenes
