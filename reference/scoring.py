@@ -33,7 +33,7 @@ import json
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -273,14 +273,24 @@ def production_batch(scene, behaviours: np.ndarray, config, size: int = TOL.PROD
     return judged, safety, clipped
 
 
+class ProductionRun(NamedTuple):
+    """What ``production_projection`` returns: the judged rows first, then the whole batch."""
+
+    xi: np.ndarray  # (S, 2n) float32 answers of the judged inputs
+    xi_star: np.ndarray  # (S, 2n) float32 their anchors (after clipping)
+    restarted: np.ndarray  # (S,) bool
+    clipped: np.ndarray  # (S,) bool: the input was clipped to its ranges
+    batch_xi: np.ndarray  # (B, 2n) float32 answers of every row of the planning step's batch
+    safety_rows: tuple  # the rows of the safety candidates in the batch (empty without them)
+
+
 _PRODUCTION_FNS: dict = {}
 
 
-def production_projection(scene, behaviours: np.ndarray, config, preset: str = "paper") -> tuple[np.ndarray, ...]:
-    """(xi (S, 2n) float32 answers, xi* (S, 2n) float32 anchors, restarted (S,), clipped (S,))
-    of the judged ``behaviours`` (S, 2m) by ``Planner.project`` in float32 (x64 off, as when
-    driving), in the batch of a grid planning step (``production_batch``) at ``preset``'s
-    batch and iterations (TOL.PRODUCTION_PRESETS)."""
+def production_projection(scene, behaviours: np.ndarray, config, preset: str = "paper") -> ProductionRun:
+    """The judged ``behaviours`` (S, 2m) projected by ``Planner.project`` in float32 (x64 off,
+    as when driving), in the batch of a grid planning step (``production_batch``) at
+    ``preset``'s batch and iterations (TOL.PRODUCTION_PRESETS): a ``ProductionRun``."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -308,8 +318,9 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
         safe = None if safety is None else jnp.asarray(safety, jnp.float32)
         xi, xs, restarted = fn(sc, jnp.asarray(batch, jnp.float32), safe)
         xi, xs, restarted = (np.asarray(a) for a in jax.block_until_ready((xi, xs, restarted)))
-    s = behaviours.shape[0]
-    return xi[:s], xs[:s], restarted[:s], clipped
+    s, rows = behaviours.shape[0], xi.shape[0]
+    safety_rows = () if safety is None else tuple(range(rows - 1 - safety.shape[0], rows - 1))
+    return ProductionRun(xi[:s], xs[:s], restarted[:s], clipped, xi, safety_rows)
 
 
 # ------------------------------------------------------------------------------ one scene
@@ -391,6 +402,12 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
         production = {key: production_projection(scene, p_np, config, preset)
                       for key, preset in PRODUCTION_TABLES.items()}
         rec["production_time_s"] = time.perf_counter() - t0
+        if not conflicts:  # does the planning step's batch hold a feasible plan? (judge, float32)
+            rec["production_batch"] = {}
+            for key, run in production.items():
+                ok = [judge(x, scene, config, dtype="float32").feasible for x in run.batch_xi]
+                rec["production_batch"][key] = {"rows": len(ok), "feasible_rows": int(sum(ok)),
+                                                "safety_feasible": int(sum(ok[r] for r in run.safety_rows))}
 
     references = None
     if not conflicts:  # the references, from the problems alone (each sample's, then its siblings')
@@ -462,7 +479,7 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
                 s["ipopt_warm"] = {"verdict": "not_run", "accepted": False}
         # ---- the production projection, at each preset
         if "production" in tables:
-            for key, (prod_xi, prod_star, prod_restarted, prod_clipped) in production.items():
+            for key, (prod_xi, prod_star, prod_restarted, prod_clipped, _, _) in production.items():
                 pv = judge(prod_xi[j], scene, config, dtype="float32", xi_star=xi_star64[j])
                 pr: dict[str, Any] = {"judge": _verdict_record(pv), "feasible": pv.feasible, "objective": pv.objective,
                                       "restarted": bool(prod_restarted[j]), "clipped": bool(prod_clipped[j]),
@@ -617,6 +634,15 @@ def summarise(records: dict[str, dict], skipped: list[tuple[str, str]] | None = 
                               "objective_ratio": _stats([p.get("objective_ratio") for _, _, p in pfree if p["feasible"]]),
                               "distance": _stats([p.get("distance") for _, _, p in pfree if p["feasible"]])},
         }
+        # the planning step's whole batch, per scene with obstacles: a planner needs one feasible plan
+        named_batches = [(n, r["production_batch"][key]) for n, r in judged.items()
+                         if not r["obstacle_free"] and key in r.get("production_batch", {})]
+        batches = [b for _, b in named_batches]
+        out[key]["batches"] = {
+            "scenes": len(batches), "with_feasible_plan": sum(b["feasible_rows"] > 0 for b in batches),
+            "without_feasible_plan": [n for n, b in named_batches if b["feasible_rows"] == 0],
+            "only_safety_feasible": sum(0 < b["feasible_rows"] == b["safety_feasible"] for b in batches),
+            "feasible_share": _stats([b["feasible_rows"] / b["rows"] for b in batches])}
         if key == "production":  # both presets' projections, per scene
             out[key]["time_s"] = _stats([r["production_time_s"] for r in judged.values() if "production_time_s" in r])
         pd = out[key]
@@ -746,6 +772,11 @@ def print_summary(summary: dict[str, Any], solver_label: str, dtype: str = "floa
         print(f"  obstacle-free: {of['feasible']} of {of['samples']} feasible")
         print(_row("obstacle-free objective ratio", of["objective_ratio"]))
         print(f"  better than the reference: {_names(pd['better'])}")
+        bt = pd["batches"]
+        print(f"  scenes with obstacles whose batch holds a feasible plan (judge, every row): {bt['with_feasible_plan']} "
+              f"of {bt['scenes']}, {bt['only_safety_feasible']} of them only a safety candidate; none: "
+              f"{_names(bt['without_feasible_plan'])}")
+        print(_row("feasible share of a batch's rows", bt["feasible_share"]))
         if "time_s" in pd:
             print(_row("projection time per scene (both presets)", pd["time_s"], "s"))
         _criteria(summary, key)

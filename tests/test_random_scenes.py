@@ -45,7 +45,8 @@ def production_feasible(request) -> tuple[str, int]:
             continue
         scene = specs[rec["scene"]].scene
         beh = np.asarray([s["behaviour"] for s in rec["samples"]], np.float64)
-        xi, xs, _, _ = production_projection(scene, beh, cfg, preset)
+        run = production_projection(scene, beh, cfg, preset)
+        xi, xs = run.xi, run.xi_star
         for j in range(beh.shape[0]):
             total += 1
             feasible += bool(J.judge(xi[j], scene, cfg, dtype="float32",

@@ -309,13 +309,24 @@ def test_the_planner_mode_table_judges_the_production_projection(tmp_path, capsy
 
     spec = load_scenes(str(path)).specs[0]
     for key, preset in (("production", "paper"), ("production_cpu", "cpu")):
-        xi, xs, _, _ = production_projection(spec.scene, spec.behaviour, CFG, preset)
+        run = production_projection(spec.scene, spec.behaviour, CFG, preset)
+        xi, xs = run.xi, run.xi_star
         assert xi.dtype == np.float32 and xi.shape == (2, 22)
         for j, s in enumerate(rec["samples"]):
             assert "converged" not in s  # no solver table
             v = J.judge(xi[j], spec.scene, CFG, dtype="float32", xi_star=np.asarray(xs[j], np.float64))
             assert s[key]["feasible"] == v.feasible
             assert s[key]["judge"]["violation"] == pytest.approx(v.violation, rel=1e-3, abs=1e-6)
+        # the whole batch, judged row by row: the rows of a grid planning step, the safety
+        # candidates in the rows before the last
+        batch = rec["production_batch"][key]
+        assert run.batch_xi.shape == (TOL.PRODUCTION_PRESETS[preset][0], 22)
+        assert run.safety_rows == tuple(range(run.batch_xi.shape[0] - 4, run.batch_xi.shape[0] - 1))
+        ok = [J.judge(x, spec.scene, CFG, dtype="float32").feasible for x in run.batch_xi]
+        assert batch == {"rows": len(ok), "feasible_rows": sum(ok),
+                         "safety_feasible": sum(ok[r] for r in run.safety_rows)}
+        assert summary[key]["batches"]["scenes"] == 1
+        assert summary[key]["batches"]["with_feasible_plan"] == int(sum(ok) > 0)
 
 
 def test_the_production_presets_are_the_planning_steps():
