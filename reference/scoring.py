@@ -267,8 +267,8 @@ def production_batch(scene, behaviours: np.ndarray, config, size: int = TOL.PROD
         grid = grid[np.arange(rest) % grid.shape[0]]
         judged = np.concatenate([judged, grid], axis=0)
     safety = None
-    # the safety rows replace the grid's last rows, never a judged one
-    if pconf.safety.candidates and rest >= SafetyConfig.count + 1 and judged.shape[0] >= SafetyConfig.count + 2:
+    # the safety rows replace the grid's last rows (never a judged one) and need a batch of count + 2
+    if pconf.safety.candidates and rest >= SafetyConfig.count + 1:
         safety = safety_behaviours(scene, pconf.safety, pconf.behaviour)
     return judged, safety, clipped
 
@@ -301,8 +301,7 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
     pconf = production_config(config, preset)
     batch, safety, clipped = production_batch(scene, behaviours, pconf, size=TOL.PRODUCTION_PRESETS[preset][0])
     with jax.enable_x64(False):
-        key = (pconf, safety is None)
-        fn = _PRODUCTION_FNS.get(key)
+        fn = _PRODUCTION_FNS.get(pconf)
         if fn is None:
             planner = Planner(PlannerConfig(projection=pconf))
 
@@ -313,7 +312,7 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
                 state, restarted = planner.project(sc, xs)
                 return state.xi, xs, restarted
 
-            _PRODUCTION_FNS[key] = fn
+            _PRODUCTION_FNS[pconf] = fn
         sc = type(scene)(*(jnp.asarray(np.asarray(a, np.float64), jnp.float32) for a in scene))
         safe = None if safety is None else jnp.asarray(safety, jnp.float32)
         xi, xs, restarted = fn(sc, jnp.asarray(batch, jnp.float32), safe)
@@ -353,7 +352,7 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
     from diffproj.qp import BehaviouralQP
     from diffproj.tolerances import tolerances_for
 
-    from verify.judge import judge
+    from verify.judge import judge, judge_batch
 
     from .ipopt import ipopt_verdict, solve_projection_ipopt
     from .multistart import accept
@@ -405,7 +404,7 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
         if not conflicts:  # does the planning step's batch hold a feasible plan? (judge, float32)
             rec["production_batch"] = {}
             for key, run in production.items():
-                ok = [judge(x, scene, config, dtype="float32").feasible for x in run.batch_xi]
+                ok = [v.feasible for v in judge_batch(run.batch_xi, scene, config, dtype="float32")]
                 rec["production_batch"][key] = {"rows": len(ok), "feasible_rows": int(sum(ok)),
                                                 "safety_feasible": int(sum(ok[r] for r in run.safety_rows))}
 
