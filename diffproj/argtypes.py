@@ -16,7 +16,7 @@ The bounds, and where they come from
   4 GiB / (20,800 x 4 bytes) = 51,622, the cap in float32 at one iteration without
   history; float64, history and the iteration count lower it (``memory_problem``). At that
   size the largest array has 51,622 x 100 x 10 = 5.2e7 elements, well inside int32 indexing.
-* **--iterations, --unroll**: at most ``MAX_ITERATIONS`` = (2^31 - 1) // 3 = 715,827,882.
+* **--iterations, --unroll, --detached**: at most ``MAX_ITERATIONS`` = (2^31 - 1) // 3 = 715,827,882.
   The iteration counter is an int32 on the device, and ``ProjectionSolver.solve`` counts up
   to 3 x the configured iterations. With history the memory check lowers it further.
 * **--episodes**: at most ``MAX_EPISODES`` = 10,000 per planner, road and density. ``bench``
@@ -118,6 +118,7 @@ def int_at_least(low: int) -> Callable[[str], int]:
 positive_int = int_at_least(1)
 batch_int = int_in(1, MAX_BATCH, why=" (the 4 GiB memory cap in float32)")
 iterations_int = int_in(1, MAX_ITERATIONS, why=" (int32 iteration counter)")
+detached_int = int_in(0, MAX_ITERATIONS, why=" (int32 iteration counter)")
 episodes_int = int_in(1, MAX_EPISODES, why=" (records kept in memory for the summary)")
 steps_int = int_in(1, MAX_STEPS, why=" (int32 step counter)")
 retries_int = int_in(0, MAX_RETRIES)

@@ -14,7 +14,8 @@ import types
 from typing import Any, Sequence
 
 from ._xla import configure_cpu
-from .argtypes import batch_int, episodes_int, iterations_int, positive_int as _positive_int, retries_int, steps_int
+from .argtypes import (batch_int, detached_int, episodes_int, iterations_int, positive_int as _positive_int,
+                       retries_int, steps_int)
 from .commands._common import guarded
 from .commands.driving import bench_command, collect_command, render_command, report_command, train_command
 from .commands.plan import plan_command
@@ -168,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="traffic density of that road (default 1.5)")
     tr.add_argument("--steps", type=steps_int, default=None)
     tr.add_argument("--unroll", type=iterations_int, default=None, help="projection iterations in the loss")
+    tr.add_argument("--detached", type=detached_int, default=None,
+                    help="projection iterations run before the --unroll ones with their gradient stopped: the "
+                         "loss is taken after detached + unroll iterations (default 0)")
     tr.add_argument("--batch-size", type=batch_int, default=None)
     tr.add_argument("--learning-rate", type=_positive_float, default=None)
     tr.add_argument("--lane-weight", type=float, default=None,

@@ -5,7 +5,8 @@
 
 Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane,
 cpu-{4,2}-lane-published, -extra, -iter25 and -iter75), docs/learning/variants.sh
-(docs/learning/variants), docs/driving/step_study.sh (docs/driving/step-study) and the preset
+(docs/learning/variants), docs/learning/retrain.sh (docs/learning/retrain),
+docs/driving/step_study.sh (docs/driving/step-study) and the preset
 sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
 Rates are counts with 95 % Wilson intervals, speeds collision-free means with 95 % t intervals
 (``diffproj.bench.summary``); paired comparisons use the same seeds and the exact McNemar test
@@ -293,6 +294,62 @@ def variants() -> None:
         print(f"| {label} | {cells[0]} | {cells[1]} | {share} | {cover} |")
 
 
+RETRAIN = Path(__file__).resolve().parent / "learning" / "retrain"
+#: (row label, directory prefix under RETRAIN, its weights description or None for the shipped MLP)
+#: convergence: docs/learned_convergence.py's summary of the network's samples (the shipped MLP's is
+#: docs/figures/learned_convergence.json)
+RETRAIN_ROWS = [("shipped MLP (w = 0.01, 10 unrolled iterations)", "mlp-shipped", None),
+                ("the shipped recipe retrained, seed 0", "mlp-seed0", "mlp-control-weights.json"),
+                ("the shipped recipe retrained, seed 1", "mlp-seed1", "mlp-control-seed1-weights.json"),
+                ("seed 0, 40 detached + 10 unrolled iterations", "mlp-detached40", "mlp-detached40-weights.json")]
+
+
+def retrain() -> None:
+    """docs/learning/retrain.sh: the MLP recipe retrained on data collected again, each network
+    driven at density 3.0 on both roads beside grid on the same seeds and host (paired)."""
+    import json
+
+    print("| network | validation loss (selected step) | four lanes: collisions, off-road, speed m/s [95 % CI] (n) | "
+          "speed - grid m/s [95 % CI] (pairs) | two lanes: collisions, off-road, speed | speed - grid | "
+          "its samples with c_res <= 1e-2 after 50 iterations, with restarts (grid) | scenes covered, of 88 (grid) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for label, prefix, weights in RETRAIN_ROWS:
+        cells = []
+        for lanes in (4, 2):
+            path, grid_path = (RETRAIN / f"{name}-{lanes}-lane" / "episodes.jsonl" for name in (prefix, "grid"))
+            mine = read_records(path) if path.exists() else []
+            grid = read_records(grid_path) if grid_path.exists() else []
+            row = summarise(mine)
+            cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, {_speed(row[0])}"
+                         if row else "-")
+            pairs = [p for p in (paired_rows(mine, grid) if mine and grid else []) if p["paired_episodes"]]
+            cells.append(_speed_diff(pairs[0]) if pairs else "-")
+        loss = "-"
+        if weights is not None and (RETRAIN / weights).exists():
+            meta = json.loads((RETRAIN / weights).read_text())
+            loss = f"{meta['selected']['val_loss']:.2f} ({meta['selected']['step']})"
+        elif weights is None:
+            meta = json.loads((Path(__file__).resolve().parents[1] / "diffproj" / "data" / "weights"
+                               / "mlp-cpu.json").read_text())
+            loss = f"{meta['selected']['val_loss']:.2f} ({meta['selected']['step']})"
+        conv = (ROOT.parent / "figures" / "learned_convergence.json" if weights is None
+                else RETRAIN / f"convergence-{prefix}.json")
+        share = cover = "-"
+        if conv.exists():
+            summary = json.loads(conv.read_text())["summary"]
+            mine, grid = summary["self-supervised"]["restarts/50"], summary["grid"]["restarts/50"]
+            share = f"{100 * mine['share']:.1f} % ({100 * grid['share']:.1f} %)"
+            cover = f"{mine['covered_scenes']} ({grid['covered_scenes']})"
+        print(f"| {label} | {loss} | " + " | ".join(cells) + f" | {share} | {cover} |")
+    grid = [read_records(p) for p in (RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl" for lanes in (4, 2))
+            if p.exists()]
+    for lanes, rs in zip((4, 2), grid):
+        (g,) = summarise(rs)
+        print(f"\nGrid on the same seeds and host, {lanes} lanes: {g['collisions']}/{g['episodes']} collisions, "
+              f"{g['off_road_episodes']} off-road, {_speed(g)}.", end="")
+    print()
+
+
 def study() -> None:
     variants = [("shipped (braking, collision margin 0.6 m, longitudinal margin 2 m, headway 1 s, clearance 1.5 m, "
                  "approach slots)", None),
@@ -408,7 +465,7 @@ SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe
             "criteria-2": lambda: criteria(2), "paired-4": lambda: paired(4), "paired-2": lambda: paired(2),
             "learned-4": lambda: learned_vs_grid(4), "learned-2": lambda: learned_vs_grid(2), "study": study,
             "learned-100-4": lambda: learned_100(4), "learned-100-2": lambda: learned_100(2),
-            "iterations": iterations_table, "ablation": ablation, "variants": variants,
+            "iterations": iterations_table, "ablation": ablation, "variants": variants, "retrain": retrain,
             "study-margin": study_margin,
             "sweep": sweep}
 

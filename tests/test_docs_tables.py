@@ -68,3 +68,20 @@ def test_the_weights_readme_states_the_shipped_checksums():
     for name, sha, step in rows:
         meta = json.loads((weights / f"{name}.json").read_text())
         assert meta["sha256"].startswith(sha) and meta["selected"]["step"] == int(step), name
+
+
+def test_the_retrained_networks_drove_their_rows():
+    """Each row of the retrain table (docs/learning/retrain.sh) was driven by the network whose
+    description it names (its checksum in every record), 50 episodes per road, paired with grid's
+    50 on the same seeds."""
+    import json
+
+    tables = _tables_module()
+    shipped = json.loads((DOCS.parent / "diffproj" / "data" / "weights" / "mlp-cpu.json").read_text())["sha256"]
+    for _, prefix, weights in tables.RETRAIN_ROWS:
+        sha = shipped if weights is None else json.loads((tables.RETRAIN / weights).read_text())["sha256"]
+        for lanes in (4, 2):
+            rs = tables.read_records(tables.RETRAIN / f"{prefix}-{lanes}-lane" / "episodes.jsonl")
+            grid = tables.read_records(tables.RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl")
+            assert len(rs) == 50 and {r["seed"] for r in rs} == {r["seed"] for r in grid} == set(range(50))
+            assert all(r["planner_settings"]["weights_sha256"] == sha[:12] for r in rs), (prefix, lanes)

@@ -6,7 +6,7 @@
   run.json's range) and rebuilds its summaries on every run; a damaged run.json is named.
 * collect checks every shard against its manifest (size, SHA-256) on resume and collects a
   truncated or foreign shard again; train refuses a damaged checkpoint, naming it.
-* --iterations, --batch, --samples, --episodes (and train's --unroll, --batch-size, --steps)
+* --iterations, --batch, --samples, --episodes (and train's --unroll, --detached, --batch-size, --steps)
   have the upper bounds of diffproj/argtypes.py in every command: one line, exit 2.
 * Exit codes: a solver plug-in that calls sys.exit is exit 3 and named; a malformed --solver,
   a bench --out that is a file, --max-retries -1: exit 2, one line; a results write that
@@ -359,7 +359,8 @@ def test_iterations_beyond_int32_are_one_line_exit_2(capsys, command, value):
 
 
 @pytest.mark.parametrize("flag, value", [("--unroll", "2147483648"), ("--batch-size", "300000"),
-                                         ("--steps", "99999999999")])
+                                         ("--steps", "99999999999"), ("--detached", "2147483648"),
+                                         ("--detached", "-1")])
 def test_train_sizes_are_bounded(capsys, flag, value):
     _argparse_refuses(cli.main, ["train", "cvae", "--data", "d", "--out", "o", flag, value], capsys, flag, value)
 

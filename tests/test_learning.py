@@ -419,3 +419,43 @@ def test_meta_cost_objective_is_the_selection_meta_cost_of_the_last_iterate(data
     updates, _ = opt.update(grads, opt.init(eqx.filter(model, eqx.is_array)), eqx.filter(model, eqx.is_array))
     (loss1, _), _ = value_and_grad(eqx.apply_updates(model, updates), rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
     assert float(loss1) < float(loss0)
+
+
+def test_detached_iterations_continue_one_run_and_stop_the_gradient(dataset):
+    """``detached`` = D: the loss is the meta-cost after D + K iterations of one run (one penalty
+    ramp over D + K, recomputed here as a single run), its gradient reaches the inputs through
+    the last K iterations' anchor, and the multipliers, which act only at the start, get none."""
+    from diffproj.learn.losses import behaviour_anchor
+    from diffproj.learn.train import _scenes
+    from diffproj.config import SelectionConfig
+    from diffproj.selection import meta_cost
+
+    with pytest.raises(ValueError, match="detached"):
+        TrainConfig(kind="mlp", detached=-1)
+    with pytest.raises(ValueError, match="detached"):
+        TrainConfig(kind="mlp", detached=4, projection=False)
+    with pytest.raises(ValueError, match="detached"):
+        TrainConfig(kind="mlp", detached=4, gradient="implicit")
+    planner = Planner(_pconf())
+    rows = _batch(dataset)
+    cfg = TrainConfig(kind="mlp", objective="meta-cost", meta_weight=0.05, detached=4, **SMALL_MODEL)
+    model = init_model(cfg, planner.config)
+    loss, _ = eqx.filter_jit(loss_fn)(model, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)
+    p, lam = jax.vmap(model)(rows["observation"])
+    solver = planner.solver
+
+    def one(pp, ll, sc):
+        xi_star, sc = behaviour_anchor(pp, sc, solver)
+        state = solver.run(xi_star, sc, lam0=ll, iterations=cfg.detached + cfg.unroll)
+        return meta_cost(state.xi[None], state.history.total[-1][None], sc.v_des,
+                         SelectionConfig(speed_weight=0.05), solver.basis_config)[0]
+
+    expected = jnp.mean(jax.vmap(one)(p, lam, _scenes(rows)))
+    # the same float32 iterations split into two scans (4 + 3) against one scan of 7: the tolerance
+    # of the meta-cost test above (2e-4 relative) for the reordered sums of c_res
+    np.testing.assert_allclose(float(loss), float(expected), rtol=2e-4)
+    grads = eqx.filter_jit(eqx.filter_grad(lambda m: loss_fn(m, rows, jax.random.PRNGKey(0), 0.0, planner, cfg)[0]))(model)
+    head = np.asarray(grads.net.head.weight)
+    assert np.all(np.isfinite(head))
+    assert np.abs(head[:8]).sum() > 0  # the 8 behavioural inputs
+    assert np.abs(head[8:]).sum() == 0  # the 22 multipliers: no gradient through the detached start

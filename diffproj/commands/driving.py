@@ -173,7 +173,8 @@ def train_command(args: argparse.Namespace) -> int:
             print(f"error: {', '.join(wrong)} belong(s) to the {kind} loss, not to {args.model}", file=sys.stderr)
             return 2
     cfg = TRAIN_PRESETS[args.preset].replace(kind=args.model, projection=not args.no_projection, seed=args.seed)
-    changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("batch_size", args.batch_size),
+    changes = {k: v for k, v in (("steps", args.steps), ("unroll", args.unroll), ("detached", args.detached),
+                                 ("batch_size", args.batch_size),
                                  ("learning_rate", args.learning_rate), ("gradient", args.gradient),
                                  ("lane_weight", args.lane_weight), ("objective", args.objective),
                                  ("meta_weight", args.meta_weight), ("residual_weight", args.residual_weight))

@@ -22,6 +22,10 @@ lateral positions of xi_K enter a band of width ``band`` inside either lane boun
 the polished fixed point instead of xi_K, and differentiated by the implicit function
 theorem (``diffproj.implicit.project_implicit``), not through the iterations; the residual
 sum stays unrolled over K iterations (a fixed point has no iterates to sum over).
+
+``detached=D`` (both losses, unrolled only): D iterations first, their result's gradient stopped,
+then the K unrolled ones continue the same run; every term is taken after D + K iterations and
+its gradient is the truncated one of the last K (none reaches lam0).
 """
 
 from __future__ import annotations
@@ -84,13 +88,27 @@ def implicit_fixed_point(p, scene: Scene, solver: ProjectionSolver, iterations: 
     return project_implicit(solver, xi_star, scene, iterations)
 
 
-def _projections(p, lam0, scene: Scene, solver: ProjectionSolver, iterations: int | None, gradient: str):
+def _projections(p, lam0, scene: Scene, solver: ProjectionSolver, iterations: int | None, gradient: str,
+                 detached: int = 0):
     """(the unrolled ProjectionState, the point the data term is taken at): its xi_K, or
-    with ``gradient="implicit"`` the polished fixed point; the QP is solved once."""
+    with ``gradient="implicit"`` the polished fixed point; the QP is solved once.
+
+    ``detached`` > 0: that many iterations run first with their result's gradient stopped,
+    then the ``iterations`` differentiated ones continue them (one penalty ramp over both):
+    the loss sees the iterate after detached + iterations, and its gradient reaches p only
+    through the anchor xi*(p) of the last ``iterations`` (truncated backpropagation; lam0
+    then gets none). The history holds the differentiated iterations only."""
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
     xi_star, scene = behaviour_anchor(p, scene, solver)
-    state = solver.run(xi_star, scene, lam0=lam0, iterations=iterations)
+    if detached > 0:
+        if gradient != "unrolled":
+            raise ValueError("detached iterations need gradient='unrolled'")
+        k = solver.config.admm.iterations if iterations is None else int(iterations)
+        first = solver.run(xi_star, scene, lam0=lam0, iterations=int(detached), ramp=int(detached) + k)
+        state = solver.run(xi_star, scene, state=jax.lax.stop_gradient(first.state), iterations=k)
+    else:
+        state = solver.run(xi_star, scene, lam0=lam0, iterations=iterations)
     return state, state.xi if gradient == "unrolled" else project_implicit(solver, xi_star, scene)
 
 
@@ -143,12 +161,12 @@ def residual_sum_loss(p, lam0, scene: Scene, solver: ProjectionSolver, iteration
 
 def cvae_loss(mean, std, p, lam0, scene: Scene, expert_xy, solver: ProjectionSolver, *, beta,
               residual_weight: float, iterations: int | None = None,
-              gradient: str = "unrolled") -> tuple[jax.Array, dict]:
+              gradient: str = "unrolled", detached: int = 0) -> tuple[jax.Array, dict]:
     """(loss, parts) of one sample: reconstruction + beta KL + residual_weight residual_sum.
 
     mean, std (latent,): the encoder's q(z | obs, expert); p, lam0: decoded from z.
     """
-    state, point = _projections(p, lam0, scene, solver, iterations, gradient)
+    state, point = _projections(p, lam0, scene, solver, iterations, gradient, detached)
     recon = reconstruction_error(point, expert_xy, solver)
     kl = kl_divergence(mean, std)
     res = residual_sum(state.history.total)
@@ -161,13 +179,14 @@ MLP_OBJECTIVES = ("residual-sum", "meta-cost")
 def mlp_loss(p, lam0, scene: Scene, solver: ProjectionSolver, *, speed_weight: float,
              iterations: int | None = None, gradient: str = "unrolled", lane_weight: float = 0.0,
              lane_band: float = 1.0, objective: str = "residual-sum",
-             meta_weight: float = 0.01) -> tuple[jax.Array, dict]:
+             meta_weight: float = 0.01, detached: int = 0) -> tuple[jax.Array, dict]:
     """(loss, parts) of one sample. ``residual-sum``: residual_sum + speed_weight speed_term
     (of xi_K). ``meta-cost``: c_res(xi_K) + meta_weight ||xd_K - v_des||_2 (``meta_cost``).
-    Either plus lane_weight edge_term (of xi_K, band lane_band m) when lane_weight > 0."""
+    Either plus lane_weight edge_term (of xi_K, band lane_band m) when lane_weight > 0.
+    ``detached``: iterations before the K differentiated ones (``_projections``)."""
     if objective not in MLP_OBJECTIVES:
         raise ValueError(f"objective must be one of {MLP_OBJECTIVES}, got {objective!r}")
-    state, point = _projections(p, lam0, scene, solver, iterations, gradient)
+    state, point = _projections(p, lam0, scene, solver, iterations, gradient, detached)
     if objective == "meta-cost":
         res = state.history.total[-1]
         loss = meta_cost(point, res, scene.v_des, SelectionConfig(speed_weight=meta_weight), solver.basis_config)

@@ -57,6 +57,8 @@ class TrainConfig(ConfigMixin):
     weight_decay: float = unit_field(6e-5, "-", "AdamW weight decay")
     clip_norm: float = unit_field(1.0, "-", "global gradient-norm clip")
     unroll: int = unit_field(10, "-", "projection iterations unrolled in the loss (paper: 20 CVAE, 10 MLP)")
+    detached: int = unit_field(0, "-", "projection iterations run before the unrolled ones with their gradient "
+                               "stopped (truncated backpropagation; one penalty ramp over both); 0: none")
     gradient: str = unit_field("unrolled", "-", "'unrolled': the data term at the K-th iterate, differentiated "
                                "through the iterations; 'implicit': at the polished fixed point, by the "
                                "implicit function theorem (learn.losses)")
@@ -87,6 +89,10 @@ class TrainConfig(ConfigMixin):
             require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, cls, name,
                      f"must be an integer >= 1, got {v!r}")
         require(isinstance(self.unroll, int) and self.unroll >= 1, cls, "unroll", "must be an integer >= 1")
+        require(isinstance(self.detached, int) and not isinstance(self.detached, bool) and self.detached >= 0,
+                cls, "detached", f"must be an integer >= 0, got {self.detached!r}")
+        require(self.detached == 0 or (self.projection and self.gradient == "unrolled"), cls, "detached",
+                "detached iterations need the projection and gradient 'unrolled'")
         require(0.0 <= self.validation_fraction < 1.0, cls, "validation_fraction", "must be in [0, 1)")
         require(self.gradient in GRADIENTS, cls, "gradient", f"must be one of {GRADIENTS}, got {self.gradient!r}")
         require(self.objective in MLP_OBJECTIVES, cls, "objective",
@@ -139,14 +145,14 @@ def loss_fn(model, rows, key, beta, planner: Planner, cfg: TrainConfig):
         p, lam = jax.vmap(model.decode)(z, obs)
         loss, parts = jax.vmap(lambda mu, sd, pp, ll, sc, ex: cvae_loss(
             mu, sd, pp, ll, sc, ex, solver, beta=beta, residual_weight=cfg.residual_weight, iterations=unroll,
-            gradient=cfg.gradient))(
+            gradient=cfg.gradient, detached=cfg.detached))(
             mean, std, p, lam, scenes, rows["expert"])
     else:
         p, lam = jax.vmap(model)(obs)
         loss, parts = jax.vmap(lambda pp, ll, sc: mlp_loss(
             pp, ll, sc, solver, speed_weight=cfg.speed_weight, iterations=unroll,
             gradient=cfg.gradient, lane_weight=cfg.lane_weight, lane_band=cfg.lane_band,
-            objective=cfg.objective, meta_weight=cfg.meta_weight))(p, lam, scenes)
+            objective=cfg.objective, meta_weight=cfg.meta_weight, detached=cfg.detached))(p, lam, scenes)
     return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
 
