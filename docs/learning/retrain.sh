@@ -4,14 +4,19 @@
 # - the shipped recipe (meta-cost, w = 0.01, 10 unrolled iterations) with seeds 0 and 1;
 # - seed 0 with 40 detached iterations before the 10 unrolled ones (--detached 40): the loss
 #   is the meta-cost after the planner's 50 iterations, its gradient truncated to the last 10.
+# The --unroll 50 figures of docs/results.md are the first 300 of the 2000 steps of
+#   train --seed 0 --unroll 50 --out runs/mlp-unroll50
+# (stopped there; its runs/mlp-unroll50/checkpoint.json holds every step's gradient norm), and
+# seed 0's are the same steps of runs/mlp-control/checkpoint.json.
 # Each network drives 50 episodes at density 3.0 on both roads (seeds 0-49, cpu preset), beside
 # grid on the same seeds and host, so that every speed difference is paired within one host.
 #
 #   sh docs/learning/retrain.sh
 #   python docs/driving_tables.py --section retrain
 #
-# Cost on the 2-core AVX2 (Zen 3) host: the data 51 min on two cores, each training 10-20 min
-# on one core, each 50-episode cell 4-6 min on one core.
+# Cost on the 2-core AVX2 (Zen 3) host: the data 51 min (29 min on one core, then 22 min on
+# two), each training 8-12 min on one core, each 50-episode cell 4.5-5.5 min and each
+# convergence run 5 min on one core.
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/learning/retrain}
