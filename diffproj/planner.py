@@ -21,6 +21,7 @@ from .feasibility import check_feasible
 from .projection import ProjectionSolver, Residuals, project_batch
 from .qp import BehaviouralQP
 from .restarts import restart_states
+from .safety import safety_rows
 from .scene import Scene, validate_scene
 from .selection import Selection, select
 
@@ -92,11 +93,11 @@ class Planner(eqx.Module):
         if last_anchor is not None:
             xi_star = xi_star.at[-1].set(jnp.asarray(last_anchor, xi_star.dtype))
             rows.append(batch - 1)
-        if safety is not None and batch >= jnp.shape(safety)[0] + 2:
-            count = jnp.shape(safety)[0]
+        placed = safety_rows(batch, jnp.shape(safety)[0]) if safety is not None else range(0)
+        if placed:
             anchors = self.behaviour_anchors(scene, jnp.asarray(safety, xi_star.dtype), clip=True)
-            xi_star = xi_star.at[batch - 1 - count:batch - 1].set(anchors)
-            rows.extend(range(batch - 1 - count, batch - 1))
+            xi_star = xi_star.at[placed.start:placed.stop].set(anchors)
+            rows.extend(placed)
         if lam0 is not None and rows:
             lam0 = jnp.asarray(lam0).at[jnp.asarray(rows)].set(0.0)
         return xi_star, lam0

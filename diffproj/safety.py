@@ -26,6 +26,12 @@ SAFETY_KINDS = ("safety-follow", "safety-slower", "safety-stop")
 assert len(SAFETY_KINDS) == SafetyConfig.count
 
 
+def safety_rows(batch: int, count: int = SafetyConfig.count) -> range:
+    """The rows B - 1 - S .. B - 2 that S safety candidates take in a planning step's batch of
+    B rows (the last row is the warm start's); empty when the batch has fewer than S + 2 rows."""
+    return range(batch - 1 - count, batch - 1) if batch >= count + 2 else range(0)
+
+
 def lane_centres(lanes, config: SafetyConfig = SafetyConfig()) -> np.ndarray:
     """(L,) lateral positions (m, ego-relative) of the lane centres of a road whose lane bounds for
     the ego centre are ``lanes`` = [lower, upper] (the road edges moved in by ``bound_inset``)."""

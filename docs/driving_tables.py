@@ -251,6 +251,23 @@ def iterations_table() -> None:
             print(f"| {lanes} lanes | {name} | " + " | ".join(cells) + " |")
 
 
+def _read(path: Path) -> list[dict]:
+    return read_records(path) if path.exists() else []
+
+
+def _convergence(path: Path, sampler: str) -> tuple[str, str]:
+    """(share of ``sampler``'s samples with c_res <= 1e-2 after 50 iterations with restarts,
+    scenes covered), each with grid's in brackets, from a docs/learned_convergence.py summary."""
+    import json
+
+    if not path.exists():
+        return "-", "-"
+    summary = json.loads(path.read_text())["summary"]
+    mine, grid = summary[sampler]["restarts/50"], summary["grid"]["restarts/50"]
+    return (f"{100 * mine['share']:.1f} % ({100 * grid['share']:.1f} %)",
+            f"{mine['covered_scenes']} ({grid['covered_scenes']})")
+
+
 VARIANTS = Path(__file__).resolve().parent / "learning" / "variants"
 #: (row label, directory prefix under VARIANTS or None for the shipped network in the tables,
 #: the planner that drove it, which is also the sampler of its convergence summary)
@@ -267,8 +284,6 @@ def variants() -> None:
     """The training variants of docs/learning/variants.sh: each network's planner at density 3.0
     on both roads, and its sampler's convergence (docs/learned_convergence.py); the shipped CVAE's
     row comes from the tables' cells and docs/figures/learned_convergence.json."""
-    import json
-
     print("| network | four lanes: collisions, off-road, speed m/s [95 % CI] (n) | two lanes: the same | "
           "its samples with c_res <= 1e-2 after 50 iterations, with restarts (grid) | scenes covered, of 88 (grid) |")
     print("|---|---|---|---|---|")
@@ -278,19 +293,12 @@ def variants() -> None:
             if prefix is None:
                 rs = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == sampler and r["density"] == 3.0]
             else:
-                path = VARIANTS / f"{prefix}-{lanes}-lane" / "episodes.jsonl"
-                rs = read_records(path) if path.exists() else []
+                rs = _read(VARIANTS / f"{prefix}-{lanes}-lane" / "episodes.jsonl")
             row = summarise(rs)
             cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, {_speed(row[0])}"
                          if row else "-")
-        conv = (ROOT.parent / "figures" / "learned_convergence.json" if prefix is None
-                else VARIANTS / f"convergence-{prefix}.json")
-        share = cover = "-"
-        if conv.exists():
-            summary = json.loads(conv.read_text())["summary"]
-            mine, grid = summary[sampler]["restarts/50"], summary["grid"]["restarts/50"]
-            share = f"{100 * mine['share']:.1f} % ({100 * grid['share']:.1f} %)"
-            cover = f"{mine['covered_scenes']} ({grid['covered_scenes']})"
+        share, cover = _convergence(ROOT.parent / "figures" / "learned_convergence.json" if prefix is None
+                                    else VARIANTS / f"convergence-{prefix}.json", sampler)
         print(f"| {label} | {cells[0]} | {cells[1]} | {share} | {cover} |")
 
 
@@ -313,40 +321,28 @@ def retrain() -> None:
           "speed - grid m/s [95 % CI] (pairs) | two lanes: collisions, off-road, speed | speed - grid | "
           "its samples with c_res <= 1e-2 after 50 iterations, with restarts (grid) | scenes covered, of 88 (grid) |")
     print("|---|---|---|---|---|---|---|---|")
+    grid = {lanes: _read(RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl") for lanes in (4, 2)}
     for label, prefix, weights in RETRAIN_ROWS:
         cells = []
         for lanes in (4, 2):
-            path, grid_path = (RETRAIN / f"{name}-{lanes}-lane" / "episodes.jsonl" for name in (prefix, "grid"))
-            mine = read_records(path) if path.exists() else []
-            grid = read_records(grid_path) if grid_path.exists() else []
+            mine = _read(RETRAIN / f"{prefix}-{lanes}-lane" / "episodes.jsonl")
             row = summarise(mine)
             cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, {_speed(row[0])}"
                          if row else "-")
-            pairs = [p for p in (paired_rows(mine, grid) if mine and grid else []) if p["paired_episodes"]]
+            pairs = [p for p in (paired_rows(mine, grid[lanes]) if mine and grid[lanes] else []) if p["paired_episodes"]]
             cells.append(_speed_diff(pairs[0]) if pairs else "-")
-        loss = "-"
-        if weights is not None and (RETRAIN / weights).exists():
-            meta = json.loads((RETRAIN / weights).read_text())
-            loss = f"{meta['selected']['val_loss']:.2f} ({meta['selected']['step']})"
-        elif weights is None:
-            meta = json.loads((Path(__file__).resolve().parents[1] / "diffproj" / "data" / "weights"
-                               / "mlp-cpu.json").read_text())
-            loss = f"{meta['selected']['val_loss']:.2f} ({meta['selected']['step']})"
-        conv = (ROOT.parent / "figures" / "learned_convergence.json" if weights is None
-                else RETRAIN / f"convergence-{prefix}.json")
-        share = cover = "-"
-        if conv.exists():
-            summary = json.loads(conv.read_text())["summary"]
-            mine, grid = summary["self-supervised"]["restarts/50"], summary["grid"]["restarts/50"]
-            share = f"{100 * mine['share']:.1f} % ({100 * grid['share']:.1f} %)"
-            cover = f"{mine['covered_scenes']} ({grid['covered_scenes']})"
+        meta = (Path(__file__).resolve().parents[1] / "diffproj" / "data" / "weights" / "mlp-cpu.json"
+                if weights is None else RETRAIN / weights)
+        selected = json.loads(meta.read_text())["selected"] if meta.exists() else None
+        loss = "-" if selected is None else f"{selected['val_loss']:.2f} ({selected['step']})"
+        share, cover = _convergence(ROOT.parent / "figures" / "learned_convergence.json" if weights is None
+                                    else RETRAIN / f"convergence-{prefix}.json", "self-supervised")
         print(f"| {label} | {loss} | " + " | ".join(cells) + f" | {share} | {cover} |")
-    grid = [read_records(p) for p in (RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl" for lanes in (4, 2))
-            if p.exists()]
-    for lanes, rs in zip((4, 2), grid):
-        (g,) = summarise(rs)
-        print(f"\nGrid on the same seeds and host, {lanes} lanes: {g['collisions']}/{g['episodes']} collisions, "
-              f"{g['off_road_episodes']} off-road, {_speed(g)}.", end="")
+    for lanes in (4, 2):
+        if grid[lanes]:
+            (g,) = summarise(grid[lanes])
+            print(f"\nGrid on the same seeds and host, {lanes} lanes: {g['collisions']}/{g['episodes']} collisions, "
+                  f"{g['off_road_episodes']} off-road, {_speed(g)}.", end="")
     print()
 
 

@@ -297,6 +297,7 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
 
     from diffproj.config import PlannerConfig
     from diffproj.planner import Planner
+    from diffproj.safety import safety_rows
 
     pconf = production_config(config, preset)
     batch, safety, clipped = production_batch(scene, behaviours, pconf, size=TOL.PRODUCTION_PRESETS[preset][0])
@@ -318,8 +319,8 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
         xi, xs, restarted = fn(sc, jnp.asarray(batch, jnp.float32), safe)
         xi, xs, restarted = (np.asarray(a) for a in jax.block_until_ready((xi, xs, restarted)))
     s, rows = behaviours.shape[0], xi.shape[0]
-    safety_rows = () if safety is None else tuple(range(rows - 1 - safety.shape[0], rows - 1))
-    return ProductionRun(xi[:s], xs[:s], restarted[:s], clipped, xi, safety_rows)
+    placed = () if safety is None else tuple(safety_rows(rows, safety.shape[0]))
+    return ProductionRun(xi[:s], xs[:s], restarted[:s], clipped, xi, placed)
 
 
 # ------------------------------------------------------------------------------ one scene
@@ -478,16 +479,16 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
                 s["ipopt_warm"] = {"verdict": "not_run", "accepted": False}
         # ---- the production projection, at each preset
         if "production" in tables:
-            for key, (prod_xi, prod_star, prod_restarted, prod_clipped, _, _) in production.items():
-                pv = judge(prod_xi[j], scene, config, dtype="float32", xi_star=xi_star64[j])
+            for key, run in production.items():
+                pv = judge(run.xi[j], scene, config, dtype="float32", xi_star=xi_star64[j])
                 pr: dict[str, Any] = {"judge": _verdict_record(pv), "feasible": pv.feasible, "objective": pv.objective,
-                                      "restarted": bool(prod_restarted[j]), "clipped": bool(prod_clipped[j]),
-                                      "anchor_distance": _rel(prod_star[j], xi_star64[j])}
+                                      "restarted": bool(run.restarted[j]), "clipped": bool(run.clipped[j]),
+                                      "anchor_distance": _rel(run.xi_star[j], xi_star64[j])}
                 # a clipped input has another anchor than the reference's problem: feasibility is
                 # judged (the feasible set is the scene's), the distances to the reference are not formed
-                if reference.solved and not prod_clipped[j]:
+                if reference.solved and not run.clipped[j]:
                     pr.update(objective_ratio=ratio(pv.objective, reference.objective),
-                              distance=_rel(prod_xi[j], reference.xi),
+                              distance=_rel(run.xi[j], reference.xi),
                               within=pv.feasible and within_ratio(pv.objective, reference.objective),
                               better=pv.feasible and lower_than(pv.objective, reference.objective))
                 s[key] = pr

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import PlannerConfig, SafetyConfig
 from ..planner import Planner
-from ..safety import SAFETY_KINDS, safety_behaviours
+from ..safety import SAFETY_KINDS, safety_behaviours, safety_rows
 from ..scene import Scene, validate_scene
 from .warm_start import shift_plan
 
@@ -132,7 +132,7 @@ class ProjectionPlanner(MotionPlanner):
     def safety_inputs(self, scene: Scene) -> np.ndarray | None:
         """(S, 2m) float64 the safety candidates' behavioural inputs for this step
         (``safety.safety_behaviours``), or None when they are off or the batch is too small."""
-        if not self.config.safety.candidates or self.batch < SafetyConfig.count + 2:
+        if not self.config.safety.candidates or not safety_rows(self.batch):
             return None
         return safety_behaviours(scene, self.config.safety, self.config.behaviour)
 
@@ -173,9 +173,9 @@ class ProjectionPlanner(MotionPlanner):
         ``safety-stop`` (``Planner.place_rows``) or ``sampler`` (the planner's own samples)."""
         if self.warm_start and self._previous is not None and batch > 1 and index == batch - 1:
             return "warm"
-        count = SafetyConfig.count
-        if self.config.safety.candidates and batch >= count + 2 and batch - 1 - count <= index < batch - 1:
-            return SAFETY_KINDS[index - (batch - 1 - count)]
+        rows = safety_rows(batch)
+        if self.config.safety.candidates and index in rows:
+            return SAFETY_KINDS[index - rows.start]
         return "sampler"
 
     def describe(self) -> dict[str, Any]:

@@ -21,7 +21,7 @@ import numpy as np
 from ..behaviour import clip_behaviour, grid_inputs
 from ..config import PlannerConfig, ConfigMixin, SafetyConfig, unit_field
 from ..planner import Planner
-from ..safety import safety_behaviours
+from ..safety import safety_behaviours, safety_rows
 from ..scene import Scene, validate_scene
 from ..selection import meta_cost, select
 from .base import MotionPlanner, PlanOutput, StepContext
@@ -69,7 +69,7 @@ class CEMPlanner(MotionPlanner):
         rng = np.random.default_rng([self.seed, context.step])
         scene_d = Scene(*(np.asarray(a, self.dtype) for a in scene))
         safety = None
-        if self.config.safety.candidates and self.batch >= SafetyConfig.count + 2:
+        if self.config.safety.candidates and safety_rows(self.batch):
             safety = safety_behaviours(scene, self.config.safety, self.config.behaviour)
         chosen = []  # per round: (xi, p, lam, residual) of its choice
         mean, std = p.mean(axis=0), p.std(axis=0)
@@ -77,7 +77,8 @@ class CEMPlanner(MotionPlanner):
             if r > 0:
                 p = clip_behaviour(mean + std * rng.standard_normal((p.shape[0], p.shape[1])), scene.lanes, v_max, m)
             if safety is not None:  # the rows the step gives the safety candidates (Planner.place_rows)
-                p[p.shape[0] - 1 - safety.shape[0]:p.shape[0] - 1] = clip_behaviour(safety, scene.lanes, v_max, m)
+                rows = safety_rows(p.shape[0], safety.shape[0])
+                p[rows.start:rows.stop] = clip_behaviour(safety, scene.lanes, v_max, m)
             xi, lam, total, cost, index = jax.device_get(_round(
                 self.planner, scene_d, jnp.asarray(p, self.dtype), None if safety is None else jnp.asarray(safety, self.dtype)))
             cost = np.where(np.isfinite(cost), cost, np.inf)
