@@ -146,6 +146,34 @@ def test_warm_start_continues_the_run(x64, easy_scene):
     np.testing.assert_allclose(second.history.total[:, -1], full.history.total[:, -1], atol=1e-9)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_history_entries_are_the_violation_of_each_iterate(dtype, dense_scene, rng):
+    """History entry k is the violation of iterate k (iterate k from a run of k iterations on
+    the same ramp, judged by ``residuals``). The loop sums the obstacle term over the slots
+    first, ``residuals`` in one reduction: they differ by the rounding of a sum of K x N = 1000
+    non-negative squares, at most (K N - 1) eps of it, with eps the dtype's machine epsilon."""
+    from .conftest import random_behaviours
+
+    x64 = dtype == "float64"
+    with jax.enable_x64(x64):
+        scene = dense_scene.astype(jnp.float64 if x64 else jnp.float32)
+        p = jnp.asarray(random_behaviours(rng, 8, lanes=(-7, 7)), scene.ego.dtype)
+        xs = BehaviouralQP().solve(p, scene.ego)
+        solver = ProjectionSolver(ProjectionConfig().updated(iterations=12))
+        full = jax.vmap(lambda x: solver.run(x, scene))(xs)
+        init = jax.vmap(lambda x: solver.init(x, scene))(xs)
+        terms = solver.config.problem.max_obstacles * solver.basis_config.num_samples
+        rtol = (terms - 1) * float(jnp.finfo(scene.ego.dtype).eps)
+        for k in (1, 5, 11):
+            part = jax.vmap(lambda x, st: solver.run(x, scene, iterations=k, state=st))(xs, init)
+            judged = jax.vmap(lambda x: solver.residuals(x, scene))(part.xi)
+            assert np.any(np.asarray(judged.obstacle) > 1e-2)  # some iterates are inside a car
+            np.testing.assert_allclose(np.asarray(full.history.obstacle[:, k]), np.asarray(judged.obstacle),
+                                       rtol=rtol, atol=0)
+            np.testing.assert_allclose(np.asarray(full.history.total[:, k]), np.asarray(judged.total), rtol=rtol,
+                                       atol=0)
+
+
 def test_warm_starts_are_keywords_and_a_state_excludes_the_others(easy_scene):
     """Warm starts go by keyword; a state holds its own iterate and duals, so passing lam0,
     xi0 or dual0 with it is refused instead of silently ignored."""

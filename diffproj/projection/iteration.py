@@ -41,7 +41,7 @@ def iterate(solver, prob: _Problem, c, y: _Carry, s):
     as three block products."""
     cfg = solver.config
     F, num, pos, vel, acc = blocks(solver, c)
-    norms = violation(solver, pos, vel, acc, prob)
+    norms = violation(solver, pos, vel, acc, prob, slots_first=True)
     a, b = cfg.problem.ellipse_a, cfg.problem.ellipse_b
     wx, wy = obstacle_metric(cfg)
     r_ox, r_oy = s * cfg.admm.rho_obstacle * wx, s * cfg.admm.rho_obstacle * wy

@@ -198,15 +198,34 @@ def blocks(solver, c):
     return F, num, Z[:, :num], Z[:, num:2 * num], Z[:, 2 * num:]
 
 
-def violation(solver, pos, vel, acc, prob: _Problem) -> Residuals:
-    """Norms of F xi - Pi_C(F xi) per constraint type: the constraint violation."""
+def sum_slots(a):
+    """a (K, ...) summed over its leading (obstacle slot) axis as K - 1 elementwise adds, in
+    slot order. Inside the projection loop XLA's CPU backend fuses these adds into the pass
+    that computes ``a``, one vectorised loop over the samples, where a sum over the slots and
+    the samples together becomes a reduce-window over a materialised B x K x N array
+    (benchmarks/README.md)."""
+    total = a[0]
+    for k in range(1, a.shape[0]):
+        total = total + a[k]
+    return total
+
+
+def violation(solver, pos, vel, acc, prob: _Problem, *, slots_first: bool = False) -> Residuals:
+    """Norms of F xi - Pi_C(F xi) per constraint type: the constraint violation.
+
+    ``slots_first``: the obstacle term's squares summed over the slots (``sum_slots``) and then
+    over the samples, the projection loop's form (its per-iteration history); the default sums
+    them in one reduction, and so keeps the rounding of the final violation, by which the
+    planners select. The two differ by the rounding of the order of the sum only (a relative
+    2.4e-7 on a float32 four-lane-dense batch)."""
     cfg = solver.config
     rox, roy = obstacle_residual(pos[0], pos[1], prob.obs_x, prob.obs_y, cfg.problem.ellipse_a, cfg.problem.ellipse_b)
     rvx, rvy = velocity_residual(vel[0], vel[1], cfg.problem.v_min, cfg.problem.v_max)
     rax, ray = acceleration_residual(acc[0], acc[1], cfg.problem.a_max)
     above, below = lane_residual(pos[1], prob.lanes[0], prob.lanes[1])
+    squares = prob.mask * (rox * rox + roy * roy)
     return Residuals(
-        obstacle=safe_norm(jnp.sum(prob.mask * (rox * rox + roy * roy))),
+        obstacle=safe_norm(jnp.sum(sum_slots(squares)) if slots_first else jnp.sum(squares)),
         velocity=safe_norm(jnp.sum(rvx * rvx + rvy * rvy)),
         acceleration=safe_norm(jnp.sum(rax * rax + ray * ray)),
         lane=safe_norm(jnp.sum(above * above + below * below)),

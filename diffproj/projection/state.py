@@ -71,7 +71,10 @@ class ProjectionState(NamedTuple):
     history: Residuals with fields (N + 1,): entry k is the constraint violation
       ||F xi_k - Pi_C(F xi_k)|| of iterate k per constraint type (0 = the start, e.g. the QP
       output; N = the returned xi); with ``ExecutionConfig.history=False`` only the last
-      entry, fields (1,);
+      entry, fields (1,). Entries before the last sum the obstacle term in the loop's order
+      (``problem.violation(..., slots_first=True)``), so they may differ from
+      ``ProjectionSolver.residuals`` of that iterate by the rounding of a sum (relative
+      ~1e-7 in float32); the last entry is computed as ``residuals`` computes it;
     dual: the ADMM duals (exact warm start);
     state: the SolverState to continue from.
     """
