@@ -85,3 +85,23 @@ def test_the_retrained_networks_drove_their_rows():
             grid = tables.read_records(tables.RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl")
             assert len(rs) == 50 and {r["seed"] for r in rs} == {r["seed"] for r in grid} == set(range(50))
             assert all(r["planner_settings"]["weights_sha256"] == sha[:12] for r in rs), (prefix, lanes)
+
+
+def test_the_speed_profile_table_is_the_stored_one():
+    """docs/results.md's table of the samplers' proposed speeds is what docs/learning/
+    speed_profiles.py prints from docs/figures/speed_profiles.json, and that JSON was made with
+    the shipped networks (their checksums) on the 88 scenes of the convergence measurement."""
+    import json
+
+    spec = importlib.util.spec_from_file_location("speed_profiles", DOCS / "learning" / "speed_profiles.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    stored = json.loads((DOCS / "figures" / "speed_profiles.json").read_text())
+    text = (DOCS / "results.md").read_text()
+    written = text.split("<!-- BEGIN speed-profiles -->\n")[1].split("\n<!-- END speed-profiles -->")[0]
+    assert written == module.table(stored["summary"])
+    assert stored["scenes"] == len(stored["rows"]) == 88
+    weights = DOCS.parent / "diffproj" / "data" / "weights"
+    for name, kind in (("supervised", "cvae"), ("self-supervised", "mlp"), ("supervised-noproj", "cvae-noproj"),
+                       ("self-supervised-noproj", "mlp-noproj")):
+        assert stored["weights_sha256"][name] == json.loads((weights / f"{kind}-cpu.json").read_text())["sha256"][:16]
