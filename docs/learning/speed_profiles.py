@@ -1,6 +1,7 @@
 """The speed each sampler's behavioural inputs ask for, over the horizon, on scenes from driving.
 
     python docs/learning/speed_profiles.py      # the table in docs/results.md
+    python docs/learning/speed_profiles.py --weights self-supervised=runs/mlp/mlp.eqx --out /tmp/mlp.json
 
 Why the self-supervised planner drives slower than grid: what its network proposes, measured
 before any projection or selection. On the scenes of ``docs/learned_convergence.py`` (IDM
@@ -50,7 +51,15 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=15, help="a snapshot every this many planning steps (default 15)")
     ap.add_argument("--batch", type=int, default=250, help="samples per sampler and scene (default 250)")
     ap.add_argument("--out", default="docs/figures/speed_profiles.json")
+    ap.add_argument("--weights", action="append", default=[], metavar="NAME=FILE",
+                    help="the network file for learned sampler NAME instead of the shipped one (repeatable)")
     args = ap.parse_args(argv)
+    weights = {}
+    for item in args.weights:
+        name, _, path = item.partition("=")
+        if name not in SAMPLERS[1:] or not path:
+            ap.error(f"--weights {item}: expected NAME=FILE with NAME one of {list(SAMPLERS[1:])}")
+        weights[name] = path
 
     from diffproj import configure_cpu
 
@@ -68,7 +77,7 @@ def main(argv=None) -> int:
     from learned_convergence import scenes
 
     settings = BenchSettings(preset=get_preset("cpu"))
-    models = {name: load_planner_model(name) for name in SAMPLERS if name != "grid"}
+    models = {name: load_planner_model(name, weights.get(name)) for name in SAMPLERS if name != "grid"}
     rows = []
     for lanes, density, spec in tqdm(scenes(args.episodes, args.every), desc="scenes", unit="scene", file=sys.stderr):
         config = planner_config(settings, lanes, density)
@@ -98,8 +107,8 @@ def main(argv=None) -> int:
                for name in SAMPLERS}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    weights = {name: model.meta.get("sha256", "")[:16] for name, model in models.items()}
-    atomic_write_json(out, {"settings": vars(args), "weights_sha256": weights, "times_s": list(TIMES), "scenes": len(rows),
+    checksums = {name: model.meta.get("sha256", "")[:16] for name, model in models.items()}
+    atomic_write_json(out, {"settings": vars(args), "weights_sha256": checksums, "times_s": list(TIMES), "scenes": len(rows),
                             "median_ego_speed": float(np.median([r["ego_speed"] for r in rows])),
                             "summary": summary, "rows": rows})
     print(f"{len(rows)} scenes, median ego speed {np.median([r['ego_speed'] for r in rows]):.2f} m/s")
