@@ -53,6 +53,26 @@ def scenes(episodes: int, every: int) -> list[tuple[int, float, object]]:
     return out
 
 
+def proposal(name: str, config, batch: int, model, spec):
+    """(device scene, anchors xi* (B, 2n), multipliers (B, 2n) or None), float32: the first
+    planning step's samples of sampler ``name`` in ``spec``'s scene, as its planner proposes
+    them (``ProjectionPlanner.anchors``: no safety candidates, no warm start), seed 0."""
+    import jax.numpy as jnp
+
+    from diffproj.planners import make_planner
+    from diffproj.planners.base import StepContext
+
+    planner = make_planner(name, config, batch, model=model)
+    planner.reset(0)
+    proposed = planner.anchors(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
+    scene = planner.device_scene(spec.scene)
+    if proposed.behaviour is not None:
+        xi_star = planner.planner.behaviour_anchors(scene, jnp.asarray(proposed.behaviour, jnp.float32))
+    else:
+        xi_star = jnp.asarray(proposed.xi_star, jnp.float32)
+    return scene, xi_star, None if proposed.lam0 is None else jnp.asarray(proposed.lam0, jnp.float32)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=3, help="IDM episodes per road and density (default 3)")
@@ -77,13 +97,10 @@ def main(argv=None) -> int:
 
     import equinox as eqx
     import jax
-    import jax.numpy as jnp
     from tqdm import tqdm
 
     from diffproj.learn.weights import load_planner_model
     from diffproj.planner import Planner
-    from diffproj.planners import make_planner
-    from diffproj.planners.base import StepContext
     from diffproj.selection import meta_cost
     from diffproj.sim.config import get_preset
     from diffproj.sim.settings import BenchSettings, planner_config
@@ -105,15 +122,7 @@ def main(argv=None) -> int:
                       "no restarts": Planner(config.replace(restart=config.restart.replace(at=0.0)))}
         row = {"scene": spec.name, "lanes": lanes, "density": density, "samplers": {}}
         for name in SAMPLERS:
-            planner = make_planner(name, config, args.batch, model=models.get(name))
-            planner.reset(0)
-            proposal = planner.anchors(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
-            scene = planner.device_scene(spec.scene)
-            if proposal.behaviour is not None:
-                xi_star = planner.planner.behaviour_anchors(scene, jnp.asarray(proposal.behaviour, jnp.float32))
-            else:
-                xi_star = jnp.asarray(proposal.xi_star, jnp.float32)
-            lam0 = None if proposal.lam0 is None else jnp.asarray(proposal.lam0, jnp.float32)
+            scene, xi_star, lam0 = proposal(name, config, args.batch, models.get(name), spec)
             result = {}
             for label, projector in projectors.items():
                 for k in ITERATIONS:

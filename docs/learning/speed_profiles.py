@@ -70,11 +70,9 @@ def main(argv=None) -> int:
     from diffproj.basis import evaluate_axes, make_basis
     from diffproj.io import atomic_write_json
     from diffproj.learn.weights import load_planner_model
-    from diffproj.planners import make_planner
-    from diffproj.planners.base import StepContext
     from diffproj.sim.config import get_preset
     from diffproj.sim.settings import BenchSettings, planner_config
-    from learned_convergence import scenes
+    from learned_convergence import proposal, scenes
 
     settings = BenchSettings(preset=get_preset("cpu"))
     models = {name: load_planner_model(name, weights.get(name)) for name in SAMPLERS if name != "grid"}
@@ -87,14 +85,7 @@ def main(argv=None) -> int:
         ego_speed = float(np.hypot(*np.asarray(spec.scene.ego)[:2]))
         row = {"scene": spec.name, "lanes": lanes, "density": density, "ego_speed": ego_speed, "samplers": {}}
         for name in SAMPLERS:
-            planner = make_planner(name, config, args.batch, model=models.get(name))
-            planner.reset(0)
-            proposal = planner.anchors(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
-            scene = planner.device_scene(spec.scene)
-            if proposal.behaviour is not None:
-                xi_star = planner.planner.behaviour_anchors(scene, jnp.asarray(proposal.behaviour, jnp.float32))
-            else:
-                xi_star = jnp.asarray(proposal.xi_star, jnp.float32)
+            _, xi_star, _ = proposal(name, config, args.batch, models.get(name), spec)
             xd, yd = evaluate_axes(xi_star, jnp.asarray(basis.Wd, jnp.float32))
             speed = np.hypot(np.asarray(xd), np.asarray(yd))[:, cols]  # (B, len(TIMES))
             row["samplers"][name] = {"mean": (speed.mean(axis=0) - ego_speed).tolist(),
