@@ -53,6 +53,18 @@ def scenes(episodes: int, every: int) -> list[tuple[int, float, object]]:
     return out
 
 
+def weights_files(ap: argparse.ArgumentParser, items: list[str], names) -> dict[str, str]:
+    """{sampler: network file} from the --weights NAME=FILE items; ``ap.error`` (exit 2, one
+    line) for an item that is not NAME=FILE with NAME one of ``names``."""
+    weights = {}
+    for item in items:
+        name, _, path = item.partition("=")
+        if name not in names or not path:
+            ap.error(f"--weights {item}: expected NAME=FILE with NAME one of {list(names)}")
+        weights[name] = path
+    return weights
+
+
 def proposal(name: str, config, batch: int, model, spec):
     """(device scene, anchors xi* (B, 2n), multipliers (B, 2n) or None), float32: the first
     planning step's samples of sampler ``name`` in ``spec``'s scene, as its planner proposes
@@ -84,12 +96,7 @@ def main(argv=None) -> int:
                          "the shipped one (repeatable)")
     ap.add_argument("--summarise", action="store_true", help="only recompute the summary and figure from OUT.json")
     args = ap.parse_args(argv)
-    weights = {}
-    for item in args.weights:
-        name, _, path = item.partition("=")
-        if name not in SAMPLERS[1:] or not path:
-            ap.error(f"--weights {item}: expected NAME=FILE with NAME one of {list(SAMPLERS[1:])}")
-        weights[name] = path
+    weights = weights_files(ap, args.weights, SAMPLERS[1:])
     out = Path(args.out)
     if args.summarise:
         stored = json.loads(out.with_suffix(".json").read_text())

@@ -54,12 +54,9 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", action="append", default=[], metavar="NAME=FILE",
                     help="the network file for learned sampler NAME instead of the shipped one (repeatable)")
     args = ap.parse_args(argv)
-    weights = {}
-    for item in args.weights:
-        name, _, path = item.partition("=")
-        if name not in SAMPLERS[1:] or not path:
-            ap.error(f"--weights {item}: expected NAME=FILE with NAME one of {list(SAMPLERS[1:])}")
-        weights[name] = path
+    from learned_convergence import weights_files
+
+    weights = weights_files(ap, args.weights, SAMPLERS[1:])
 
     from diffproj import configure_cpu
 
