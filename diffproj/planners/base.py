@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import PlannerConfig, SafetyConfig
+from ..config import PlannerConfig
 from ..planner import Planner
 from ..safety import SAFETY_KINDS, safety_behaviours, safety_rows
 from ..scene import Scene, validate_scene

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..behaviour import clip_behaviour, grid_inputs
-from ..config import PlannerConfig, ConfigMixin, SafetyConfig, unit_field
+from ..config import PlannerConfig, ConfigMixin, unit_field
 from ..planner import Planner
 from ..safety import safety_behaviours, safety_rows
 from ..scene import Scene, validate_scene
