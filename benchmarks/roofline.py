@@ -32,7 +32,6 @@ in the compute bound.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys

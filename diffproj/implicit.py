@@ -39,7 +39,6 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from .constraints import safe_inverse_norm
 from .projection import ProjectionSolver
 from .projection.polish import polish
 from .projection.problem import constraint_functions, null_space_frame

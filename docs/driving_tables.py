@@ -93,9 +93,9 @@ def main_table(lanes: int) -> None:
     rs = records(f"cpu-{lanes}-lane")
     rows = summarise(rs)
     cats = _categories(rs)
-    print(f"| planner | density | collisions [95 % CI] | off-road [95 % CI] | speed m/s [95 % CI] (n) | "
-          f"steps driving c_res > 0.01: all / outside infeasible starts / with a feasible sample (%) | "
-          f"collision causes | what preceded them | plan ms median |")
+    print("| planner | density | collisions [95 % CI] | off-road [95 % CI] | speed m/s [95 % CI] (n) | "
+          "steps driving c_res > 0.01: all / outside infeasible starts / with a feasible sample (%) | "
+          "collision causes | what preceded them | plan ms median |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name in ORDER:
         for r in sorted((r for r in rows if r["planner"] == name), key=lambda r: r["density"]):

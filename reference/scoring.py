@@ -710,8 +710,8 @@ def print_summary(summary: dict[str, Any], solver_label: str, dtype: str = "floa
             print(_row("objective gap (rel)", s["objective_gap"]))
         print(_row("reference time per QP", s["time_s"], "s"))
     r = summary["references"]
-    print(f"References (independent of the answers judged: Ipopt from starts built from the problem, the best "
-          f"accepted by the judge; obstacle-free: Clarabel SOCP)")
+    print("References (independent of the answers judged: Ipopt from starts built from the problem, the best "
+          "accepted by the judge; obstacle-free: Clarabel SOCP)")
     cov = "n/a" if r["coverage"] is None else f"{100 * r['coverage']:.1f} %"
     print(f"  obstacle samples with a reference: {r['with_reference']} of {r['obstacle_samples']} ({cov}); "
           f"obstacle-free: {r['obstacle_free_with_reference']} of {r['obstacle_free_samples']}")

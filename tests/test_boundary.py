@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 
-import jax
 import numpy as np
 import pytest
 
@@ -247,7 +246,6 @@ def test_plan_bug_exits_3_with_traceback_and_keeps_earlier_records(tmp_path, cap
     from diffproj.planner import Planner
 
     original = Planner.plan
-    calls = {"n": 0}
 
     def plan(self, scene, behaviours, *args, name="scene", **kwargs):
         if name == "t":

@@ -22,7 +22,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jax
 import pytest
 
 from diffproj import argtypes, cli

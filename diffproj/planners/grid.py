@@ -11,8 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from ..behaviour import clip_behaviour, grid_inputs
 from ..config import PlannerConfig, ConfigMixin, unit_field
 from ..scene import Scene
