@@ -97,3 +97,97 @@ def test_finds_the_better_side_where_the_own_polish_does_not():
 
     assert sum(within(own.xi[j], j) for j in range(4)) <= 1  # the own polish misses them
     assert sum(within(many.xi[j], j) for j in range(4)) >= 3
+
+
+@pytest.fixture(scope="module")
+def four_lane_weave():
+    """drive-4l-d1.5-s2000-k20 (docs/figures/random_scenes_seed2000.json): a four-lane snapshot
+    where compare's stored run has ``polish_batch`` feasible on all 4 samples but above 1.05 x
+    the independent reference on 3 (1.580-3.383 x). The reference of sample 1 weaves across
+    three lanes and passes the cars at up to 28.9 m/s; Ipopt reached it from another sample's
+    reference. Returns (cfg, scene, anchors, references, polish_batch answers)."""
+    import json
+    from pathlib import Path
+
+    from diffproj.scene_json import load_scenes
+    from reference.scoring import ReferenceStore, scene_references
+    from verify import tolerances_reference as TOL
+
+    figures = Path(__file__).resolve().parent.parent / "docs" / "figures"
+    name = "drive-4l-d1.5-s2000-k20"
+    spec = next(s for s in load_scenes(str(figures / "random_scenes_seed2000.json")).specs if s.name == name)
+    rec = next(json.loads(line) for line in (figures / "compare_random_seed2000.jsonl").read_text().splitlines()
+               if json.loads(line)["scene"] == name)
+    cfg = ProjectionConfig().updated(iterations=1000)
+    scene = spec.scene
+    xs = _anchors(scene, np.asarray([s["behaviour"] for s in rec["samples"]], np.float64))
+    store = ReferenceStore(None, seeds=(figures / "random_references_seed2000.jsonl",))
+    with jax.enable_x64(True):
+        refs = scene_references(xs, scene, cfg, obstacle_free=False, store=store,
+                                max_wall_time_s=TOL.IPOPT_MAX_WALL_TIME_S, max_iter=TOL.IPOPT_MAX_ITER)
+        assert store.reused >= 4 and all(r.solved for r in refs)  # stored, nothing solved here
+        many = polish_batch(ProjectionSolver(cfg), xs, scene)
+    return cfg, scene, xs, refs, np.asarray(many.xi)
+
+
+def _verdicts(cfg, scene, xs, refs, answers):
+    out = []
+    for j, x in enumerate(xs):
+        v = judge(answers[j], scene, cfg, xi_star=x)
+        out.append((v.feasible, v.objective / refs[j].objective))
+    return out
+
+
+@pytest.mark.slow  # four samples of a four-lane snapshot at 1000 iterations: about 2 min on one core
+def test_four_lane_weave_level_reached(four_lane_weave):
+    """The level reached (compare's stored run, reproduced): feasible by the judge on 4 of 4,
+    within 1.05 x the reference on 1 of 4 (sample 0, 1.000 x)."""
+    cfg, scene, xs, refs, answers = four_lane_weave
+    verdicts = _verdicts(cfg, scene, xs, refs, answers)
+    assert all(f for f, _ in verdicts), verdicts
+    assert sum(f and r <= 1.05 for f, r in verdicts) >= 1, verdicts
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="polish_batch ends 1.580-3.383 x the reference on samples 1-3: its SCP steps keep "
+                          "each start's side of every car, and no start of its plan grid or siblings weaves "
+                          "across the lanes as the reference does")
+def test_four_lane_weave_goal(four_lane_weave):
+    cfg, scene, xs, refs, answers = four_lane_weave
+    verdicts = _verdicts(cfg, scene, xs, refs, answers)
+    assert sum(f and r <= 1.05 for f, r in verdicts) >= 3, verdicts
+
+
+def test_polish_keeps_the_weaving_reference():
+    """The miss above is one of reaching the reference, not of the model: the stored reference
+    of drive-4l-d1.5-s2000-k20 sample 1 is feasible for diffproj's own constraints, and the
+    polish started there keeps its objective (1e-6 relative) and stays feasible (judge)."""
+    import json
+    from pathlib import Path
+
+    from diffproj.projection.polish import polish
+    from diffproj.scene_json import load_scenes
+
+    figures = Path(__file__).resolve().parent.parent / "docs" / "figures"
+    name = "drive-4l-d1.5-s2000-k20"
+    spec = next(s for s in load_scenes(str(figures / "random_scenes_seed2000.json")).specs if s.name == name)
+    rec = next(json.loads(line) for line in (figures / "compare_random_seed2000.jsonl").read_text().splitlines()
+               if json.loads(line)["scene"] == name)
+    sample = rec["samples"][1]
+    target = sample["reference_objective"]
+    ref = next(json.loads(line) for line in (figures / "random_references_seed2000.jsonl").read_text().splitlines()
+               if abs(json.loads(line).get("objective", 0.0) - target) <= 1e-9 * target)
+    cfg = ProjectionConfig().updated(iterations=1000)
+    scene = spec.scene
+    xs = _anchors(scene, np.asarray([sample["behaviour"]], np.float64))[0]
+    xr = np.asarray(ref["xi"], np.float64)
+    assert judge(xr, scene, cfg, xi_star=xs).feasible
+    with jax.enable_x64(True):
+        solver = ProjectionSolver(cfg)
+        res = solver.residuals(jnp.asarray(xr), scene.astype(jnp.float64))
+        assert float(res.total) <= 1e-6  # m: diffproj's residual at the reference (4.6e-8 measured)
+        out = polish(solver, jnp.asarray(xs), scene.astype(jnp.float64), jnp.asarray(xr[None]), elastic_penalty=1e9)
+    v = judge(np.asarray(out.xi), scene, cfg, xi_star=xs)
+    assert v.feasible
+    assert abs(v.objective - target) <= 1e-6 * target, (v.objective, target)
