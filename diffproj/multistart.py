@@ -41,6 +41,7 @@ from .scene import Scene
 LANE_WIDTH = 4.0  # m: lane spacing of highway-env and of the built-in suite
 LANE_EDGE = 1.0  # m: the lane bounds sit this far outside the outer lane centres
 GRID_ITERATIONS = 300  # ADMM iterations from each plan-grid trajectory (stage 2 of polish_batch)
+POLISH_STEPS = 16  # SCP steps of each stage 2 and 3 polish (polish_batch), the polish's own default
 ELASTIC_PENALTY = 1e9  # slack weight of the stage 2 and 3 polishes (polish_batch)
 
 
@@ -92,14 +93,15 @@ def _admm_pairs(solver: ProjectionSolver, iterations: int):
 
 
 @functools.lru_cache(maxsize=16)
-def _polish_rows(solver: ProjectionSolver, elastic_penalty: float):
-    return jax.jit(jax.vmap(lambda x, scene, s: polish(solver, x, scene, s, elastic_penalty=elastic_penalty),
+def _polish_rows(solver: ProjectionSolver, elastic_penalty: float, steps: int = POLISH_STEPS):
+    return jax.jit(jax.vmap(lambda x, scene, s: polish(solver, x, scene, s, elastic_penalty=elastic_penalty,
+                                                       steps=steps),
                             in_axes=(0, None, 0)))
 
 
 def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations: int | None = None,
                  grid: bool = True, siblings: bool = True, grid_iterations: int = GRID_ITERATIONS,
-                 elastic_penalty: float = ELASTIC_PENALTY):
+                 elastic_penalty: float = ELASTIC_PENALTY, polish_steps: int = POLISH_STEPS):
     """Project anchors xi* (B, 2n) in one scene exactly (module docstring):
 
     1. ``run_polished`` per sample (ADMM for ``iterations``, default ``config.admm.iterations``,
@@ -112,9 +114,15 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
 
     Polishes of 2 and 3 use ``elastic_penalty`` (the exact-penalty weight of the convex
     subproblems' slack; it must exceed their multipliers, which reach 1e6 in the dense suite
-    scenes, where 1e6 left violations of 1e-3 m that 1e9 removes). Returns a ``PolishResult``
+    scenes, where 1e6 left violations of 1e-3 m that 1e9 removes) and ``polish_steps`` SCP
+    steps each: on four-lane snapshots from driving 16 can stop well above a local optimum
+    that more steps reach (docs/convergence.md: 64 brought 8 of 8 samples of two such scenes
+    within 5 % of the independent reference, against 2 of 8 with 16).
+    Returns a ``PolishResult``
     with a leading batch axis (``start``: the row of the last polish it came from). Eager; each
     stage is jitted and cached."""
+    if not isinstance(polish_steps, int) or isinstance(polish_steps, bool) or polish_steps < 1:
+        raise ValueError(f"polish_batch: polish_steps must be an integer >= 1, got {polish_steps!r}")
     xi_star = as_floating(xi_star)
     if xi_star.ndim != 2:
         raise ValueError(f"polish_batch: xi_star must have shape (B, 2n), got {xi_star.shape}")
@@ -131,7 +139,7 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
         rows.append(_admm_pairs(solver, int(grid_iterations))(xi_star, scene, plans))
     if len(rows) == 1:
         return first
-    polish = _polish_rows(solver, float(elastic_penalty))
+    polish = _polish_rows(solver, float(elastic_penalty), int(polish_steps))
     out = polish(xi_star, scene, jnp.concatenate(rows, axis=1))
     if siblings:
         again = jnp.concatenate([out.xi[:, None], jnp.broadcast_to(out.xi[None], (batch,) + out.xi.shape)], axis=1)

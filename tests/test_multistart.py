@@ -104,8 +104,8 @@ def four_lane_weave():
     """drive-4l-d1.5-s2000-k20 (docs/figures/random_scenes_seed2000.json): a four-lane snapshot
     where compare's stored run has ``polish_batch`` feasible on all 4 samples but above 1.05 x
     the independent reference on 3 (1.580-3.383 x). The reference of sample 1 weaves across
-    three lanes and passes the cars at up to 28.9 m/s; Ipopt reached it from another sample's
-    reference. Returns (cfg, scene, anchors, references, polish_batch answers)."""
+    three lanes and passes the cars at up to 28.9 m/s. Returns (cfg, scene, anchors,
+    references, polish_batch answers at its defaults)."""
     import json
     from pathlib import Path
 
@@ -150,12 +150,26 @@ def test_four_lane_weave_level_reached(four_lane_weave):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="polish_batch ends 1.580-3.383 x the reference on samples 1-3: its SCP steps keep "
-                          "each start's side of every car, and no start of its plan grid or siblings weaves "
-                          "across the lanes as the reference does")
+                   reason="polish_batch ends 1.580-3.383 x the reference on samples 1-3: its polishes stop "
+                          "after 16 SCP steps, short of the optimum that 64 reach")
 def test_four_lane_weave_goal(four_lane_weave):
     cfg, scene, xs, refs, answers = four_lane_weave
     verdicts = _verdicts(cfg, scene, xs, refs, answers)
+    assert sum(f and r <= 1.05 for f, r in verdicts) >= 3, verdicts
+
+
+@pytest.mark.slow  # 64-step polishes of the same scene: about 2.5 min on one core
+def test_four_lane_weave_with_more_polish_steps(four_lane_weave):
+    """With 64 SCP steps per polish instead of 16 the same batch reaches the references: 4 of
+    4 within 1.05 x, measured (1.000 / 1.004 / 1.000 / 1.021 x); at least 3 asserted, the
+    goal above. A polish_steps that is not an integer >= 1 is refused, naming it."""
+    cfg, scene, xs, refs, _ = four_lane_weave
+    with jax.enable_x64(True):
+        many = polish_batch(ProjectionSolver(cfg), xs, scene, polish_steps=64)
+        with pytest.raises(ValueError, match="polish_steps must be an integer >= 1"):
+            polish_batch(ProjectionSolver(cfg), xs, scene, polish_steps=0)
+    verdicts = _verdicts(cfg, scene, xs, refs, np.asarray(many.xi))
+    assert all(f for f, _ in verdicts), verdicts
     assert sum(f and r <= 1.05 for f, r in verdicts) >= 3, verdicts
 
 
