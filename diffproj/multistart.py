@@ -116,8 +116,9 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     subproblems' slack; it must exceed their multipliers, which reach 1e6 in the dense suite
     scenes, where 1e6 left violations of 1e-3 m that 1e9 removes) and ``polish_steps`` SCP
     steps each: on four-lane snapshots from driving 16 can stop well above a local optimum
-    that more steps reach (docs/convergence.md: 64 brought 8 of 8 samples of two such scenes
-    within 5 % of the independent reference, against 2 of 8 with 16).
+    that more steps reach (docs/convergence.md: on the seed-2000 driving scenes 64 bring 103
+    of 108 obstacle samples within 5 % of the independent reference, 16 bring 92, at 3.4x
+    the time).
     Returns a ``PolishResult``
     with a leading batch axis (``start``: the row of the last polish it came from). Eager; each
     stage is jitted and cached."""
