@@ -93,7 +93,7 @@ def _admm_pairs(solver: ProjectionSolver, iterations: int):
 
 
 @functools.lru_cache(maxsize=16)
-def _polish_rows(solver: ProjectionSolver, elastic_penalty: float, steps: int = POLISH_STEPS):
+def _polish_rows(solver: ProjectionSolver, elastic_penalty: float, steps: int):
     return jax.jit(jax.vmap(lambda x, scene, s: polish(solver, x, scene, s, elastic_penalty=elastic_penalty,
                                                        steps=steps),
                             in_axes=(0, None, 0)))
@@ -118,10 +118,8 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     steps each: on four-lane snapshots from driving 16 can stop well above a local optimum
     that more steps reach (docs/convergence.md: on the seed-2000 driving scenes 64 bring 103
     of 108 obstacle samples within 5 % of the independent reference, 16 bring 92, at 3.4x
-    the time).
-    Returns a ``PolishResult``
-    with a leading batch axis (``start``: the row of the last polish it came from). Eager; each
-    stage is jitted and cached."""
+    the time). Returns a ``PolishResult`` with a leading batch axis (``start``: the row of
+    the last polish it came from). Eager; each stage is jitted and cached."""
     if not isinstance(polish_steps, int) or isinstance(polish_steps, bool) or polish_steps < 1:
         raise ValueError(f"polish_batch: polish_steps must be an integer >= 1, got {polish_steps!r}")
     xi_star = as_floating(xi_star)
@@ -140,7 +138,7 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
         rows.append(_admm_pairs(solver, int(grid_iterations))(xi_star, scene, plans))
     if len(rows) == 1:
         return first
-    polish = _polish_rows(solver, float(elastic_penalty), int(polish_steps))
+    polish = _polish_rows(solver, float(elastic_penalty), polish_steps)
     out = polish(xi_star, scene, jnp.concatenate(rows, axis=1))
     if siblings:
         again = jnp.concatenate([out.xi[:, None], jnp.broadcast_to(out.xi[None], (batch,) + out.xi.shape)], axis=1)

@@ -99,27 +99,34 @@ def test_finds_the_better_side_where_the_own_polish_does_not():
     assert sum(within(many.xi[j], j) for j in range(4)) >= 3
 
 
-@pytest.fixture(scope="module")
-def four_lane_weave():
-    """drive-4l-d1.5-s2000-k20 (docs/figures/random_scenes_seed2000.json): a four-lane snapshot
-    where compare's stored run has ``polish_batch`` feasible on all 4 samples but above 1.05 x
-    the independent reference on 3 (1.580-3.383 x). The reference of sample 1 weaves across
-    three lanes and passes the cars at up to 28.9 m/s. Returns (cfg, scene, anchors,
-    references, polish_batch answers at its defaults)."""
+WEAVE_SCENE = "drive-4l-d1.5-s2000-k20"  # docs/figures/random_scenes_seed2000.json
+
+
+def _weave_scene():
+    """(scene, compare's stored record of it, the figures folder) for WEAVE_SCENE."""
     import json
     from pathlib import Path
 
     from diffproj.scene_json import load_scenes
+
+    figures = Path(__file__).resolve().parent.parent / "docs" / "figures"
+    spec = next(s for s in load_scenes(str(figures / "random_scenes_seed2000.json")).specs if s.name == WEAVE_SCENE)
+    records = (json.loads(line) for line in (figures / "compare_random_seed2000.jsonl").read_text().splitlines())
+    return spec.scene, next(r for r in records if r["scene"] == WEAVE_SCENE), figures
+
+
+@pytest.fixture(scope="module")
+def four_lane_weave():
+    """WEAVE_SCENE: a four-lane snapshot
+    where compare's stored run has ``polish_batch`` feasible on all 4 samples but above 1.05 x
+    the independent reference on 3 (1.580-3.383 x). The reference of sample 1 weaves across
+    three lanes and passes the cars at up to 28.9 m/s. Returns (cfg, scene, anchors,
+    references, polish_batch answers at its defaults)."""
     from reference.scoring import ReferenceStore, scene_references
     from verify import tolerances_reference as TOL
 
-    figures = Path(__file__).resolve().parent.parent / "docs" / "figures"
-    name = "drive-4l-d1.5-s2000-k20"
-    spec = next(s for s in load_scenes(str(figures / "random_scenes_seed2000.json")).specs if s.name == name)
-    rec = next(json.loads(line) for line in (figures / "compare_random_seed2000.jsonl").read_text().splitlines()
-               if json.loads(line)["scene"] == name)
+    scene, rec, figures = _weave_scene()
     cfg = ProjectionConfig().updated(iterations=1000)
-    scene = spec.scene
     xs = _anchors(scene, np.asarray([s["behaviour"] for s in rec["samples"]], np.float64))
     store = ReferenceStore(None, seeds=(figures / "random_references_seed2000.jsonl",))
     with jax.enable_x64(True):
@@ -164,10 +171,11 @@ def test_four_lane_weave_with_more_polish_steps(four_lane_weave):
     4 within 1.05 x, measured (1.000 / 1.004 / 1.000 / 1.021 x); at least 3 asserted, the
     goal above. A polish_steps that is not an integer >= 1 is refused, naming it."""
     cfg, scene, xs, refs, _ = four_lane_weave
+    solver = ProjectionSolver(cfg)
     with jax.enable_x64(True):
-        many = polish_batch(ProjectionSolver(cfg), xs, scene, polish_steps=64)
+        many = polish_batch(solver, xs, scene, polish_steps=64)
         with pytest.raises(ValueError, match="polish_steps must be an integer >= 1"):
-            polish_batch(ProjectionSolver(cfg), xs, scene, polish_steps=0)
+            polish_batch(solver, xs, scene, polish_steps=0)
     verdicts = _verdicts(cfg, scene, xs, refs, np.asarray(many.xi))
     assert all(f for f, _ in verdicts), verdicts
     assert sum(f and r <= 1.05 for f, r in verdicts) >= 3, verdicts
@@ -175,25 +183,18 @@ def test_four_lane_weave_with_more_polish_steps(four_lane_weave):
 
 def test_polish_keeps_the_weaving_reference():
     """The miss above is one of reaching the reference, not of the model: the stored reference
-    of drive-4l-d1.5-s2000-k20 sample 1 is feasible for diffproj's own constraints, and the
+    of WEAVE_SCENE sample 1 is feasible for diffproj's own constraints, and the
     polish started there keeps its objective (1e-6 relative) and stays feasible (judge)."""
     import json
-    from pathlib import Path
 
     from diffproj.projection.polish import polish
-    from diffproj.scene_json import load_scenes
 
-    figures = Path(__file__).resolve().parent.parent / "docs" / "figures"
-    name = "drive-4l-d1.5-s2000-k20"
-    spec = next(s for s in load_scenes(str(figures / "random_scenes_seed2000.json")).specs if s.name == name)
-    rec = next(json.loads(line) for line in (figures / "compare_random_seed2000.jsonl").read_text().splitlines()
-               if json.loads(line)["scene"] == name)
+    scene, rec, figures = _weave_scene()
     sample = rec["samples"][1]
     target = sample["reference_objective"]
-    ref = next(json.loads(line) for line in (figures / "random_references_seed2000.jsonl").read_text().splitlines()
-               if abs(json.loads(line).get("objective", 0.0) - target) <= 1e-9 * target)
+    stored = (json.loads(line) for line in (figures / "random_references_seed2000.jsonl").read_text().splitlines())
+    ref = next(r for r in stored if abs(r.get("objective", 0.0) - target) <= 1e-9 * target)
     cfg = ProjectionConfig().updated(iterations=1000)
-    scene = spec.scene
     xs = _anchors(scene, np.asarray([sample["behaviour"]], np.float64))[0]
     xr = np.asarray(ref["xi"], np.float64)
     assert judge(xr, scene, cfg, xi_star=xs).feasible
