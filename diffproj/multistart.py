@@ -42,6 +42,7 @@ LANE_WIDTH = 4.0  # m: lane spacing of highway-env and of the built-in suite
 LANE_EDGE = 1.0  # m: the lane bounds sit this far outside the outer lane centres
 GRID_ITERATIONS = 300  # ADMM iterations from each plan-grid trajectory (stage 2 of polish_batch)
 POLISH_STEPS = 16  # SCP steps of each stage 2 and 3 polish (polish_batch), the polish's own default
+POLISH_QP_ITERATIONS = 40  # interior-point steps of each SCP step's QP there, the polish's own default
 ELASTIC_PENALTY = 1e9  # slack weight of the stage 2 and 3 polishes (polish_batch)
 
 
@@ -93,15 +94,16 @@ def _admm_pairs(solver: ProjectionSolver, iterations: int):
 
 
 @functools.lru_cache(maxsize=16)
-def _polish_rows(solver: ProjectionSolver, elastic_penalty: float, steps: int):
+def _polish_rows(solver: ProjectionSolver, elastic_penalty: float, steps: int, qp_iterations: int):
     return jax.jit(jax.vmap(lambda x, scene, s: polish(solver, x, scene, s, elastic_penalty=elastic_penalty,
-                                                       steps=steps),
+                                                       steps=steps, qp_iterations=qp_iterations),
                             in_axes=(0, None, 0)))
 
 
 def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations: int | None = None,
                  grid: bool = True, siblings: bool = True, grid_iterations: int = GRID_ITERATIONS,
-                 elastic_penalty: float = ELASTIC_PENALTY, polish_steps: int = POLISH_STEPS):
+                 elastic_penalty: float = ELASTIC_PENALTY, polish_steps: int = POLISH_STEPS,
+                 qp_iterations: int = POLISH_QP_ITERATIONS):
     """Project anchors xi* (B, 2n) in one scene exactly (module docstring):
 
     1. ``run_polished`` per sample (ADMM for ``iterations``, default ``config.admm.iterations``,
@@ -115,13 +117,15 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     Polishes of 2 and 3 use ``elastic_penalty`` (the exact-penalty weight of the convex
     subproblems' slack; it must exceed their multipliers, which reach 1e6 in the dense suite
     scenes, where 1e6 left violations of 1e-3 m that 1e9 removes) and ``polish_steps`` SCP
-    steps each: on four-lane snapshots from driving 16 can stop well above a local optimum
-    that more steps reach (docs/convergence.md: on the seed-2000 driving scenes 64 bring 103
-    of 108 obstacle samples within 5 % of the independent reference, 16 bring 92, at 3.4x
-    the time). Returns a ``PolishResult`` with a leading batch axis (``start``: the row of
+    steps of ``qp_iterations`` interior-point steps each: on four-lane snapshots from driving
+    16 SCP steps can stop well above a local optimum that more steps reach (docs/convergence.md:
+    on the seed-2000 driving scenes 64 x 40 bring 103 of 108 obstacle samples within 5 % of the
+    independent reference, 16 x 40 bring 92, at 3.4x the time; 32 x 20 bring 99 there but 99
+    of the seed-1000 set's 104 against 103, at 2.0x the time). Returns a ``PolishResult`` with a leading batch axis (``start``: the row of
     the last polish it came from). Eager; each stage is jitted and cached."""
-    if not isinstance(polish_steps, int) or isinstance(polish_steps, bool) or polish_steps < 1:
-        raise ValueError(f"polish_batch: polish_steps must be an integer >= 1, got {polish_steps!r}")
+    for key, value in (("polish_steps", polish_steps), ("qp_iterations", qp_iterations)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"polish_batch: {key} must be an integer >= 1, got {value!r}")
     xi_star = as_floating(xi_star)
     if xi_star.ndim != 2:
         raise ValueError(f"polish_batch: xi_star must have shape (B, 2n), got {xi_star.shape}")
@@ -138,7 +142,7 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
         rows.append(_admm_pairs(solver, int(grid_iterations))(xi_star, scene, plans))
     if len(rows) == 1:
         return first
-    polish = _polish_rows(solver, float(elastic_penalty), polish_steps)
+    polish = _polish_rows(solver, float(elastic_penalty), polish_steps, qp_iterations)
     out = polish(xi_star, scene, jnp.concatenate(rows, axis=1))
     if siblings:
         again = jnp.concatenate([out.xi[:, None], jnp.broadcast_to(out.xi[None], (batch,) + out.xi.shape)], axis=1)

@@ -169,16 +169,25 @@ def test_four_lane_weave_goal(four_lane_weave):
 def test_four_lane_weave_with_more_polish_steps(four_lane_weave):
     """With 64 SCP steps per polish instead of 16 the same batch reaches the references: 4 of
     4 within 1.05 x, measured (1.000 / 1.004 / 1.000 / 1.021 x); at least 3 asserted, the
-    goal above. A polish_steps that is not an integer >= 1 is refused, naming it."""
+    goal above."""
     cfg, scene, xs, refs, _ = four_lane_weave
     solver = ProjectionSolver(cfg)
     with jax.enable_x64(True):
         many = polish_batch(solver, xs, scene, polish_steps=64)
-        with pytest.raises(ValueError, match="polish_steps must be an integer >= 1"):
-            polish_batch(solver, xs, scene, polish_steps=0)
     verdicts = _verdicts(cfg, scene, xs, refs, np.asarray(many.xi))
     assert all(f for f, _ in verdicts), verdicts
     assert sum(f and r <= 1.05 for f, r in verdicts) >= 3, verdicts
+
+
+@pytest.mark.parametrize("key", ["polish_steps", "qp_iterations"])
+@pytest.mark.parametrize("value", [0, -4, 2.5, True, "8", None])
+def test_polish_step_counts_are_checked(key, value):
+    """A step count that is not an integer >= 1 is refused before any work, naming it."""
+    scene = make_scene(lanes=(-1.0, 5.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(20.0, 0.0, 6.0, 0.0)])
+    solver = ProjectionSolver(ProjectionConfig().updated(iterations=10))
+    xs = np.zeros((1, 22))  # one anchor of the default basis (2 x 11 coefficients)
+    with pytest.raises(ValueError, match=f"polish_batch: {key} must be an integer >= 1, got"):
+        polish_batch(solver, xs, scene, **{key: value})
 
 
 def test_polish_keeps_the_weaving_reference():
