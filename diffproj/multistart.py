@@ -121,7 +121,7 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     16 SCP steps can stop well above a local optimum that more steps reach (docs/convergence.md:
     on the seed-2000 driving scenes 64 x 40 bring 103 of 108 obstacle samples within 5 % of the
     independent reference, 16 x 40 bring 92, at 3.4x the time; 32 x 20 bring 99 there but 99
-    of the seed-1000 set's 104 against 103, at 2.0x the time). Returns a ``PolishResult`` with a leading batch axis (``start``: the row of
+    of the seed-1000 set's 104 against 103, at the same cost). Returns a ``PolishResult`` with a leading batch axis (``start``: the row of
     the last polish it came from). Eager; each stage is jitted and cached."""
     for key, value in (("polish_steps", polish_steps), ("qp_iterations", qp_iterations)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
