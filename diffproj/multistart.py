@@ -34,8 +34,9 @@ import numpy as np
 
 from .behaviour import constant_behaviour
 from .projection import ProjectionSolver
-from .projection.polish import polish, run_polished
+from .projection.polish import best_start, polish, polish_tier, run_polished
 from .projection.problem import as_floating
+from .tolerances import tolerances_for
 from .scene import Scene
 
 LANE_WIDTH = 4.0  # m: lane spacing of highway-env and of the built-in suite
@@ -100,10 +101,24 @@ def _polish_rows(solver: ProjectionSolver, elastic_penalty: float, steps: int, q
                             in_axes=(0, None, 0)))
 
 
+@functools.lru_cache(maxsize=16)
+def _polish_each(solver: ProjectionSolver, elastic_penalty: float, steps: int, qp_iterations: int):
+    """Like ``_polish_rows`` but every row's own result: starts (B, m, 2n) -> fields (B, m, ...)."""
+    one = lambda x, scene, c: polish(solver, x, scene, c, elastic_penalty=elastic_penalty,  # noqa: E731
+                                     steps=steps, qp_iterations=qp_iterations)
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, None, 0)))
+
+
+def _take(results, index):
+    """Row index (B,) of every sample from results with fields (B, m, ...)."""
+    rows = jnp.arange(index.shape[0])
+    return jax.tree_util.tree_map(lambda a: a[rows, index], results)
+
+
 def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations: int | None = None,
                  grid: bool = True, siblings: bool = True, grid_iterations: int = GRID_ITERATIONS,
                  elastic_penalty: float = ELASTIC_PENALTY, polish_steps: int = POLISH_STEPS,
-                 qp_iterations: int = POLISH_QP_ITERATIONS):
+                 qp_iterations: int = POLISH_QP_ITERATIONS, extend_rows: int = 0, extend_steps: int = 48):
     """Project anchors xi* (B, 2n) in one scene exactly (module docstring):
 
     1. ``run_polished`` per sample (ADMM for ``iterations``, default ``config.admm.iterations``,
@@ -114,6 +129,12 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     3. with siblings, each sample polished once more from every sample's answer of 2 (an
        answer found for one anchor is a start for all).
 
+    With ``extend_rows`` k > 0, stage 2 also keeps each row's own answer, and each sample's k
+    answers of the lowest objective within the tolerance (``polish_tier`` <= 1) are polished on
+    for ``extend_steps`` more SCP steps, the better of that and the stage's answer kept
+    (``best_start``): an answer still moving towards a better optimum after ``polish_steps``
+    can rank below a converged worse one (docs/convergence.md). Default 0: off.
+
     Polishes of 2 and 3 use ``elastic_penalty`` (the exact-penalty weight of the convex
     subproblems' slack; it must exceed their multipliers, which reach 1e6 in the dense suite
     scenes, where 1e6 left violations of 1e-3 m that 1e9 removes) and ``polish_steps`` SCP
@@ -123,9 +144,10 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     independent reference, 16 x 40 bring 92, at 3.4x the time; 32 x 20 bring 99 there but 99
     of the seed-1000 set's 104 against 103, at the same cost). Returns a ``PolishResult`` with a leading batch axis (``start``: the row of
     the last polish it came from). Eager; each stage is jitted and cached."""
-    for key, value in (("polish_steps", polish_steps), ("qp_iterations", qp_iterations)):
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"polish_batch: {key} must be an integer >= 1, got {value!r}")
+    for key, value, least in (("polish_steps", polish_steps, 1), ("qp_iterations", qp_iterations, 1),
+                              ("extend_rows", extend_rows, 0), ("extend_steps", extend_steps, 1)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < least:
+            raise ValueError(f"polish_batch: {key} must be an integer >= {least}, got {value!r}")
     xi_star = as_floating(xi_star)
     if xi_star.ndim != 2:
         raise ValueError(f"polish_batch: xi_star must have shape (B, 2n), got {xi_star.shape}")
@@ -143,7 +165,19 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     if len(rows) == 1:
         return first
     polish = _polish_rows(solver, float(elastic_penalty), polish_steps, qp_iterations)
-    out = polish(xi_star, scene, jnp.concatenate(rows, axis=1))
+    starts = jnp.concatenate(rows, axis=1)
+    if extend_rows:
+        tol = tolerances_for(dtype).projection_residual
+        each = _polish_each(solver, float(elastic_penalty), polish_steps, qp_iterations)(xi_star, scene, starts)
+        out = _take(each, jax.vmap(lambda r: best_start(r, tol))(each))
+        score = jnp.where(polish_tier(each.residual.total, tol) <= 1, each.objective, jnp.inf)
+        pick = jnp.argsort(score, axis=1)[:, :extend_rows]
+        longer = jnp.take_along_axis(each.xi, pick[:, :, None], axis=1)
+        ext = _polish_rows(solver, float(elastic_penalty), extend_steps, qp_iterations)(xi_star, scene, longer)
+        both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, jnp.asarray(b, a.dtype)], axis=1), out, ext)
+        out = _take(both, jax.vmap(lambda r: best_start(r, tol))(both))
+    else:
+        out = polish(xi_star, scene, starts)
     if siblings:
         again = jnp.concatenate([out.xi[:, None], jnp.broadcast_to(out.xi[None], (batch,) + out.xi.shape)], axis=1)
         out = polish(xi_star, scene, again)

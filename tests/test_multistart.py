@@ -179,14 +179,26 @@ def test_four_lane_weave_with_more_polish_steps(four_lane_weave):
     assert sum(f and r <= 1.05 for f, r in verdicts) >= 3, verdicts
 
 
-@pytest.mark.parametrize("key", ["polish_steps", "qp_iterations"])
-@pytest.mark.parametrize("value", [0, -4, 2.5, True, "8", None])
-def test_polish_step_counts_are_checked(key, value):
-    """A step count that is not an integer >= 1 is refused before any work, naming it."""
+@pytest.mark.parametrize("key, least", [("polish_steps", 1), ("qp_iterations", 1), ("extend_rows", 0),
+                                        ("extend_steps", 1)])
+@pytest.mark.parametrize("below", [1, 4])
+def test_polish_counts_below_their_least_are_refused(key, least, below):
+    """A count below its least value is refused before any work, naming it."""
+    _refused(key, least - below, least)
+
+
+@pytest.mark.parametrize("key, least", [("polish_steps", 1), ("qp_iterations", 1), ("extend_rows", 0),
+                                        ("extend_steps", 1)])
+@pytest.mark.parametrize("value", [2.5, True, "8", None])
+def test_polish_counts_must_be_integers(key, least, value):
+    _refused(key, value, least)
+
+
+def _refused(key, value, least):
     scene = make_scene(lanes=(-1.0, 5.0), ego=(12.0, 0.0, 0.0, 0.0), obstacles=[(20.0, 0.0, 6.0, 0.0)])
     solver = ProjectionSolver(ProjectionConfig().updated(iterations=10))
     xs = np.zeros((1, 22))  # one anchor of the default basis (2 x 11 coefficients)
-    with pytest.raises(ValueError, match=f"polish_batch: {key} must be an integer >= 1, got"):
+    with pytest.raises(ValueError, match=f"polish_batch: {key} must be an integer >= {least}, got"):
         polish_batch(solver, xs, scene, **{key: value})
 
 
