@@ -36,8 +36,8 @@ from .behaviour import constant_behaviour
 from .projection import ProjectionSolver
 from .projection.polish import best_start, polish, polish_tier, run_polished
 from .projection.problem import as_floating
-from .tolerances import tolerances_for
 from .scene import Scene
+from .tolerances import tolerances_for
 
 LANE_WIDTH = 4.0  # m: lane spacing of highway-env and of the built-in suite
 LANE_EDGE = 1.0  # m: the lane bounds sit this far outside the outer lane centres
@@ -109,10 +109,12 @@ def _polish_each(solver: ProjectionSolver, elastic_penalty: float, steps: int, q
     return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, None, 0)))
 
 
-def _take(results, index):
-    """Row index (B,) of every sample from results with fields (B, m, ...)."""
+def _best_rows(results, tol: float):
+    """Each sample's best row (``best_start``) of results with fields (B, m, ...), ``start`` set
+    to that row: what ``_polish_rows`` returns, from results that keep every row."""
+    index = jax.vmap(lambda r: best_start(r, tol))(results)
     rows = jnp.arange(index.shape[0])
-    return jax.tree_util.tree_map(lambda a: a[rows, index], results)
+    return jax.tree_util.tree_map(lambda a: a[rows, index], results)._replace(start=index)
 
 
 def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations: int | None = None,
@@ -142,8 +144,9 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     16 SCP steps can stop well above a local optimum that more steps reach (docs/convergence.md:
     on the seed-2000 driving scenes 64 x 40 bring 103 of 108 obstacle samples within 5 % of the
     independent reference, 16 x 40 bring 92, at 3.4x the time; 32 x 20 bring 99 there but 99
-    of the seed-1000 set's 104 against 103, at the same cost). Returns a ``PolishResult`` with a leading batch axis (``start``: the row of
-    the last polish it came from). Eager; each stage is jitted and cached."""
+    of the seed-1000 set's 104 against 103, at the same cost). Returns a ``PolishResult`` with
+    a leading batch axis (``start``: the row of the last polish it came from). Eager; each
+    stage is jitted and cached."""
     for key, value, least in (("polish_steps", polish_steps, 1), ("qp_iterations", qp_iterations, 1),
                               ("extend_rows", extend_rows, 0), ("extend_steps", extend_steps, 1)):
         if not isinstance(value, int) or isinstance(value, bool) or value < least:
@@ -169,13 +172,16 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     if extend_rows:
         tol = tolerances_for(dtype).projection_residual
         each = _polish_each(solver, float(elastic_penalty), polish_steps, qp_iterations)(xi_star, scene, starts)
-        out = _take(each, jax.vmap(lambda r: best_start(r, tol))(each))
+        out = _best_rows(each, tol)
         score = jnp.where(polish_tier(each.residual.total, tol) <= 1, each.objective, jnp.inf)
-        pick = jnp.argsort(score, axis=1)[:, :extend_rows]
+        pick = jnp.argsort(score, axis=1)[:, :extend_rows]  # (B, k) rows of starts
         longer = jnp.take_along_axis(each.xi, pick[:, :, None], axis=1)
         ext = _polish_rows(solver, float(elastic_penalty), extend_steps, qp_iterations)(xi_star, scene, longer)
+        ext = ext._replace(start=jnp.take_along_axis(pick, ext.start[:, None], axis=1)[:, 0])
         both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, jnp.asarray(b, a.dtype)], axis=1), out, ext)
-        out = _take(both, jax.vmap(lambda r: best_start(r, tol))(both))
+        start = jnp.stack([out.start, ext.start], axis=1)
+        out = _best_rows(both, tol)
+        out = out._replace(start=jnp.take_along_axis(start, out.start[:, None], axis=1)[:, 0])
     else:
         out = polish(xi_star, scene, starts)
     if siblings:

@@ -179,16 +179,17 @@ def test_four_lane_weave_with_more_polish_steps(four_lane_weave):
     assert sum(f and r <= 1.05 for f, r in verdicts) >= 3, verdicts
 
 
-@pytest.mark.parametrize("key, least", [("polish_steps", 1), ("qp_iterations", 1), ("extend_rows", 0),
-                                        ("extend_steps", 1)])
+COUNTS = [("polish_steps", 1), ("qp_iterations", 1), ("extend_rows", 0), ("extend_steps", 1)]  # (key, least value)
+
+
+@pytest.mark.parametrize("key, least", COUNTS)
 @pytest.mark.parametrize("below", [1, 4])
 def test_polish_counts_below_their_least_are_refused(key, least, below):
     """A count below its least value is refused before any work, naming it."""
     _refused(key, least - below, least)
 
 
-@pytest.mark.parametrize("key, least", [("polish_steps", 1), ("qp_iterations", 1), ("extend_rows", 0),
-                                        ("extend_steps", 1)])
+@pytest.mark.parametrize("key, least", COUNTS)
 @pytest.mark.parametrize("value", [2.5, True, "8", None])
 def test_polish_counts_must_be_integers(key, least, value):
     _refused(key, value, least)
