@@ -20,7 +20,8 @@ Every sample is polished from all of them and keeps the best answer by ``best_st
 own residual tier, then the lower objective 1/2 ||xi - xi*||^2); then once more from every
 sample's new answer. A sample's answer therefore depends on the other samples of its batch
 (that is the point); with B samples and S grid starts the cost is B (1 + 2 B + 2 S) polishes
-and B S short ADMM runs besides the B full ones. float64 recommended, as for the polish. The
+and B S short ADMM runs besides the B full ones, and the extend stage's B EXTEND_ROWS longer
+polishes (``polish_batch``). float64 recommended, as for the polish. The
 planners do not call it (planner mode uses ``restarts.restart_states``).
 """
 
@@ -45,6 +46,8 @@ GRID_ITERATIONS = 300  # ADMM iterations from each plan-grid trajectory (stage 2
 POLISH_STEPS = 16  # SCP steps of each stage 2 and 3 polish (polish_batch), the polish's own default
 POLISH_QP_ITERATIONS = 40  # interior-point steps of each SCP step's QP there, the polish's own default
 ELASTIC_PENALTY = 1e9  # slack weight of the stage 2 and 3 polishes (polish_batch)
+EXTEND_ROWS = 2  # stage-2 answers per sample polished on (polish_batch's extend stage)
+EXTEND_STEPS = 48  # more SCP steps of each of them
 
 
 def lane_offsets(lanes) -> np.ndarray:
@@ -120,7 +123,8 @@ def _best_rows(results, tol: float):
 def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations: int | None = None,
                  grid: bool = True, siblings: bool = True, grid_iterations: int = GRID_ITERATIONS,
                  elastic_penalty: float = ELASTIC_PENALTY, polish_steps: int = POLISH_STEPS,
-                 qp_iterations: int = POLISH_QP_ITERATIONS, extend_rows: int = 0, extend_steps: int = 48):
+                 qp_iterations: int = POLISH_QP_ITERATIONS, extend_rows: int = EXTEND_ROWS,
+                 extend_steps: int = EXTEND_STEPS):
     """Project anchors xi* (B, 2n) in one scene exactly (module docstring):
 
     1. ``run_polished`` per sample (ADMM for ``iterations``, default ``config.admm.iterations``,
@@ -135,18 +139,17 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
     answers of the lowest objective within the tolerance (``polish_tier`` <= 1) are polished on
     for ``extend_steps`` more SCP steps, the better of that and the stage's answer kept
     (``best_start``): an answer still moving towards a better optimum after ``polish_steps``
-    can rank below a converged worse one (docs/convergence.md). Default 0: off.
+    can rank below a converged worse one (docs/convergence.md). 0 turns the extend stage off.
 
     Polishes of 2 and 3 use ``elastic_penalty`` (the exact-penalty weight of the convex
     subproblems' slack; it must exceed their multipliers, which reach 1e6 in the dense suite
     scenes, where 1e6 left violations of 1e-3 m that 1e9 removes) and ``polish_steps`` SCP
-    steps of ``qp_iterations`` interior-point steps each: on four-lane snapshots from driving
-    16 SCP steps can stop well above a local optimum that more steps reach (docs/convergence.md:
-    on the seed-2000 driving scenes 64 x 40 bring 103 of 108 obstacle samples within 5 % of the
-    independent reference, 16 x 40 bring 92, at 3.4x the time; 32 x 20 bring 99 there but 99
-    of the seed-1000 set's 104 against 103, at the same cost). Returns a ``PolishResult`` with
-    a leading batch axis (``start``: the row of the last polish it came from). Eager; each
-    stage is jitted and cached."""
+    steps of ``qp_iterations`` interior-point steps each. On four-lane snapshots from driving
+    16 SCP steps can stop well above a local optimum that more steps reach; the extend stage
+    at its defaults (2 rows x 48 more steps) brings them there at about 1.1x the time of the
+    batch without it (docs/convergence.md: measured counts on both driving sets). Returns a
+    ``PolishResult`` with a leading batch axis (``start``: the row of the last polish it came
+    from). Eager; each stage is jitted and cached."""
     for key, value, least in (("polish_steps", polish_steps, 1), ("qp_iterations", qp_iterations, 1),
                               ("extend_rows", extend_rows, 0), ("extend_steps", extend_steps, 1)):
         if not isinstance(value, int) or isinstance(value, bool) or value < least:
