@@ -234,10 +234,11 @@ def scene_references(xi_stars, scene, config, *, obstacle_free: bool, store: Ref
 PRODUCTION_TABLES = {"production": "paper", "production_cpu": "cpu"}
 
 
-def production_config(config, preset: str = "paper"):
-    """The planners' projection: ``config``'s problem (ellipse, limits) at the iterations of
-    ``preset``'s planning step (TOL.PRODUCTION_PRESETS) in planner mode (no per-iteration history)."""
-    iterations = TOL.PRODUCTION_PRESETS[preset][1]
+def production_config(config, preset: str = "paper", *, iterations: int | None = None):
+    """The planners' projection: ``config``'s problem (ellipse, limits) and penalties at the
+    iterations of ``preset``'s planning step (TOL.PRODUCTION_PRESETS; ``iterations`` overrides
+    them, for probes) in planner mode (no per-iteration history)."""
+    iterations = TOL.PRODUCTION_PRESETS[preset][1] if iterations is None else int(iterations)
     return config.replace(admm=config.admm.replace(iterations=iterations),
                           execution=config.execution.replace(history=False))
 
@@ -287,10 +288,12 @@ class ProductionRun(NamedTuple):
 _PRODUCTION_FNS: dict = {}
 
 
-def production_projection(scene, behaviours: np.ndarray, config, preset: str = "paper") -> ProductionRun:
+def production_projection(scene, behaviours: np.ndarray, config, preset: str = "paper", *,
+                          iterations: int | None = None) -> ProductionRun:
     """The judged ``behaviours`` (S, 2m) projected by ``Planner.project`` in float32 (x64 off,
     as when driving), in the batch of a grid planning step (``production_batch``) at
-    ``preset``'s batch and iterations (TOL.PRODUCTION_PRESETS): a ``ProductionRun``."""
+    ``preset``'s batch and iterations (TOL.PRODUCTION_PRESETS; ``iterations`` overrides them):
+    a ``ProductionRun``."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -299,7 +302,7 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
     from diffproj.planner import Planner
     from diffproj.safety import safety_rows
 
-    pconf = production_config(config, preset)
+    pconf = production_config(config, preset, iterations=iterations)
     batch, safety, clipped = production_batch(scene, behaviours, pconf, size=TOL.PRODUCTION_PRESETS[preset][0])
     with jax.enable_x64(False):
         fn = _PRODUCTION_FNS.get(pconf)

@@ -337,6 +337,19 @@ def test_the_production_presets_are_the_planning_steps():
     assert set(TOL.PRODUCTION_FEASIBLE) == set(PRESETS)
 
 
+def test_a_probe_can_change_the_production_iterations_and_nothing_else():
+    """``iterations=`` (benchmarks/production_penalty.py) replaces the preset's count only:
+    the penalties and the problem stay the caller's, planner mode stays on."""
+    from reference.scoring import production_config
+
+    cfg = CFG.updated(rho_obstacle=300.0)
+    for preset, (_, iterations) in TOL.PRODUCTION_PRESETS.items():
+        assert production_config(cfg, preset).admm.iterations == iterations
+        probe = production_config(cfg, preset, iterations=7)
+        assert probe.admm.iterations == 7 and probe.admm.rho_obstacle == 300.0
+        assert probe.execution.history is False and probe.problem == cfg.problem
+
+
 def test_the_production_batch_is_a_grid_planning_steps_batch():
     """The production table's batch is what a grid planning step projects: the judged inputs
     first, clipped to their ranges as every sampler clips its inputs (speeds to [0, v_max],
