@@ -47,7 +47,7 @@ def _problems():
     import numpy as np
 
     from diffproj.scene_json import load_scenes
-    from reference.scoring import _behaviours_for
+    from reference.scoring import _behaviours_for, stored_inputs
     from reference.suite import builtin_suite
 
     out = {}
@@ -56,15 +56,7 @@ def _problems():
             specs, run = {s.name: s for s in builtin_suite(samples_per_scene=4)}, "compare_full.jsonl"
         else:
             specs, run = {s.name: s for s in load_scenes(str(FIGURES / files[0])).specs}, files[1]
-        rows = []
-        for line in (FIGURES / run).read_text().splitlines():
-            rec = json.loads(line)
-            if not rec.get("samples") or rec["obstacle_free"]:
-                continue
-            keep = [s for s in rec["samples"] if s.get("reference_objective") is not None]
-            if keep:
-                rows.append((specs[rec["scene"]].scene, np.asarray([s["behaviour"] for s in keep], np.float64)))
-        out[name] = rows
+        out[name] = [(scene, inputs[ref]) for scene, inputs, ref in stored_inputs(FIGURES / run, specs) if ref.any()]
     for name, file in DRAWN.items():
         out[name] = [(s.scene, _behaviours_for(s, 4, 0)) for s in load_scenes(str(FIGURES / file)).specs
                      if int(np.sum(np.asarray(s.scene.mask))) > 0]
@@ -76,7 +68,7 @@ def _score(problems, changes: dict, preset: str) -> dict:
 
     from diffproj.config import ProjectionConfig
     from reference.scoring import production_projection
-    from verify.judge import judge
+    from verify.judge import judge_batch
 
     changes = dict(changes)
     iterations = changes.pop("iterations", None)
@@ -87,8 +79,7 @@ def _score(problems, changes: dict, preset: str) -> dict:
         worst: dict[str, int] = {}
         for scene, inputs in rows:
             run = production_projection(scene, inputs, cfg, preset, iterations=iterations)
-            for j in range(inputs.shape[0]):
-                v = judge(run.xi[j], scene, cfg, dtype="float32", xi_star=np.asarray(run.xi_star[j], np.float64))
+            for v in judge_batch(run.xi, scene, cfg, dtype="float32", xi_star=np.asarray(run.xi_star, np.float64)):
                 total += 1
                 feasible += bool(v.feasible)
                 if not v.feasible:

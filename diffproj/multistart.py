@@ -112,12 +112,14 @@ def _polish_each(solver: ProjectionSolver, elastic_penalty: float, steps: int, q
     return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, None, 0)))
 
 
-def _best_rows(results, tol: float):
+def _best_rows(results, tol: float, *, relabel: bool = True):
     """Each sample's best row (``best_start``) of results with fields (B, m, ...), ``start`` set
-    to that row: what ``_polish_rows`` returns, from results that keep every row."""
+    to that row (what ``_polish_rows`` returns, from results that keep every row), or with
+    ``relabel=False`` left as the row's own."""
     index = jax.vmap(lambda r: best_start(r, tol))(results)
     rows = jnp.arange(index.shape[0])
-    return jax.tree_util.tree_map(lambda a: a[rows, index], results)._replace(start=index)
+    best = jax.tree_util.tree_map(lambda a: a[rows, index], results)
+    return best._replace(start=index) if relabel else best
 
 
 def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations: int | None = None,
@@ -182,9 +184,7 @@ def polish_batch(solver: ProjectionSolver, xi_star, scene: Scene, *, iterations:
         ext = _polish_rows(solver, float(elastic_penalty), extend_steps, qp_iterations)(xi_star, scene, longer)
         ext = ext._replace(start=jnp.take_along_axis(pick, ext.start[:, None], axis=1)[:, 0])
         both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, jnp.asarray(b, a.dtype)], axis=1), out, ext)
-        start = jnp.stack([out.start, ext.start], axis=1)
-        out = _best_rows(both, tol)
-        out = out._replace(start=jnp.take_along_axis(start, out.start[:, None], axis=1)[:, 0])
+        out = _best_rows(both, tol, relabel=False)  # each keeps the row of starts it came from
     else:
         out = polish(xi_star, scene, starts)
     if siblings:

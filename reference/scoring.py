@@ -285,6 +285,21 @@ class ProductionRun(NamedTuple):
     safety_rows: tuple  # the rows of the safety candidates in the batch (empty without them)
 
 
+def stored_inputs(run: Path | str, scenes: dict) -> list[tuple[Any, np.ndarray, np.ndarray]]:
+    """(scene, inputs (S, 2m), has_reference (S,) bool) of every scene with obstacles in a
+    stored compare run (``--json`` JSON Lines), ``scenes`` mapping its scene names to specs:
+    the judged inputs, to project again without the references."""
+    out = []
+    for line in Path(run).read_text().splitlines():
+        rec = json.loads(line) if line.strip() else {}
+        if not rec.get("samples") or rec["obstacle_free"]:
+            continue
+        samples = rec["samples"]
+        out.append((scenes[rec["scene"]].scene, np.asarray([s["behaviour"] for s in samples], np.float64),
+                    np.asarray([s.get("reference_objective") is not None for s in samples])))
+    return out
+
+
 _PRODUCTION_FNS: dict = {}
 
 

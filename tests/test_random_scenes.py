@@ -17,7 +17,6 @@ bounds. Measured on the 2-core AMD EPYC host with AVX2:
 The floors leave 5 samples of margin, as many as rounding on another CPU may move.
 """
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -40,19 +39,14 @@ MARGIN = 5
                 ids=lambda p: f"{p[0]}-{p[1]}")
 def production_feasible(request) -> tuple[str, str, int]:
     from diffproj.scene_json import load_scenes
-    from reference.scoring import production_projection
+    from reference.scoring import production_projection, stored_inputs
 
     name, preset = request.param
     scenes_file, run_file, samples, _ = SETS[name]
     specs = {s.name: s for s in load_scenes(str(FIGURES / scenes_file)).specs}
     cfg = ProjectionConfig()
     feasible = total = 0
-    for line in (FIGURES / run_file).read_text().splitlines():
-        rec = json.loads(line)
-        if not rec.get("samples") or rec["obstacle_free"]:
-            continue
-        scene = specs[rec["scene"]].scene
-        beh = np.asarray([s["behaviour"] for s in rec["samples"]], np.float64)
+    for scene, beh, _ in stored_inputs(FIGURES / run_file, specs):
         run = production_projection(scene, beh, cfg, preset)
         xi, xs = run.xi, run.xi_star
         for j in range(beh.shape[0]):
