@@ -12,8 +12,10 @@ answer judged by verify/judge.py with float32 bounds:
 - ``seed3000``: docs/figures/random_scenes_seed3000.json (``python -m reference.driving_scenes
   --episodes 1 --seed 3000``), never compared, every obstacle sample, the inputs drawn as
   compare draws them (4 per scene, seed 0); no reference is needed to judge feasibility.
-Each variant changes only the penalties (``rho_acceleration``, ``rho_obstacle``: default 100
-each) or the iteration count (the preset's by default). Not a timing benchmark: about half a
+Each variant changes only the penalties of ProjectionConfig's defaults (``rho_obstacle``,
+``rho_acceleration``, ``rho_velocity``, ``rho_lane``: 100 each), in place of the preset's
+(``Preset.projection_changes``: the paper preset's "rho 500, 500", chosen on the suite), or the
+iteration count (the preset's by default). Not a timing benchmark: about half a
 minute per variant and preset on 2 cores. Results are written atomically after every
 variant; a rerun with the same preset resumes, one with another preset into the same file is
 refused (exit 2).
@@ -34,6 +36,10 @@ VARIANTS = {
     "rho 200, 200": {"rho_acceleration": 200.0, "rho_obstacle": 200.0},
     "rho 300, 300": {"rho_acceleration": 300.0, "rho_obstacle": 300.0},
     "rho 500, 500": {"rho_acceleration": 500.0, "rho_obstacle": 500.0},
+    "rho 700, 700": {"rho_acceleration": 700.0, "rho_obstacle": 700.0},
+    "rho 1000, 1000": {"rho_acceleration": 1000.0, "rho_obstacle": 1000.0},
+    "all four rho 300": {"rho_acceleration": 300.0, "rho_obstacle": 300.0, "rho_velocity": 300.0, "rho_lane": 300.0},
+    "all four rho 500": {"rho_acceleration": 500.0, "rho_obstacle": 500.0, "rho_velocity": 500.0, "rho_lane": 500.0},
     "rho 1000, 100": {"rho_acceleration": 1000.0},
     "rho 1000, 300": {"rho_acceleration": 1000.0, "rho_obstacle": 300.0},
 }
@@ -47,7 +53,7 @@ def _problems():
     import numpy as np
 
     from diffproj.scene_json import load_scenes
-    from reference.scoring import _behaviours_for, stored_inputs
+    from reference.scoring import drawn_behaviours, stored_inputs
     from reference.suite import builtin_suite
 
     out = {}
@@ -58,7 +64,7 @@ def _problems():
             specs, run = {s.name: s for s in load_scenes(str(FIGURES / files[0])).specs}, files[1]
         out[name] = [(scene, inputs[ref]) for scene, inputs, ref in stored_inputs(FIGURES / run, specs) if ref.any()]
     for name, file in DRAWN.items():
-        out[name] = [(s.scene, _behaviours_for(s, 4, 0)) for s in load_scenes(str(FIGURES / file)).specs
+        out[name] = [(s.scene, drawn_behaviours(s, 4, 0)) for s in load_scenes(str(FIGURES / file)).specs
                      if int(np.sum(np.asarray(s.scene.mask))) > 0]
     return out
 
@@ -72,13 +78,14 @@ def _score(problems, changes: dict, preset: str) -> dict:
 
     changes = dict(changes)
     iterations = changes.pop("iterations", None)
-    cfg = ProjectionConfig().updated(**changes)
+    cfg = ProjectionConfig()  # ProjectionConfig's penalties, with the variant's changes (not the preset's)
     result = {}
     for name, rows in problems.items():
         feasible = total = 0
         worst: dict[str, int] = {}
         for scene, inputs in rows:
-            run = production_projection(scene, inputs, cfg, preset, iterations=iterations)
+            run = production_projection(scene, inputs, cfg, preset, iterations=iterations,
+                                        changes=tuple(changes.items()))
             for v in judge_batch(run.xi, scene, cfg, dtype="float32", xi_star=np.asarray(run.xi_star, np.float64)):
                 total += 1
                 feasible += bool(v.feasible)

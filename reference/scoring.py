@@ -17,7 +17,8 @@ The tables:
   planner mode (``ExecutionConfig.history`` False), batch restarts; each scene's judged
   samples, clipped to their ranges as every sampler clips its inputs, projected in the batch
   of a grid planning step: the road grid and the safety candidates), one table per preset of
-  TOL.PRODUCTION_PRESETS (paper 1000 x 100, cpu 250 x 50): share feasible (judge, float32
+  TOL.PRODUCTION_PRESETS (paper 1000 x 100 with the penalties of TOL.PRODUCTION_CHANGES,
+  cpu 250 x 50): share feasible (judge, float32
   bounds), share within IPOPT_OBJECTIVE_RATIO of the reference, objective ratio and distance
   to the reference; the goals are PRODUCTION_* of verify/tolerances_reference.py (None:
   printed, not judged).
@@ -234,13 +235,15 @@ def scene_references(xi_stars, scene, config, *, obstacle_free: bool, store: Ref
 PRODUCTION_TABLES = {"production": "paper", "production_cpu": "cpu"}
 
 
-def production_config(config, preset: str = "paper", *, iterations: int | None = None):
-    """The planners' projection: ``config``'s problem (ellipse, limits) and penalties at the
-    iterations of ``preset``'s planning step (TOL.PRODUCTION_PRESETS; ``iterations`` overrides
-    them, for probes) in planner mode (no per-iteration history)."""
+def production_config(config, preset: str = "paper", *, iterations: int | None = None, changes=None):
+    """The planners' projection: ``config``'s problem (ellipse, limits) and penalties with
+    ``preset``'s projection changes over them (TOL.PRODUCTION_CHANGES: the paper preset's
+    penalties), at the iterations of its planning step (TOL.PRODUCTION_PRESETS), in planner mode
+    (no per-iteration history). For probes, ``iterations`` replaces the preset's count and
+    ``changes`` ((field, value) pairs; () keeps ``config``'s values) the preset's changes."""
     iterations = TOL.PRODUCTION_PRESETS[preset][1] if iterations is None else int(iterations)
-    return config.replace(admm=config.admm.replace(iterations=iterations),
-                          execution=config.execution.replace(history=False))
+    changes = TOL.PRODUCTION_CHANGES[preset] if changes is None else tuple(changes)
+    return config.updated(**dict(changes), iterations=iterations, history=False)
 
 
 def production_batch(scene, behaviours: np.ndarray, config, size: int = TOL.PRODUCTION_PRESETS["paper"][0]):
@@ -304,11 +307,11 @@ _PRODUCTION_FNS: dict = {}
 
 
 def production_projection(scene, behaviours: np.ndarray, config, preset: str = "paper", *,
-                          iterations: int | None = None) -> ProductionRun:
+                          iterations: int | None = None, changes=None) -> ProductionRun:
     """The judged ``behaviours`` (S, 2m) projected by ``Planner.project`` in float32 (x64 off,
     as when driving), in the batch of a grid planning step (``production_batch``) at
-    ``preset``'s batch and iterations (TOL.PRODUCTION_PRESETS; ``iterations`` overrides them):
-    a ``ProductionRun``."""
+    ``preset``'s batch, iterations and penalties (``production_config``; ``iterations`` and
+    ``changes`` override them): a ``ProductionRun``."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -317,7 +320,7 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
     from diffproj.planner import Planner
     from diffproj.safety import safety_rows
 
-    pconf = production_config(config, preset, iterations=iterations)
+    pconf = production_config(config, preset, iterations=iterations, changes=changes)
     batch, safety, clipped = production_batch(scene, behaviours, pconf, size=TOL.PRODUCTION_PRESETS[preset][0])
     with jax.enable_x64(False):
         fn = _PRODUCTION_FNS.get(pconf)
@@ -342,7 +345,9 @@ def production_projection(scene, behaviours: np.ndarray, config, preset: str = "
 
 
 # ------------------------------------------------------------------------------ one scene
-def _behaviours_for(spec, samples: int, seed: int) -> np.ndarray:
+def drawn_behaviours(spec, samples: int, seed: int) -> np.ndarray:
+    """The behavioural inputs (S, 2m) compare judges on ``spec``: its own, or ``samples`` of
+    the 200-input default grid drawn without replacement with ``seed``."""
     if spec.behaviour is not None:
         return spec.behaviour
     from diffproj.behaviour import default_grid
@@ -384,7 +389,7 @@ def compare_scene(spec, *, iterations: int, dtype: str, samples: int, seed: int,
     store = store if store is not None else ReferenceStore()
     tol = tolerances_for(dtype)
     qp = BehaviouralQP()
-    p_np = _behaviours_for(spec, samples, seed)
+    p_np = drawn_behaviours(spec, samples, seed)
     scene = spec.scene
     num_obstacles = int(np.sum(scene.mask))
     obstacle_free = num_obstacles == 0
@@ -640,6 +645,7 @@ def summarise(records: dict[str, dict], skipped: list[tuple[str, str]] | None = 
         batch, iterations = TOL.PRODUCTION_PRESETS[preset]
         out[key] = {
             "preset": preset, "iterations": iterations, "batch": batch,
+            "projection_changes": [list(kv) for kv in TOL.PRODUCTION_CHANGES[preset]],
             "obstacle_samples_with_reference": len(prod), "feasible": len(feas), "within": len(within),
             "feasible_fraction": _fraction(len(feas), len(prod)), "within_fraction": _fraction(len(within), len(prod)),
             "objective_ratio": _stats([x[2].get("objective_ratio") for x in feas]),
@@ -775,8 +781,9 @@ def print_summary(summary: dict[str, Any], solver_label: str, dtype: str = "floa
             continue
         pd = summary[key]
         n = pd["obstacle_samples_with_reference"]
+        changed = "".join(f", {k} {v:g}" for k, v in pd.get("projection_changes", ()))
         print(f"Production table, {pd['preset']} preset: Planner.project, float32, planner mode, {pd['iterations']} "
-              f"iterations, batch restarts, batches of {pd['batch']} (judged samples + road grid + safety "
+              f"iterations{changed}, batch restarts, batches of {pd['batch']} (judged samples + road grid + safety "
               "candidates); feasible = judge, float32 bounds")
         pct = lambda x: "n/a" if x is None else f"{100 * x:.1f} %"  # noqa: E731
         print(f"  obstacle samples with a reference: {n}; feasible {pd['feasible']} ({pct(pd['feasible_fraction'])}), "

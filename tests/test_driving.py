@@ -232,6 +232,29 @@ def test_presets_are_documented_configs():
         SimConfig(simulation_frequency=10, policy_frequency=3)
 
 
+def test_the_paper_presets_penalties_reach_every_planner_and_its_settings_id():
+    """The paper preset's ``projection_changes`` (collision and acceleration penalties 500) are
+    in the projection of every planner it builds and in its settings id; the cpu preset has none,
+    so its dict (and the stored runs' settings ids) carry no such key; bad pairs name the field."""
+    from diffproj.sim.config import Preset
+    from diffproj.sim.settings import BenchSettings, planner_config
+
+    paper = planner_config(BenchSettings(preset=PRESETS["paper"]), 4, 1.5, history=False).projection.admm
+    cpu = planner_config(BenchSettings(preset=PRESETS["cpu"]), 4, 1.5, history=False).projection.admm
+    assert (paper.rho_obstacle, paper.rho_acceleration, paper.iterations) == (500.0, 500.0, 100)
+    assert (cpu.rho_obstacle, cpu.rho_acceleration, cpu.iterations) == (100.0, 100.0, 50)
+    assert paper.replace(rho_obstacle=100.0, rho_acceleration=100.0, iterations=50) == cpu
+    assert "projection_changes" not in PRESETS["cpu"].to_dict()
+    assert PRESETS["paper"].to_dict()["projection_changes"] == [["rho_obstacle", 500.0], ["rho_acceleration", 500.0]]
+    plain = BenchSettings(preset=PRESETS["paper"].replace(projection_changes=()))
+    assert plain.fingerprint() != BenchSettings(preset=PRESETS["paper"]).fingerprint()
+    for bad, match in (((("iterations", 3),), "neither iterations"), ((("rho_obstacle", 1.0), ("rho_obstacle", 2.0)),
+                                                                     "each field once"),
+                       ((("bogus", 1.0),), "unknown field"), ((("rho_lane", -1.0),), "rho_lane"), ((("x",),), "pairs")):
+        with pytest.raises(ValueError, match=f"Preset.projection_changes: .*{match}"):
+            Preset(projection_changes=bad)
+
+
 def test_bench_cli_smoke(tmp_path, capsys):
     from diffproj.cli import main
 

@@ -74,14 +74,14 @@ def test_finds_the_better_side_where_the_own_polish_does_not():
     """2-lane-sparse-05 of the built-in suite: each sample polished on its own ends 1.05-1.35 x
     its shipped independent reference (4 of 4 above 1.05 x, measured); ``polish_batch`` must
     bring at least 3 of the 4 within 1.05 x, feasible by the judge."""
-    from reference.scoring import SUITE_REFERENCES, ReferenceStore, _behaviours_for, scene_references
+    from reference.scoring import SUITE_REFERENCES, ReferenceStore, drawn_behaviours, scene_references
     from reference.suite import builtin_suite
     from verify import tolerances_reference as TOL
 
     spec = next(s for s in builtin_suite(samples_per_scene=4) if s.name == "2-lane-sparse-05")
     cfg = ProjectionConfig().updated(iterations=1000)
     scene = spec.scene
-    xs = _anchors(scene, _behaviours_for(spec, 4, 0))
+    xs = _anchors(scene, drawn_behaviours(spec, 4, 0))
     store = ReferenceStore(None, seeds=(SUITE_REFERENCES,))
     with jax.enable_x64(True):
         refs = scene_references(xs, scene, cfg, obstacle_free=False, store=store,

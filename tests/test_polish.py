@@ -74,14 +74,14 @@ def driving_subproblems():
     """The polish's first subproblem (``first_subproblem``) of two samples of a driving scene,
     at the anchor (the anchors drive into the queue) and at the answer of ``run_polished``
     (300 ADMM iterations and the polish), float64."""
-    from reference.scoring import _behaviours_for
+    from reference.scoring import drawn_behaviours
     from diffproj.scene_json import load_scenes
 
     spec = [s for s in load_scenes("docs/figures/random_scenes.json", strict=False).specs if s.name == DRIVING_SCENE][0]
     with jax.enable_x64(True):
         scene = spec.scene.astype(jnp.float64)
         solver = ProjectionSolver(ProjectionConfig().updated(iterations=300))
-        p = _behaviours_for(spec, 4, 0)[1:3]
+        p = drawn_behaviours(spec, 4, 0)[1:3]
         xs = jax.vmap(lambda pp: BehaviouralQP().solve(pp, jnp.asarray(scene.ego)))(jnp.asarray(p, jnp.float64))
         polished = jax.jit(jax.vmap(lambda x: run_polished(solver, x, scene)[0].xi))(xs)
         build = jax.jit(lambda x, at: first_subproblem(solver, x, scene, at))

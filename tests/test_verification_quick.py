@@ -238,7 +238,7 @@ def test_shipped_suite_references_are_found_and_judge_accepted(x64):
     references (reference/data/suite_references.jsonl) by key, and the judge accepts every
     one of them for its problem (``ReferenceStore.get`` with the problem: feasible, objective
     1/2 ||xi - xi*||^2)."""
-    from reference.scoring import SUITE_REFERENCES, _behaviours_for
+    from reference.scoring import SUITE_REFERENCES, drawn_behaviours
 
     store = ReferenceStore(None, seeds=(SUITE_REFERENCES,))
     limits = (float(TOL.IPOPT_MAX_WALL_TIME_S), int(TOL.IPOPT_MAX_ITER))
@@ -247,7 +247,7 @@ def test_shipped_suite_references_are_found_and_judge_accepted(x64):
     for spec in builtin_suite(samples_per_scene=4):
         scene = spec.scene
         kind = "nonconvex" if np.sum(scene.mask) > 0 else "obstacle_free"
-        for x in _anchors(scene, _behaviours_for(spec, 4, 0)):
+        for x in _anchors(scene, drawn_behaviours(spec, 4, 0)):
             key = ReferenceStore.key(x, scene, config, kind, limits)
             if key in store.entries:
                 found += store.get(key, x, scene, config) is not None
@@ -334,20 +334,28 @@ def test_the_production_presets_are_the_planning_steps():
     from diffproj.sim.config import PRESETS
 
     assert TOL.PRODUCTION_PRESETS == {name: (p.batch, p.iterations) for name, p in PRESETS.items()}
+    assert TOL.PRODUCTION_CHANGES == {name: p.projection_changes for name, p in PRESETS.items()}
     assert set(TOL.PRODUCTION_FEASIBLE) == set(PRESETS)
 
 
-def test_a_probe_can_change_the_production_iterations_and_nothing_else():
-    """``iterations=`` (benchmarks/production_penalty.py) replaces the preset's count only:
-    the penalties and the problem stay the caller's, planner mode stays on."""
+def test_the_production_config_is_the_presets_and_a_probe_changes_only_what_it_names():
+    """The production projection takes the preset's iterations and penalties over the caller's
+    config (the paper preset's 500 / 500, the cpu preset's none); ``iterations=`` and
+    ``changes=`` (benchmarks/production_penalty.py) replace those and nothing else: the
+    problem stays the caller's, planner mode stays on."""
     from reference.scoring import production_config
 
-    cfg = CFG.updated(rho_obstacle=300.0)
+    cfg = CFG.updated(rho_obstacle=300.0, rho_velocity=50.0)
+    paper = production_config(cfg, "paper")
+    assert (paper.admm.rho_obstacle, paper.admm.rho_acceleration, paper.admm.rho_velocity) == (500.0, 500.0, 50.0)
+    cpu = production_config(cfg, "cpu")
+    assert (cpu.admm.rho_obstacle, cpu.admm.rho_acceleration) == (300.0, cfg.admm.rho_acceleration)
     for preset, (_, iterations) in TOL.PRODUCTION_PRESETS.items():
         assert production_config(cfg, preset).admm.iterations == iterations
-        probe = production_config(cfg, preset, iterations=7)
-        assert probe.admm.iterations == 7 and probe.admm.rho_obstacle == 300.0
+        probe = production_config(cfg, preset, iterations=7, changes=())
+        assert probe.admm.iterations == 7 and probe.admm == cfg.admm.replace(iterations=7)
         assert probe.execution.history is False and probe.problem == cfg.problem
+        assert production_config(cfg, preset, changes=(("rho_lane", 9.0),)).admm.rho_lane == 9.0
 
 
 def test_the_production_batch_is_a_grid_planning_steps_batch():

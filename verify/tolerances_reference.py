@@ -117,18 +117,25 @@ REFERENCE_COVERAGE = 0.95
 # cpu preset made every stored driving table; the paper preset is the published setting.
 # tests/test_verification_quick.py checks these against diffproj.sim.config.PRESETS.
 PRODUCTION_PRESETS = {"paper": (1000, 100), "cpu": (250, 50)}
+# ... and the (field, value) pairs each preset's planning step sets in ProjectionConfig
+# (Preset.projection_changes): the paper preset's penalties.
+PRODUCTION_CHANGES = {"paper": (("rho_obstacle", 500.0), ("rho_acceleration", 500.0)), "cpu": ()}
 # Goals of the production tables. A planner needs feasible samples among which to choose;
 # it selects by its own cost, so how close a feasible sample is to the nearest feasible
 # point of its anchor (the objective ratio, "within 5 %") is reported with no goal (None).
 # PRODUCTION_FEASIBLE: share of the obstacle samples with a reference judged feasible with
 # float32 bounds, per preset. Measured on the built-in suite (2-core AMD EPYC host with AVX2,
 # the 188 obstacle samples with a reference):
-# - paper (1000 x 100): 157 feasible (83.5 %), 128 restarted; of the 31 infeasible, 6 miss the
-#   1e-2 bound by less than 1.8x (1.04e-2 to 1.48e-2), so rounding on another CPU may move
-#   about as many across it either way: the goal is 147 of 188 (78 %), 10 samples under the
-#   level reached;
+# - paper (1000 x 100, penalties 500 / 500): 167 feasible (88.8 %), 110 restarted; of the 21
+#   infeasible, 2 miss the 1e-2 bound by less than 1.8x. The goal is 147 of 188 (78 %), 20
+#   samples under the level reached: the suite is not the traffic a planner meets, and on the
+#   three sets of scenes from driving (benchmarks/production_penalty.py) the level is 93.3 %,
+#   89.8 % and 81.5 % (97 of 104, 97 of 108, 88 of 108); a goal 10 samples under the suite's
+#   level (83.5 %) would fail on the third;
 # - cpu (250 x 50): 116 feasible (61.7 %); 11 of the 72 infeasible within 1.8x of the bound:
-#   the goal is 106 of 188 (56 %), 10 samples under the level reached.
+#   the goal is 106 of 188 (56 %), 10 samples under the level reached. It holds on the two
+#   compared sets from driving (70 of 104, 70 of 108) and not on the third (40 of 108, 37 %):
+#   at 50 iterations a sample's feasibility depends on the traffic far more than at 100.
 PRODUCTION_FEASIBLE = {"paper": 0.78, "cpu": 0.56}
 PRODUCTION_WITHIN = None
 PRODUCTION_RATIO_MEDIAN = None

@@ -2,7 +2,8 @@
 
 ``SimConfig`` describes the traffic and the clock; ``Preset`` adds the planner sizes that go
 with it. ``cpu`` is sized for a 2-core machine; ``paper`` is the paper's full protocol
-(50 s episodes, 100 Hz simulation, 25 Hz policy, 2 x 50 configurations, batch 1000).
+(50 s episodes, 100 Hz simulation, 25 Hz policy, 2 x 50 configurations, batch 1000), with
+larger collision and acceleration penalties (``PAPER_PENALTIES``).
 """
 
 from __future__ import annotations
@@ -135,7 +136,7 @@ def projection_for(sim: SimConfig, base: ProjectionConfig = ProjectionConfig(), 
 
 @dataclass(frozen=True)
 class Preset(ConfigMixin):
-    """A simulation config plus the sizes every planner uses with it."""
+    """A simulation config plus the sizes (and projection penalties) every planner uses with it."""
 
     name: str = unit_field("cpu", "-", "preset name")
     sim: SimConfig = field(default_factory=SimConfig)
@@ -143,6 +144,8 @@ class Preset(ConfigMixin):
     iterations: int = unit_field(50, "-", "projection iterations per planning step")
     mppi_iterations: int = unit_field(10, "-", "MPPI distribution updates per planning step")
     episodes: int = unit_field(10, "-", "default episodes per planner and density")
+    projection_changes: tuple = unit_field((), "-", "(field, value) pairs the planning step sets in "
+                                           "ProjectionConfig, each in that field's unit (the penalties: -)")
 
     def __post_init__(self) -> None:
         cls = type(self)
@@ -150,13 +153,42 @@ class Preset(ConfigMixin):
             value = getattr(self, name)
             require(isinstance(value, int) and not isinstance(value, bool) and value >= 1, cls, name,
                      f"must be an integer >= 1, got {value!r}")
+        pairs = tuple(tuple(kv) for kv in self.projection_changes)
+        object.__setattr__(self, "projection_changes", pairs)
+        require(all(len(kv) == 2 for kv in pairs), cls, "projection_changes", "must hold (field, value) pairs")
+        fields = [k for k, _ in pairs]
+        require(not {"iterations", "history"} & set(fields) and len(set(fields)) == len(fields), cls,
+                "projection_changes", f"names each field once, and neither iterations (Preset.iterations) nor "
+                f"history (the caller's); got {fields}")
+        try:
+            ProjectionConfig().updated(**dict(pairs))
+        except (ValueError, TypeError) as exc:
+            require(False, cls, "projection_changes", str(exc))
 
+    def to_dict(self) -> dict:
+        """The fields; ``projection_changes`` only where the preset has some, so a preset's
+        settings id (``BenchSettings.fingerprint``) names only what it changes."""
+        out = super().to_dict()
+        if not self.projection_changes:
+            del out["projection_changes"]
+        else:
+            out["projection_changes"] = [list(kv) for kv in self.projection_changes]
+        return out
+
+
+#: the paper preset's penalties on the collision and acceleration residuals (ProjectionConfig's
+#: default is 100 each, the published code's): at 100 iterations, the largest share of feasible
+#: float32 answers on the built-in suite of the values tried (benchmarks/production_penalty.py,
+#: docs/convergence.md). The cpu preset keeps the defaults, on which its stored driving tables
+#: and the learned planners' results are built.
+PAPER_PENALTIES = (("rho_obstacle", 500.0), ("rho_acceleration", 500.0))
 
 PRESETS = {
     "cpu": Preset(name="cpu", sim=SimConfig(duration=15.0, simulation_frequency=10, policy_frequency=5),
                   batch=250, iterations=50, mppi_iterations=30, episodes=50),
     "paper": Preset(name="paper", sim=SimConfig(duration=50.0, simulation_frequency=100, policy_frequency=25),
-                    batch=1000, iterations=100, mppi_iterations=30, episodes=50),
+                    batch=1000, iterations=100, mppi_iterations=30, episodes=50,
+                    projection_changes=PAPER_PENALTIES),
 }
 
 

@@ -98,7 +98,8 @@ class BenchSettings:
 
 def planner_config(settings: BenchSettings, lanes: int, density: float, *, history: bool = True) -> PlannerConfig:
     """The planners' configuration on a road of ``lanes`` lanes at ``density``: the projection
-    sized for that road's vehicles and the settings' iterations, the road's v_des, the
+    sized for that road's vehicles, the settings' iterations and the preset's
+    ``projection_changes`` (its penalties), the road's v_des, the
     predicted-contact box of its vehicles, and the settings' step (``safe``: the safety
     candidates and the safe selection rule; ``published``: neither). ``history=False`` is
     planner mode (only the final iterate's violation; driving), True keeps every iterate's
@@ -110,8 +111,9 @@ def planner_config(settings: BenchSettings, lanes: int, density: float, *, histo
                                 contact_length=length, contact_width=width, headway=sim.headway,
                                 clearance=sim.clearance)
     safety = SafetyConfig(candidates=safe, lane_width=lane_width(), bound_inset=0.5 * width + sim.lane_margin)
-    return PlannerConfig(projection=projection_for(sim, iterations=settings.planner_iterations, history=history),
-                         selection=selection, safety=safety)
+    projection = projection_for(sim, iterations=settings.planner_iterations, history=history,
+                                **dict(settings.preset.projection_changes))
+    return PlannerConfig(projection=projection, selection=selection, safety=safety)
 
 
 def lane_width() -> float:
