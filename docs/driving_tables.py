@@ -6,8 +6,8 @@
 Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane,
 cpu-{4,2}-lane-published, -extra, -iter25 and -iter75), docs/learning/variants.sh
 (docs/learning/variants), docs/learning/retrain.sh (docs/learning/retrain),
-docs/driving/step_study.sh (docs/driving/step-study) and the preset
-sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
+docs/driving/step_study.sh (docs/driving/step-study), docs/driving/penalty_study.sh
+(docs/driving/penalty-study) and the preset sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
 Rates are counts with 95 % Wilson intervals, speeds collision-free means with 95 % t intervals
 (``diffproj.bench.summary``); paired comparisons use the same seeds and the exact McNemar test
 of ``diffproj report A B``; the collision categories are those of ``diffproj report --collisions``.
@@ -433,6 +433,30 @@ def sweep() -> None:
               f"{_speed(r)} | {_steps(r)} | {r['plan_ms_median']:.0f} / {r['plan_ms_p95']:.0f} | {wall:.0f} |")
 
 
+def penalty() -> None:
+    """Grid at batch 1000 x 100 with ProjectionConfig's penalties (100) against the paper
+    preset's (500 on the collision and acceleration residuals), paired on the same seeds."""
+    print("| road, density | penalties | collisions [95 % CI] | off-road | speed m/s [95 % CI] (n) | steps driving "
+          "c_res > 0.01 (%): all / outside infeasible starts / with a feasible sample | plan ms median / p95 | "
+          "collided: 500 / 100, only 500 / only 100 (McNemar p) | speed 500 - 100 m/s [95 % CI] (pairs) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for lanes, density in ((2, 3.0), (4, 2.5)):
+        base, paper = records(f"penalty-study/rho-100-{lanes}-lane"), records(f"penalty-study/rho-500-{lanes}-lane")
+        seeds = {r["seed"] for r in base} & {r["seed"] for r in paper}
+        base, paper = ([r for r in rs if r["seed"] in seeds] for rs in (base, paper))
+        if not seeds:
+            continue
+        (p,) = paired_rows(paper, base)
+        pair = f"{p['collided_a']} / {p['collided_b']}, {p['only_a']} / {p['only_b']} ({p['mcnemar_exact_p']:.2g})"
+        for label, rs in (("100 (ProjectionConfig's)", base), ("500 (paper preset)", paper)):
+            (r,) = summarise(rs)
+            print(f"| {lanes} lanes, {density} | {label} | "
+                  f"{_rate(r['collisions'], r['episodes'], r['collision_ci_low'], r['collision_ci_high'])} | "
+                  f"{r['off_road_episodes']} | {_speed(r)} | {_steps(r)} | "
+                  f"{r['plan_ms_median']:.0f} / {r['plan_ms_p95']:.0f} | "
+                  f"{pair if rs is paper else '-'} | {_speed_diff(p) if rs is paper else '-'} |")
+
+
 def forensic(suffix: str, planners=("grid", "batch", "supervised", "self-supervised", "mppi")) -> None:
     """Collisions by category per road and planner (all densities), and the planning steps that
     drove a plan known to collide, of the runs ``cpu-{4,2}-lane{suffix}``."""
@@ -463,7 +487,7 @@ SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe
             "learned-100-4": lambda: learned_100(4), "learned-100-2": lambda: learned_100(2),
             "iterations": iterations_table, "ablation": ablation, "variants": variants, "retrain": retrain,
             "study-margin": study_margin,
-            "sweep": sweep}
+            "sweep": sweep, "penalty": penalty}
 
 
 DOCS = (Path(__file__).resolve().parent / "driving.md", Path(__file__).resolve().parent / "results.md")
