@@ -6,8 +6,8 @@
 Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane,
 cpu-{4,2}-lane-published, -extra, -iter25 and -iter75), docs/learning/variants.sh
 (docs/learning/variants), docs/learning/retrain.sh (docs/learning/retrain),
-docs/driving/step_study.sh (docs/driving/step-study), docs/driving/penalty_study.sh
-(docs/driving/penalty-study) and the preset sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
+docs/driving/step_study.sh (docs/driving/step-study; with ``penalty``,
+docs/driving/penalty-study) and the preset sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
 Rates are counts with 95 % Wilson intervals, speeds collision-free means with 95 % t intervals
 (``diffproj.bench.summary``); paired comparisons use the same seeds and the exact McNemar test
 of ``diffproj report A B``; the collision categories are those of ``diffproj report --collisions``.

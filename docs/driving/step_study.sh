@@ -8,6 +8,10 @@
 #   sh docs/driving/step_study.sh margin     # grid with a 0.3 m collision margin (the shipped
 #                                            # step: 0.6 m), every cell of both roads, 50 episodes
 #                                            # per cell, one core per road
+#   sh docs/driving/step_study.sh penalty    # grid at 1000 x 100 with the penalties of 100
+#                                            # (ProjectionConfig's) and of 500 (the paper
+#                                            # preset's), two cells, 50 episodes each, one core
+#                                            # per setting, into docs/driving/penalty-study
 set -e
 PYTHON=${PYTHON:-python}
 OUT=${OUT:-docs/driving/step-study}
@@ -55,6 +59,36 @@ margin_study() {
     wait $four
 }
 
+# The paper preset's penalties (rho_obstacle = rho_acceleration = 500) against ProjectionConfig's
+# (100): grid at the paper preset's 1000 x 100 on the cpu preset's clock and episodes (15 s,
+# 10 Hz / 5 Hz), seeds 0-49, two lanes at 3.0 and four lanes at 2.5. "--preset cpu" at the paper
+# preset's sizes against "--preset paper" on the cpu preset's clock: nothing else differs.
+penalty_cell() {
+    name=$1
+    core=$2
+    lanes=$3
+    density=$4
+    shift 4
+    $(pin "$core") $PYTHON -m diffproj bench --planner grid --lanes "$lanes" --density "$density" --episodes 50 \
+        --seed 0 --batch 1000 --iterations 100 --out "${PENALTY_OUT:-docs/driving/penalty-study}/$name-$lanes-lane" \
+        --quiet "$@"
+}
+
+penalty_setting() {
+    name=$1
+    core=$2
+    shift 2
+    penalty_cell "$name" "$core" 2 3.0 "$@"
+    penalty_cell "$name" "$core" 4 2.5 "$@"
+}
+
+if [ "${1:-}" = "penalty" ]; then
+    penalty_setting rho-100 0 --preset cpu &
+    first=$!
+    penalty_setting rho-500 1 --preset paper --duration 15 --sim simulation_frequency=10 --sim policy_frequency=5
+    wait $first
+    exit 0
+fi
 if [ "${1:-}" = "margin" ]; then
     margin_study
     exit 0
