@@ -14,7 +14,7 @@ bounds. Measured on the 2-core AMD EPYC host with AVX2:
   (93.3 %), over the goal PRODUCTION_FEASIBLE (78 %: 82 of 104) set on the built-in suite; cpu
   preset (250 x 50) 70 (67.3 %), over its goal (56 %: 59 of 104); 4 of the 34 infeasible within
   1.8x of the float32 bound;
-- seed 2000, 108 obstacle samples: paper preset SEED2000_PAPER, over its goal (85 of 108); cpu preset 70 (64.8 %),
+- seed 2000, 108 obstacle samples: paper preset 97 (89.8 %), over its goal (85 of 108); cpu preset 70 (64.8 %),
   over its goal (61 of 108);
 - seed 3000, 108 obstacle samples: paper preset 88 (81.5 %), over its goal (85); cpu preset 40
   (37.0 %), under its goal (61): a strict xfail.
