@@ -50,10 +50,8 @@ DRAWN = {"seed3000": "random_scenes_seed3000.json"}
 
 def _problems():
     """{set name: [(scene, inputs (S, 2m))]}: the judged inputs of every obstacle sample."""
-    import numpy as np
-
     from diffproj.scene_json import load_scenes
-    from reference.scoring import drawn_behaviours, stored_inputs
+    from reference.scoring import drawn_inputs, stored_inputs
     from reference.suite import builtin_suite
 
     out = {}
@@ -64,8 +62,7 @@ def _problems():
             specs, run = {s.name: s for s in load_scenes(str(FIGURES / files[0])).specs}, files[1]
         out[name] = [(scene, inputs[ref]) for scene, inputs, ref in stored_inputs(FIGURES / run, specs) if ref.any()]
     for name, file in DRAWN.items():
-        out[name] = [(s.scene, drawn_behaviours(s, 4, 0)) for s in load_scenes(str(FIGURES / file)).specs
-                     if int(np.sum(np.asarray(s.scene.mask))) > 0]
+        out[name] = drawn_inputs(load_scenes(str(FIGURES / file)).specs)
     return out
 
 

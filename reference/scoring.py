@@ -288,6 +288,13 @@ class ProductionRun(NamedTuple):
     safety_rows: tuple  # the rows of the safety candidates in the batch (empty without them)
 
 
+def drawn_inputs(specs) -> list[tuple[Any, np.ndarray]]:
+    """(scene, inputs (S, 2m)) of every spec with obstacles, the inputs drawn as compare draws
+    them (``drawn_behaviours``, 4 per scene, seed 0): a scene set never compared, judged
+    without references."""
+    return [(s.scene, drawn_behaviours(s, 4, 0)) for s in specs if np.asarray(s.scene.mask).any()]
+
+
 def stored_inputs(run: Path | str, scenes: dict) -> list[tuple[Any, np.ndarray, np.ndarray]]:
     """(scene, inputs (S, 2m), has_reference (S,) bool) of every scene with obstacles in a
     stored compare run (``--json`` JSON Lines), ``scenes`` mapping its scene names to specs:

@@ -47,7 +47,7 @@ MARGIN = 5
                 ids=lambda p: f"{p[0]}-{p[1]}")
 def production_feasible(request) -> tuple[str, str, int]:
     from diffproj.scene_json import load_scenes
-    from reference.scoring import drawn_behaviours, production_projection, stored_inputs
+    from reference.scoring import drawn_inputs, production_projection, stored_inputs
 
     name, preset = request.param
     scenes_file, run_file, samples, _ = SETS[name]
@@ -55,7 +55,7 @@ def production_feasible(request) -> tuple[str, str, int]:
     cfg = ProjectionConfig()
     feasible = total = 0
     if run_file is None:
-        problems = [(s.scene, drawn_behaviours(s, 4, 0)) for s in specs.values() if np.asarray(s.scene.mask).any()]
+        problems = drawn_inputs(specs.values())
     else:
         problems = [(scene, beh) for scene, beh, _ in stored_inputs(FIGURES / run_file, specs)]
     for scene, beh in problems:
