@@ -33,8 +33,7 @@ def default_grid(scene: Scene, batch: int, *, speed_span: float = 16.0,
     """
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
-    n_speed = max(1, min(batch, int(round(math.sqrt(batch * 0.4)))))
-    n_off = max(1, batch // n_speed)
+    n_speed, n_off = _grid_shape(batch)
     v_des = float(np.asarray(scene.v_des))
     lower, upper = (float(v) for v in np.asarray(scene.lanes))
     low, high = (v_des - speed_span, v_des + speed_span) if speeds is None else speeds
@@ -42,6 +41,18 @@ def default_grid(scene: Scene, batch: int, *, speed_span: float = 16.0,
     offsets = np.linspace(lower, upper, n_off) if n_off > 1 else np.array([0.5 * (lower + upper)])
     sv, ov = np.meshgrid(speed_values, offsets, indexing="ij")
     return constant_behaviour(sv.ravel(), ov.ravel(), config.num_segments)
+
+
+def _grid_shape(batch: int) -> tuple[int, int]:
+    """(speeds, offsets) of the grid of at most ``batch`` inputs, in a 2 : 5 split."""
+    n_speed = max(1, min(batch, int(round(math.sqrt(batch * 0.4)))))
+    return n_speed, max(1, batch // n_speed)
+
+
+def road_grid_size(batch: int) -> int:
+    """How many rows ``default_grid`` and ``road_grid`` give for ``batch``: whole speeds x offsets."""
+    n_speed, n_off = _grid_shape(batch)
+    return n_speed * n_off
 
 
 def road_grid(scene: Scene, batch: int, v_max: float, *, config: BehaviourConfig = BehaviourConfig()) -> np.ndarray:

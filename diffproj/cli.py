@@ -37,6 +37,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _grid_share(text: str) -> float:
+    """A fraction in [0, 1) (``planners.learned.check_grid_share``)."""
+    from .planners.learned import check_grid_share
+
+    try:
+        return check_grid_share(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _sim_change(text: str) -> tuple[str, Any]:
     """FIELD=VALUE for a SimConfig field, VALUE read as the field's type."""
     import dataclasses
@@ -70,6 +80,10 @@ def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner:
         p.add_argument("--weights", metavar="FILE", default=None,
                        help="learned planners: the network file (.eqx with its .json, written by diffproj "
                             "train) to load instead of the shipped one; its checksum is stored in run.json")
+        p.add_argument("--grid-share", type=_grid_share, default=0.0, metavar="FRACTION",
+                       help="learned planners: this fraction of each batch (0 to < 1) from the road-wide grid "
+                            "of the grid planner, the rest from the network (default 0: the network only); "
+                            "stored in run.json")
     p.add_argument("--lanes", nargs=nargs, type=int, choices=(2, 4), default=[4] if multiple else 4,
                    help="road type(s): 2 or 4 lanes (default 4)")
     p.add_argument("--density", nargs=nargs, type=_positive_float, default=[1.5] if multiple else 1.5,

@@ -59,7 +59,8 @@ def build_planner(name: str, settings: BenchSettings, lanes: int, density: float
         model = load_planner_model(name, settings.weights)
     planner = make_planner(name, planner_config(settings, lanes, density, history=False), settings.planner_batch,
                            mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model,
-                           sampler=settings.sampler)
+                           sampler=settings.sampler,
+                           grid_share=settings.grid_share if name in LEARNED_NAMES else 0.0)
     planner.warm_up()  # compile now, so that planning times are not dominated by it
     return planner
 

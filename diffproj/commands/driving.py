@@ -17,7 +17,8 @@ def _settings(args: argparse.Namespace):
 
     return BenchSettings(preset=get_preset(args.preset), traffic=args.traffic, batch=args.batch,
                          iterations=args.iterations, duration=args.duration, dtype=args.dtype,
-                         step=args.step, sim_changes=tuple(args.sim), weights=getattr(args, "weights", None))
+                         step=args.step, sim_changes=tuple(args.sim), weights=getattr(args, "weights", None),
+                         grid_share=getattr(args, "grid_share", 0.0))
 
 
 def _size_problem(args: argparse.Namespace, settings, episodes: int | None = None) -> str | None:
@@ -26,6 +27,23 @@ def _size_problem(args: argparse.Namespace, settings, episodes: int | None = Non
     batch = settings.planner_batch
     problem = memory_problem(batch, settings.dtype, what=f"--batch {batch}")
     return problem or (seed_problem(args.seed, episodes) if episodes is not None else None)
+
+
+def _learned_option_problem(planners, settings) -> str | None:
+    """One line when ``--grid-share`` is given for a planner that is not learned, or leaves no
+    network sample in the batch, else None."""
+    from ..planners import LEARNED_NAMES
+    from ..planners.learned import grid_rows
+
+    if not settings.grid_share:
+        return None
+    others = [p for p in planners if p not in LEARNED_NAMES]
+    if others:
+        return f"--grid-share applies to the learned planners {list(LEARNED_NAMES)} only, not to {others}"
+    batch = settings.planner_batch
+    if grid_rows(settings.grid_share, batch) >= batch:
+        return f"--grid-share {settings.grid_share}: leaves no network sample in a batch of {batch}"
+    return None
 
 
 def _weights_problem(planners, weights: str) -> str | None:
@@ -56,6 +74,10 @@ def bench_command(args: argparse.Namespace) -> int:
         settings = _settings(args)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    problem = _learned_option_problem(args.planner, settings)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     if settings.weights is not None:
         problem = _weights_problem(args.planner, settings.weights)
@@ -115,7 +137,7 @@ def render_command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    problem = _size_problem(args, settings) or (
+    problem = _size_problem(args, settings) or _learned_option_problem([args.planner], settings) or (
         _weights_problem([args.planner], settings.weights) if settings.weights is not None else None)
     if problem:
         print(f"error: {problem}", file=sys.stderr)

@@ -13,12 +13,15 @@ PLANNER_NAMES = ("grid", "batch", "mppi") + LEARNED_NAMES + ("cem", "idm")
 
 
 def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iterations: int = 10,
-                 dtype: str = "float32", model=None, sampler: str = "road") -> MotionPlanner:
+                 dtype: str = "float32", model=None, sampler: str = "road", grid_share: float = 0.0) -> MotionPlanner:
     """The planner called ``name`` on the command line. The learned ones need ``model``, a
     loaded network (``planners.learned.LearnedModel``; ``diffproj.learn.weights.
     load_planner_model(name)`` reads the shipped CPU-preset weights or a given file).
     ``sampler`` picks the grid of ``grid``, ``batch`` and ``cem``: ``road`` (speeds 0 to v_max)
-    or ``published``."""
+    or ``published``. ``grid_share``: the learned planners' share of the batch taken from the
+    road-wide grid (``planners.learned``); the other planners take no such share."""
+    if grid_share and name not in LEARNED_NAMES:
+        raise ValueError(f"grid_share applies to the learned planners {list(LEARNED_NAMES)} only, not to {name!r}")
     if name == "grid":
         return GridPlanner(config, batch, dtype=dtype, grid=GridConfig(sampler=sampler))
     if name == "batch":
@@ -32,7 +35,7 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
             raise ValueError(f"planner {name!r} needs its trained network: "
                              "model=diffproj.learn.weights.load_planner_model(name)")
         cls = SupervisedPlanner if name.startswith("supervised") else SelfSupervisedPlanner
-        return cls(config, batch, dtype=dtype, model=model, name=name)
+        return cls(config, batch, dtype=dtype, model=model, name=name, grid_share=grid_share)
     if name == "cem":
         from .cem import CEMPlanner
 

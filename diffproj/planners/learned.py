@@ -3,7 +3,11 @@ multipliers, projected by the shared solver and selected like every other planne
 
 Supervised: B latent samples z ~ N(0, I) are decoded with the observation into (p, lam).
 Self-supervised: the MLP gives the mean (p, lam); the B samples are p + sigma eps with a
-constant diagonal sigma (``speed_std``, ``offset_std``), all starting from lam. The
+constant diagonal sigma (``speed_std``, ``offset_std``), all starting from lam. With
+``grid_share`` > 0 the batch's first G rows are the road-wide grid of the grid planner
+(``behaviour.road_grid``, about grid_share x B rows, zero multipliers) and the network gives
+the other B - G: a mixed sampler, so that the batch keeps the grid's stops and lane offsets
+where the network proposes none (docs/results.md). The
 ``-noproj`` names load the ablation networks, trained without the projection layer; they
 drive with the same projection at inference, so only the training differs.
 
@@ -22,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..behaviour import clip_behaviour, road_grid, road_grid_size
 from ..config import PlannerConfig
 from ..planner import Planner
 from ..scene import Scene, validate_scene
@@ -59,22 +64,51 @@ def _key(seed_step):
     return jax.random.fold_in(jax.random.PRNGKey(seed_step[0]), seed_step[1])
 
 
+def check_grid_share(share) -> float:
+    """``share`` as a float in [0, 1), or ValueError naming the option."""
+    try:
+        value = float(share)
+    except (TypeError, ValueError):
+        raise ValueError(f"grid_share must be a number in [0, 1), got {share!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise ValueError(f"grid_share must be in [0, 1), got {share!r}")
+    return value
+
+
+def grid_rows(share: float, batch: int) -> int:
+    """G, the road-wide grid's rows in a mixed batch of B = ``batch``: ``road_grid`` of
+    round(share x B) rows, which keeps whole speeds x offsets (so G may be a little less)."""
+    rows = int(round(share * batch))
+    return road_grid_size(rows) if rows >= 1 else 0
+
+
+def _mixed(sample, network, obs, seed_step, grid, batch: int, std, dtype):
+    """(p (B, 2m), lam (B, 2n)): the grid rows ``grid`` (G, 2m) first, with zero multipliers,
+    then B - G samples of the network."""
+    if grid is None:
+        return sample(network, obs, _key(seed_step), batch, std, dtype)
+    g = grid.shape[0]
+    p, lam = sample(network, obs, _key(seed_step), batch - g, std, dtype)
+    return (jnp.concatenate([grid.astype(dtype), p]),
+            jnp.concatenate([jnp.zeros((g, lam.shape[-1]), dtype), lam]))
+
+
 @eqx.filter_jit
-def _learned_step(planner: Planner, sample, network, obs, seed_step, scene: Scene, last_anchor, safety,
+def _learned_step(planner: Planner, sample, network, obs, seed_step, scene: Scene, last_anchor, safety, grid,
                   batch: int, std):
     """(PlanResult, anchors and multipliers finite) of one step, all on the device: samples
-    (p, lam) from the network, clips p, solves the QP, puts the warm start and the safety
-    candidates in place, projects and selects. dtype: the scene's."""
+    (p, lam) from the network (after the grid rows), clips p, solves the QP, puts the warm
+    start and the safety candidates in place, projects and selects. dtype: the scene's."""
     dtype = scene.ego.dtype
-    p, lam = sample(network, obs, _key(seed_step), batch, std, dtype)
+    p, lam = _mixed(sample, network, obs, seed_step, grid, batch, std, dtype)
     result = planner.plan_step(scene, p, lam0=lam, clip=True, last_anchor=last_anchor, safety=safety)
     return result, jnp.all(jnp.isfinite(result.xi_star)) & jnp.all(jnp.isfinite(lam))
 
 
 @eqx.filter_jit
-def _learned_proposal(planner: Planner, sample, network, obs, seed_step, scene: Scene, batch: int, std):
+def _learned_proposal(planner: Planner, sample, network, obs, seed_step, scene: Scene, grid, batch: int, std):
     """(clipped QP anchors (B, 2n), multipliers (B, 2n)): ``_learned_step`` up to the QP."""
-    p, lam = sample(network, obs, _key(seed_step), batch, std, scene.ego.dtype)
+    p, lam = _mixed(sample, network, obs, seed_step, grid, batch, std, scene.ego.dtype)
     return planner.behaviour_anchors(scene, p, clip=True), lam
 
 
@@ -83,10 +117,14 @@ class _LearnedPlanner(ProjectionPlanner):
     _sample = staticmethod(_sample_cvae)
 
     def __init__(self, config: PlannerConfig, batch: int, *, model: LearnedModel, dtype: str = "float32",
-                 name: str | None = None) -> None:
+                 name: str | None = None, grid_share: float = 0.0) -> None:
         super().__init__(config, batch, dtype=dtype)
         if name is not None:
             self.name = name
+        self.grid_share = check_grid_share(grid_share)
+        if grid_rows(self.grid_share, batch) >= batch:
+            raise ValueError(f"planner {self.name!r}: grid_share {grid_share} leaves no network sample in a "
+                             f"batch of {batch}")
         if model.meta.get("kind") != self.kind:
             raise ValueError(f"planner {self.name!r} needs a {self.kind!r} network, got {model.meta.get('kind')!r}")
         mismatch = model.network.config.shape_mismatch(config)
@@ -99,6 +137,23 @@ class _LearnedPlanner(ProjectionPlanner):
     def _std(self) -> np.ndarray:
         return np.zeros(self.config.behaviour.num_inputs)
 
+    def grid_inputs_count(self) -> int:
+        """G, the rows of the road-wide grid in this planner's batch (``grid_rows``)."""
+        return grid_rows(self.grid_share, self.batch)
+
+    def grid_inputs(self, scene: Scene) -> np.ndarray | None:
+        """(G, 2m) float64 the batch's rows from the road-wide grid (``behaviour.road_grid`` of
+        ``grid_share`` x B rows, clipped), or None when there are none."""
+        if not self.grid_inputs_count():
+            return None
+        rows = int(round(self.grid_share * self.batch))
+        v_max, m = self.config.projection.problem.v_max, self.config.behaviour.num_segments
+        return clip_behaviour(road_grid(scene, rows, v_max, config=self.config.behaviour), scene.lanes, v_max, m)
+
+    def _grid(self, scene: Scene):
+        grid = self.grid_inputs(scene)
+        return None if grid is None else jnp.asarray(grid, self.dtype)
+
     def _inputs(self, scene: Scene, context: StepContext):
         obs, _ = self.observe(scene, self.config.projection.problem.max_obstacles)
         return jnp.asarray(obs, jnp.float32), jnp.asarray([self.seed, context.step], jnp.uint32)
@@ -107,7 +162,7 @@ class _LearnedPlanner(ProjectionPlanner):
         """The clipped QP anchors and the network's multipliers, as ``plan`` computes them."""
         obs, seed_step = self._inputs(scene, context)
         xi_star, lam = _learned_proposal(self.planner, self._sample, self.model, obs, seed_step,
-                                         self.device_scene(scene), self.batch, self._std())
+                                         self.device_scene(scene), self._grid(scene), self.batch, self._std())
         return Proposal(*jax.device_get((xi_star, lam)))
 
     def plan(self, scene: Scene, context: StepContext) -> PlanOutput:
@@ -118,14 +173,16 @@ class _LearnedPlanner(ProjectionPlanner):
         last, safety = (None if a is None else jnp.asarray(a, self.dtype) for a in (last, safety))
         result, finite = jax.device_get(_learned_step(
             self.planner, self._sample, self.model, obs, seed_step, self.device_scene(scene),
-            last, safety, self.batch, self._std()))
+            last, safety, self._grid(scene), self.batch, self._std()))
         if not finite:
             raise FloatingPointError(f"{self.name}: non-finite anchors or multipliers")
         return self.output(result)
 
     def describe(self) -> dict[str, Any]:
+        grid = self.grid_inputs_count()
         return super().describe() | {"weights": self.weights_path.name,
-                                     "weights_sha256": self.weights_meta.get("sha256", "")[:12]}
+                                     "weights_sha256": self.weights_meta.get("sha256", "")[:12]} | (
+                                         {"grid_share": self.grid_share, "grid_rows": grid} if grid else {})
 
 
 class SupervisedPlanner(_LearnedPlanner):

@@ -36,7 +36,9 @@ class BenchSettings:
     (field, value) pairs that override ``SimConfig`` fields after the step's. ``weights``: a
     weights file (.eqx, with its .json) every learned planner of the run loads instead of the
     shipped one; its checksum is part of the settings (``to_dict``), so a run directory never
-    mixes networks."""
+    mixes networks. ``grid_share``: the learned planners' share of the batch taken from the
+    road-wide grid (``planners.learned``; 0, the default, is left out of ``to_dict``, so runs
+    made before the option existed keep their fingerprint)."""
 
     preset: Preset
     traffic: str = "protocol"
@@ -47,8 +49,15 @@ class BenchSettings:
     step: str = "safe"
     sim_changes: tuple = ()
     weights: str | None = None  # None: the shipped weights
+    grid_share: float = 0.0  # of the batch, learned planners only
 
     def __post_init__(self) -> None:
+        from ..planners.learned import check_grid_share
+
+        try:
+            object.__setattr__(self, "grid_share", check_grid_share(self.grid_share))
+        except ValueError as exc:
+            raise ValueError(f"BenchSettings.{exc}") from None
         if self.step not in STEPS:
             raise ValueError(f"BenchSettings.step: must be one of {STEPS}, got {self.step!r}")
         if self.weights is not None:
@@ -89,7 +98,8 @@ class BenchSettings:
                 "iterations": self.planner_iterations, "duration": self.duration, "dtype": self.dtype,
                 "step": self.step, "sim_changes": [list(kv) for kv in self.sim_changes]} | (
                     {} if self.weights is None else
-                    {"weights": {"file": Path(self.weights).name, "sha256": self._weights_sha256}})
+                    {"weights": {"file": Path(self.weights).name, "sha256": self._weights_sha256}}) | (
+                    {"grid_share": self.grid_share} if self.grid_share else {})
 
     def fingerprint(self) -> str:
         text = json.dumps(self.to_dict(), sort_keys=True)
