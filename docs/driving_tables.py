@@ -5,7 +5,8 @@
 
 Reads the episodes written by docs/driving/full_table.sh (docs/driving/cpu-{4,2}-lane,
 cpu-{4,2}-lane-published, -extra, -iter25 and -iter75), docs/learning/variants.sh
-(docs/learning/variants), docs/learning/retrain.sh (docs/learning/retrain),
+(docs/learning/variants), docs/learning/retrain.sh (docs/learning/retrain), docs/learning/grid_share.sh
+(docs/learning/grid-share),
 docs/driving/step_study.sh (docs/driving/step-study; with ``penalty``,
 docs/driving/penalty-study) and the preset sweep (docs/driving/preset-sweep). Cells still running are printed with the episodes they have.
 Rates are counts with 95 % Wilson intervals, speeds collision-free means with 95 % t intervals
@@ -346,6 +347,80 @@ def retrain() -> None:
     print()
 
 
+GRID_SHARE = Path(__file__).resolve().parent / "learning" / "grid-share"
+#: (row label, its episodes' directory prefix, the network-alone row's prefix or None, the sampler,
+#: its convergence summary); directories under GRID_SHARE or, with "retrain/", under RETRAIN
+GRID_SHARE_ROWS = [
+    ("supervised (CVAE) alone", "supervised", None, "supervised", ROOT.parent / "figures" / "learned_convergence.json"),
+    ("supervised, a tenth of the batch from the grid", "supervised-mixed", "supervised", "supervised",
+     GRID_SHARE / "convergence.json"),
+    ("self-supervised (MLP) alone", "retrain/mlp-shipped", None, "self-supervised",
+     ROOT.parent / "figures" / "learned_convergence.json"),
+    ("self-supervised, a tenth of the batch from the grid", "self-supervised-mixed", "retrain/mlp-shipped",
+     "self-supervised", GRID_SHARE / "convergence.json")]
+
+
+def _grid_share_run(prefix: str, lanes: int) -> list[dict]:
+    base = RETRAIN / prefix.removeprefix("retrain/") if prefix.startswith("retrain/") else GRID_SHARE / prefix
+    return _read(Path(f"{base}-{lanes}-lane") / "episodes.jsonl")
+
+
+def _off_road_pairs(mine: list[dict], other: list[dict]) -> str:
+    """Off-road episodes only in ``mine`` / only in ``other`` on the seeds both hold, with the
+    exact McNemar p of those discordant pairs."""
+    from scipy.stats import binomtest
+
+    theirs = {r["seed"]: r for r in other}
+    pairs = [(r, theirs[r["seed"]]) for r in mine if r["seed"] in theirs]
+    if not pairs:
+        return "-"
+    only_a = sum(a["off_road"] and not b["off_road"] for a, b in pairs)
+    only_b = sum(b["off_road"] and not a["off_road"] for a, b in pairs)
+    p = float(binomtest(only_a, only_a + only_b, 0.5).pvalue) if only_a + only_b else 1.0
+    return f"{only_a} / {only_b} ({p:.2g})"
+
+
+def grid_share() -> None:
+    """docs/learning/grid_share.sh: the learned samplers alone and mixed with the road-wide grid
+    (``--grid-share 0.1``) at density 3.0 on both roads, paired with grid (docs/learning/retrain,
+    the same host and seeds) and the mixed ones with the network alone."""
+    print("| road | sampler | collisions, off-road, speed m/s [95 % CI] (n) | speed - grid m/s [95 % CI] (pairs) | "
+          "speed - the network alone | off-road only mixed / only alone (McNemar p) |")
+    print("|---|---|---|---|---|---|")
+    for lanes in (4, 2):
+        grid = _read(RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl")
+        for label, prefix, alone, _, _ in GRID_SHARE_ROWS:
+            mine = _grid_share_run(prefix, lanes)
+            rows = summarise(mine)
+            cells = [f"{rows[0]['collisions']}/{rows[0]['episodes']}, {rows[0]['off_road_episodes']}, {_speed(rows[0])}"
+                     if rows else "-"]
+            other = _grid_share_run(alone, lanes) if alone else []
+            for b in (grid, other):
+                pairs = [p for p in (paired_rows(mine, b) if mine and b else []) if p["paired_episodes"]]
+                cells.append(_speed_diff(pairs[0]) if pairs else "-")
+            cells.append(_off_road_pairs(mine, other) if other else "-")
+            print(f"| {lanes} lanes | {label} | " + " | ".join(cells) + " |")
+
+
+def grid_share_convergence() -> None:
+    """Each sampler's convergence (docs/learned_convergence.py), alone and mixed: the share of
+    samples with c_res <= 1e-2 and the scenes covered after 25 / 50 / 100 iterations with restarts."""
+    import json
+
+    print("| sampler | samples with c_res <= 1e-2 after 25 / 50 / 100 iterations, with restarts | "
+          "scenes with a feasible sample after 25 / 50 / 100, of 88 |")
+    print("|---|---|---|")
+    stored = {}
+    for label, prefix, _, sampler, path in [("grid", None, None, "grid", GRID_SHARE_ROWS[0][4])] + GRID_SHARE_ROWS:
+        if not path.exists():
+            print(f"| {label} | - | - |")
+            continue
+        summary = stored.setdefault(path, json.loads(path.read_text())["summary"])[sampler]
+        cells = [summary[f"restarts/{k}"] for k in (25, 50, 100)]
+        print(f"| {label} | " + " / ".join(f"{100 * c['share']:.1f} %" for c in cells) + " | "
+              + " / ".join(str(c["covered_scenes"]) for c in cells) + " |")
+
+
 def study() -> None:
     variants = [("shipped (braking, collision margin 0.6 m, longitudinal margin 2 m, headway 1 s, clearance 1.5 m, "
                  "approach slots)", None),
@@ -486,7 +561,8 @@ SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe
             "learned-4": lambda: learned_vs_grid(4), "learned-2": lambda: learned_vs_grid(2), "study": study,
             "learned-100-4": lambda: learned_100(4), "learned-100-2": lambda: learned_100(2),
             "iterations": iterations_table, "ablation": ablation, "variants": variants, "retrain": retrain,
-            "study-margin": study_margin,
+            "study-margin": study_margin, "grid-share": grid_share,
+            "grid-share-convergence": grid_share_convergence,
             "sweep": sweep, "penalty": penalty}
 
 

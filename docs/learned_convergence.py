@@ -12,7 +12,8 @@ convergence. Measured here directly, with no driving in the loop:
   networks' data came from seeds 1000-1031), every ``--every``-th planning step.
 - **Samplers**: ``grid`` (the road-wide grid of the safe step), ``supervised`` (the shipped
   CVAE) and ``self-supervised`` (the shipped MLP; ``--weights NAME=FILE`` measures another
-  network, e.g. one of a training sweep), ``--batch`` samples each, as their planners
+  network, e.g. one of a training sweep; ``--grid-share`` mixes the road-wide grid into the
+  learned samplers as ``diffproj bench --grid-share`` does), ``--batch`` samples each, as their planners
   propose them (``ProjectionPlanner.anchors``; no safety candidates, no warm start: the
   sampler's own samples), float32, the cpu preset's planner configuration of the road.
 - **Projection**: ``Planner.project`` for K = 25 / 50 / 75 / 100 iterations (the penalty ramp
@@ -65,16 +66,17 @@ def weights_files(ap: argparse.ArgumentParser, items: list[str], names) -> dict[
     return weights
 
 
-def proposal(name: str, config, batch: int, model, spec):
+def proposal(name: str, config, batch: int, model, spec, grid_share: float = 0.0):
     """(device scene, anchors xi* (B, 2n), multipliers (B, 2n) or None), float32: the first
     planning step's samples of sampler ``name`` in ``spec``'s scene, as its planner proposes
-    them (``ProjectionPlanner.anchors``: no safety candidates, no warm start), seed 0."""
+    them (``ProjectionPlanner.anchors``: no safety candidates, no warm start), seed 0; a learned
+    sampler with ``grid_share`` of its rows from the road-wide grid."""
     import jax.numpy as jnp
 
     from diffproj.planners import make_planner
     from diffproj.planners.base import StepContext
 
-    planner = make_planner(name, config, batch, model=model)
+    planner = make_planner(name, config, batch, model=model, grid_share=0.0 if name == "grid" else grid_share)
     planner.reset(0)
     proposed = planner.anchors(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
     scene = planner.device_scene(spec.scene)
@@ -94,9 +96,14 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", action="append", default=[], metavar="NAME=FILE",
                     help="the network file for learned sampler NAME (supervised or self-supervised) instead of "
                          "the shipped one (repeatable)")
+    ap.add_argument("--grid-share", type=float, default=0.0, metavar="FRACTION",
+                    help="the learned samplers' share of the batch from the road-wide grid (diffproj bench "
+                         "--grid-share; default 0: the network only)")
     ap.add_argument("--summarise", action="store_true", help="only recompute the summary and figure from OUT.json")
     args = ap.parse_args(argv)
     weights = weights_files(ap, args.weights, SAMPLERS[1:])
+    if not 0.0 <= args.grid_share < 1.0:
+        ap.error(f"--grid-share {args.grid_share}: must be in [0, 1)")
     out = Path(args.out)
     if args.summarise:
         stored = json.loads(out.with_suffix(".json").read_text())
@@ -129,7 +136,7 @@ def main(argv=None) -> int:
                       "no restarts": Planner(config.replace(restart=config.restart.replace(at=0.0)))}
         row = {"scene": spec.name, "lanes": lanes, "density": density, "samplers": {}}
         for name in SAMPLERS:
-            scene, xi_star, lam0 = proposal(name, config, args.batch, models.get(name), spec)
+            scene, xi_star, lam0 = proposal(name, config, args.batch, models.get(name), spec, args.grid_share)
             result = {}
             for label, projector in projectors.items():
                 for k in ITERATIONS:

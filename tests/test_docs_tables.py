@@ -105,3 +105,32 @@ def test_the_speed_profile_table_is_the_stored_one():
     for name, kind in (("supervised", "cvae"), ("self-supervised", "mlp"), ("supervised-noproj", "cvae-noproj"),
                        ("self-supervised-noproj", "mlp-noproj")):
         assert stored["weights_sha256"][name] == json.loads((weights / f"{kind}-cpu.json").read_text())["sha256"][:16]
+
+
+def test_the_grid_share_rows_were_driven_as_they_say():
+    """Each row of the grid-share table (docs/learning/grid_share.sh) holds 50 episodes per road on
+    the seeds of the grid run it is paired with, driven by the shipped network; the mixed rows with
+    a tenth of the batch from the grid (24 of 250 rows: road_grid keeps 3 speeds x 8 offsets), in
+    their settings and in every record, and the rows alone without; the mixed convergence summary
+    was measured with the same share."""
+    import json
+
+    tables = _tables_module()
+    weights = DOCS.parent / "diffproj" / "data" / "weights"
+    shipped = {name: json.loads((weights / f"{kind}-cpu.json").read_text())["sha256"][:12]
+               for name, kind in (("supervised", "cvae"), ("self-supervised", "mlp"))}
+    for _, prefix, _, sampler, _ in tables.GRID_SHARE_ROWS:
+        mixed = prefix.endswith("-mixed")
+        for lanes in (4, 2):
+            rs = tables._grid_share_run(prefix, lanes)
+            grid = tables.read_records(tables.RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl")
+            assert len(rs) == 50 and {r["seed"] for r in rs} == {r["seed"] for r in grid} == set(range(50)), prefix
+            for r in rs:
+                settings = r["planner_settings"]
+                assert r["planner"] == sampler and settings["weights_sha256"] == shipped[sampler], (prefix, r["seed"])
+                assert (settings.get("grid_share"), settings.get("grid_rows")) == ((0.1, 24) if mixed else (None, None))
+            if mixed:
+                run = json.loads((tables.GRID_SHARE / f"{prefix}-{lanes}-lane" / "run.json").read_text())
+                assert run["grid_share"] == 0.1
+    convergence = json.loads((tables.GRID_SHARE / "convergence.json").read_text())
+    assert convergence["settings"]["grid_share"] == 0.1 and len(convergence["scenes"]) == 88

@@ -70,10 +70,26 @@ def test_the_supervised_sampler_convergence_floor():
     assert c["supervised"]["share"] > c["grid"]["share"]
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="the CVAE covers 84 scenes, the grid 86")
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="the CVAE alone (the default sampler) covers 84 scenes, the grid 86")
 def test_the_supervised_sampler_convergence_goal():
     c = _convergence()
     assert c["supervised"]["covered_scenes"] >= c["grid"]["covered_scenes"]
+
+
+def test_the_mixed_samplers_meet_the_convergence_goal():
+    """With a tenth of the batch from the grid (``--grid-share 0.1``, docs/learning/grid_share.sh)
+    both learned samplers meet the goal against the default run's grid (reached: CVAE 86 scenes and
+    75.9 %, MLP 86 and 74.4 %, grid 86 and 46.0 %); the mixed run's own grid summary is the
+    default run's."""
+    path = DOCS / "learning" / "grid-share" / "convergence.json"
+    stored = json.loads(path.read_text())
+    assert stored["settings"]["grid_share"] == 0.1 and len(stored["scenes"]) == 88
+    mixed = {name: stored["summary"][name]["restarts/50"] for name in ("grid", "supervised", "self-supervised")}
+    c = _convergence()
+    assert mixed["grid"] == c["grid"]
+    for name in ("supervised", "self-supervised"):
+        assert mixed[name]["covered_scenes"] >= c["grid"]["covered_scenes"], name
+        assert mixed[name]["share"] > c["grid"]["share"], name
 
 
 def test_the_self_supervised_speed_floor_against_grid():
