@@ -402,6 +402,34 @@ def grid_share() -> None:
             print(f"| {lanes} lanes | {label} | " + " | ".join(cells) + " |")
 
 
+#: the kinds of a driven plan's sample (``sample_kind`` in the records), in the table's order
+DRIVEN_KINDS = ("sampler", "grid", "safety-follow", "safety-slower", "safety-stop", "warm")
+
+
+def grid_share_kinds() -> None:
+    """Which rows of the batch the grid planner and the learned samplers (alone and mixed) drove at
+    density 3.0: the kind of the driven plan's sample (``sample_kind``) over the planned steps that
+    drove a plan, and the steps that braked instead."""
+    print("| road | planner | planned steps | driven from the planner's own samples / the grid's rows / "
+          "safety-follow / safety-slower / safety-stop / the warm start | braked |")
+    print("|---|---|---|---|---|")
+    for lanes in (4, 2):
+        rows = [("grid", _read(RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl"))]
+        rows += [(label, _grid_share_run(prefix, lanes)) for label, prefix, _, _, _ in GRID_SHARE_ROWS]
+        for label, rs in rows:
+            if not rs or any("sample_kind" not in r for r in rs):
+                print(f"| {lanes} lanes | {label} | - | - | - |")
+                continue
+            kinds = collections.Counter(k for r in rs for k, c in zip(r["sample_kind"], r["choice"]) if c == "plan")
+            planned = sum(len(r["choice"]) for r in rs)
+            braked = sum(c == "brake" for r in rs for c in r["choice"])
+            unknown = set(kinds) - set(DRIVEN_KINDS)
+            if unknown:
+                raise ValueError(f"{label}, {lanes} lanes: unknown sample kinds {sorted(unknown)}")
+            driven = " / ".join(f"{100 * kinds.get(k, 0) / planned:.1f} %" for k in DRIVEN_KINDS)
+            print(f"| {lanes} lanes | {label} | {planned} | {driven} | {100 * braked / planned:.1f} % |")
+
+
 def grid_share_convergence() -> None:
     """Each sampler's convergence (docs/learned_convergence.py), alone and mixed: the share of
     samples with c_res <= 1e-2 and the scenes covered after 25 / 50 / 100 iterations with restarts."""
@@ -562,7 +590,7 @@ SECTIONS = {"forensic-published": lambda: forensic("-published"), "forensic-safe
             "learned-100-4": lambda: learned_100(4), "learned-100-2": lambda: learned_100(2),
             "iterations": iterations_table, "ablation": ablation, "variants": variants, "retrain": retrain,
             "study-margin": study_margin, "grid-share": grid_share,
-            "grid-share-convergence": grid_share_convergence,
+            "grid-share-convergence": grid_share_convergence, "grid-share-kinds": grid_share_kinds,
             "sweep": sweep, "penalty": penalty}
 
 

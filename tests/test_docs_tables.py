@@ -111,8 +111,9 @@ def test_the_grid_share_rows_were_driven_as_they_say():
     """Each row of the grid-share table (docs/learning/grid_share.sh) holds 50 episodes per road on
     the seeds of the grid run it is paired with, driven by the shipped network; the mixed rows with
     a tenth of the batch from the grid (24 of 250 rows: road_grid keeps 3 speeds x 8 offsets), in
-    their settings and in every record, and the rows alone without; the mixed convergence summary
-    was measured with the same share."""
+    their settings and in every record, and the rows alone without; every record (the grid's too)
+    holds the kind of each step's sample; the mixed convergence summary was measured with the
+    same share."""
     import json
 
     tables = _tables_module()
@@ -129,6 +130,9 @@ def test_the_grid_share_rows_were_driven_as_they_say():
                 settings = r["planner_settings"]
                 assert r["planner"] == sampler and settings["weights_sha256"] == shipped[sampler], (prefix, r["seed"])
                 assert (settings.get("grid_share"), settings.get("grid_rows")) == ((0.1, 24) if mixed else (None, None))
+                # the grid-share-kinds table counts these; grid rows only where the batch has them
+                assert len(r["sample_kind"]) == r["steps"] and ("grid" in r["sample_kind"]) <= mixed, (prefix, r["seed"])
+            assert all(len(r["sample_kind"]) == r["steps"] for r in grid)
             if mixed:
                 run = json.loads((tables.GRID_SHARE / f"{prefix}-{lanes}-lane" / "run.json").read_text())
                 assert run["grid_share"] == 0.1

@@ -149,6 +149,12 @@ def test_short_episode_for_every_planner(planner, lanes):
     assert len(record["timing"]["plan_ms"]) == record["steps"]
     assert record["plan_failures"] == 0
     assert all(np.isfinite(record["speed"])) and record["mean_speed"] > 0
+    assert len(record["sample_kind"]) == record["steps"]
+    kinds = {"sampler", "warm", "safety-follow", "safety-slower", "safety-stop"}
+    if planner in ("cem", "mppi", "idm"):
+        assert set(record["sample_kind"]) == {None}
+    else:
+        assert set(record["sample_kind"]) <= kinds
     json.dumps(record, allow_nan=False)
 
 

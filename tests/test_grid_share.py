@@ -13,6 +13,7 @@ from diffproj.behaviour import clip_behaviour, road_grid, road_grid_size
 from diffproj.learn.weights import load_planner_model
 from diffproj.planners import make_planner
 from diffproj.planners.base import StepContext
+from diffproj.safety import safety_rows
 from diffproj.scene_json import builtin_scenes
 from diffproj.sim.config import get_preset
 from diffproj.sim.settings import BenchSettings, planner_config
@@ -117,3 +118,21 @@ def test_a_mixed_run_cannot_resume_into_an_unmixed_directory(tmp_path):
     with pytest.raises(RunDirectoryError):
         check_run_file(out, BenchSettings(preset=get_preset("cpu"), grid_share=0.1), seeds=[0])
     assert "grid_share" not in json.loads((out / "run.json").read_text())
+
+
+def test_sample_kind_names_the_grid_rows_and_leaves_the_fixed_rows_theirs():
+    """Batch 40, share 0.25: rows 0-9 are the grid's, the safety candidates' rows (``safety_rows``)
+    and the last row keep the kinds the unmixed planner gives them, the rest are the network's."""
+    config, scene, model = _config(), _scene(), load_planner_model("supervised")
+    mixed = make_planner("supervised", config, 40, model=model, grid_share=0.25)
+    alone = make_planner("supervised", config, 40, model=model)
+    for p in (mixed, alone):
+        p.reset(0)
+        p.plan(scene, CONTEXT)  # leaves a previous plan (the last row is the warm start where used)
+    kinds = [mixed.sample_kind(i, 40) for i in range(40)]
+    fixed = safety_rows(40)
+    assert config.safety.candidates and len(fixed) > 0
+    assert kinds[:10] == ["grid"] * 10 and kinds[10:fixed.start] == ["sampler"] * (fixed.start - 10)
+    assert kinds[fixed.start:] == [alone.sample_kind(i, 40) for i in range(fixed.start, 40)]
+    assert "sampler" not in kinds[fixed.start:39] and "grid" not in kinds[10:]
+    assert "grid" not in [alone.sample_kind(i, 40) for i in range(40)]

@@ -156,6 +156,32 @@ def test_records_of_other_settings_or_without_run_json_are_refused(tmp_path):
         run_bench(jobs, settings, fresh, progress=False, executor=_fake_executor)
 
 
+def test_a_directory_keeps_the_device_count_it_was_started_with(tmp_path):
+    """run.json records the JAX device count of the run that started the directory; a resume
+    with another count is refused in one line (float32 plans depend on the batch's split), an
+    older run.json without a count is accepted and not given one, and Ray (count unknown) passes."""
+    import jax
+
+    from diffproj.bench.runner import check_run_file
+
+    settings, jobs = BenchSettings(TINY), jobs_for(["grid"], [4], [1.5], 2, 0)
+    run_bench(jobs, settings, tmp_path / "a", progress=False, executor=_fake_executor)
+    stored = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert stored["host_devices"] == jax.device_count() and stored["seeds"] == [0, 1]
+    records = read_records(tmp_path / "a" / "episodes.jsonl")
+    other = jax.device_count() + 1
+    with pytest.raises(RunDirectoryError, match=rf"driven on {jax.device_count()} JAX device\(s\), this run has {other}"):
+        check_run_file(tmp_path / "a", settings, [2], records, host_devices=other)
+    assert json.loads((tmp_path / "a" / "run.json").read_text()) == stored  # left as it was
+    assert check_run_file(tmp_path / "a", settings, [2], records, host_devices=None) == (0, 2)  # Ray
+    assert json.loads((tmp_path / "a" / "run.json").read_text())["host_devices"] == jax.device_count()
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "run.json").write_text(json.dumps({k: v for k, v in stored.items() if k != "host_devices"}))
+    assert check_run_file(old, settings, [3], records, host_devices=other) == (0, 3)
+    assert "host_devices" not in json.loads((old / "run.json").read_text())
+
+
 def test_weights_are_part_of_the_settings_and_a_directory_never_mixes_networks(tmp_path, capsys):
     """--weights: the file's checksum enters the settings id; records of a learned planner made
     with another network (the shipped weights replaced since) are refused, not resumed; bad

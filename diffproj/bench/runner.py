@@ -98,12 +98,18 @@ def _read_run_file(run_file: Path) -> dict[str, Any]:
 
 
 def check_run_file(out: Path, settings: BenchSettings, seeds: Sequence[int] = (),
-                   records: Sequence[dict[str, Any]] = ()) -> tuple[int, int] | None:
+                   records: Sequence[dict[str, Any]] = (), *, host_devices: int | None = None) -> tuple[int, int] | None:
     """Check ``out/run.json`` and the ``records`` already in ``out`` against this run, then
     write run.json with the seed range widened to ``seeds``. Returns the new seed range.
 
-    Refused (``RunDirectoryError``, one line): a run.json of other settings; records without
-    a run.json; a record of other settings than run.json's, or outside its seed range."""
+    ``host_devices``: the JAX devices this process drives its episodes with (float32 answers
+    depend on how a batch is split over them, ``diffproj._xla``), or None where unknown (Ray).
+    run.json keeps the count of the run that started the directory; a run.json without one
+    (an older directory, or one started through Ray) is not given one later.
+
+    Refused (``RunDirectoryError``, one line): a run.json of other settings or of another
+    device count; records without a run.json; a record of other settings than run.json's, or
+    outside its seed range."""
     run_file = out / "run.json"
     mine = settings.to_dict() | {"settings_id": settings.fingerprint()}
     path = out / "episodes.jsonl"
@@ -115,12 +121,22 @@ def check_run_file(out: Path, settings: BenchSettings, seeds: Sequence[int] = ()
                 f"settings id {theirs['settings_id']}, this run's {mine['settings_id']}): "
                 f"{json.dumps({k: v for k, v in theirs.items() if k != 'seeds'}, sort_keys=True)}; "
                 "use another --out directory")
+        theirs_devices = theirs.get("host_devices")
+        if host_devices is not None and theirs_devices is not None and theirs_devices != host_devices:
+            raise RunDirectoryError(
+                f"{run_file}: its episodes were driven on {theirs_devices} JAX device(s), this run has {host_devices}; "
+                f"float32 plans depend on the split, so the two would not mix (DIFFPROJ_CPU_DEVICES={theirs_devices} "
+                "resumes it); or use another --out directory")
+        if theirs_devices is not None:
+            mine["host_devices"] = theirs_devices
         known = theirs.get("seeds")
     elif records:
         raise RunDirectoryError(f"{path} holds {len(records)} record(s) but {run_file} is missing, so their "
                                 "settings cannot be checked: restore run.json, or use another --out")
     else:
         theirs, known = None, None
+        if host_devices is not None:
+            mine["host_devices"] = int(host_devices)
     for i, record in enumerate(records):
         where = f"{path}: record {i + 1}"
         missing = [k for k in ("planner", "lanes", "density", "seed") if k not in record]
@@ -205,7 +221,12 @@ def _run_bench_locked(jobs: list[Job], settings: BenchSettings, out: Path, *, pr
 
     path = out / "episodes.jsonl"
     records = read_records(path, repair=True)
-    check_run_file(out, settings, [j.seed for j in jobs], records)
+    devices = None
+    if ray_address is None:
+        import jax
+
+        devices = jax.device_count()
+    check_run_file(out, settings, [j.seed for j in jobs], records, host_devices=devices)
     check_weights(path, settings, {j.planner for j in jobs}, records)
     write_summary(out, summarise(records))  # rebuilt from the records, whatever the file held
     done = {Job(r["planner"], r["lanes"], r["density"], r["seed"]).key for r in records}

@@ -150,6 +150,12 @@ class _LearnedPlanner(ProjectionPlanner):
         v_max, m = self.config.projection.problem.v_max, self.config.behaviour.num_segments
         return clip_behaviour(road_grid(scene, rows, v_max, config=self.config.behaviour), scene.lanes, v_max, m)
 
+    def sample_kind(self, index: int, batch: int) -> str:
+        """As ``ProjectionPlanner.sample_kind``, with ``grid`` for the road-wide grid's rows
+        0 .. G - 1 of a mixed batch (the fixed rows at the end take precedence)."""
+        kind = super().sample_kind(index, batch)
+        return "grid" if kind == "sampler" and index < grid_rows(self.grid_share, batch) else kind
+
     def _grid(self, scene: Scene):
         grid = self.grid_inputs(scene)
         return None if grid is None else jnp.asarray(grid, self.dtype)

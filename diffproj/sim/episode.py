@@ -80,6 +80,7 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
         speeds, lateral, residuals, plan_ms, choices = [], [], [], [], []
         best_residuals: list[float | None] = []
         feasible_counts: list[int | None] = []
+        kinds: list[str | None] = []
         trace = StepTrace(config, sim.dt)
         predictor = Predictor(sim, sim.dt)
         ellipse = (config.projection.problem.ellipse_a, config.projection.problem.ellipse_b)
@@ -143,6 +144,7 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
             info = {} if proposed is None else (proposed.info or {})
             best_residuals.append(None if info.get("best_residual") is None else float(f"{info['best_residual']:.6g}"))
             feasible_counts.append(info.get("feasible"))
+            kinds.append(info.get("kind"))
             trace.add(k, observed, proposed, choice, reasons, speed)
             if on_step is not None:
                 on_step(env, observed, plan, command)
@@ -208,6 +210,7 @@ def run_episode(planner: MotionPlanner, sim: SimConfig, seed: int, *, on_step: S
             "residual": [None if r is None else float(f"{r:.6g}") for r in residuals],
             "best_residual": best_residuals,
             "feasible_samples": feasible_counts,
+            "sample_kind": kinds,
             "forensic": trace.dump() if collided else None,
             "timing": {"plan_ms": [round(v, 3) for v in plan_ms]},
         }
