@@ -357,7 +357,15 @@ GRID_SHARE_ROWS = [
     ("self-supervised (MLP) alone", "retrain/mlp-shipped", None, "self-supervised",
      ROOT.parent / "figures" / "learned_convergence.json"),
     ("self-supervised, a tenth of the batch from the grid", "self-supervised-mixed", "retrain/mlp-shipped",
-     "self-supervised", GRID_SHARE / "convergence.json")]
+     "self-supervised", GRID_SHARE / "convergence.json"),
+    ("supervised, half the batch from the grid", "supervised-half", "supervised", "supervised",
+     GRID_SHARE / "convergence-half.json"),
+    ("self-supervised, half the batch from the grid", "self-supervised-half", "retrain/mlp-shipped",
+     "self-supervised", GRID_SHARE / "convergence-half.json")]
+#: the share of the batch from the grid (``--grid-share``) and the grid rows it gives at batch 250,
+#: of the mixed rows' directory prefixes
+GRID_SHARES = {"supervised-mixed": (0.1, 24), "self-supervised-mixed": (0.1, 24),
+               "supervised-half": (0.5, 119), "self-supervised-half": (0.5, 119)}
 
 
 def _grid_share_run(prefix: str, lanes: int) -> list[dict]:

@@ -110,10 +110,10 @@ def test_the_speed_profile_table_is_the_stored_one():
 def test_the_grid_share_rows_were_driven_as_they_say():
     """Each row of the grid-share table (docs/learning/grid_share.sh) holds 50 episodes per road on
     the seeds of the grid run it is paired with, driven by the shipped network; the mixed rows with
-    a tenth of the batch from the grid (24 of 250 rows: road_grid keeps 3 speeds x 8 offsets), in
-    their settings and in every record, and the rows alone without; every record (the grid's too)
-    holds the kind of each step's sample; the mixed convergence summary was measured with the
-    same share."""
+    their share of the batch from the grid (``GRID_SHARES``: a tenth, 24 of 250 rows, road_grid
+    keeping 3 speeds x 8 offsets; half, 119 rows), in their settings and in every record, and the
+    rows alone without; every record (the grid's too) holds the kind of each step's sample; the
+    mixed convergence summaries were measured with the same shares."""
     import json
 
     tables = _tables_module()
@@ -121,7 +121,8 @@ def test_the_grid_share_rows_were_driven_as_they_say():
     shipped = {name: json.loads((weights / f"{kind}-cpu.json").read_text())["sha256"][:12]
                for name, kind in (("supervised", "cvae"), ("self-supervised", "mlp"))}
     for _, prefix, _, sampler, _ in tables.GRID_SHARE_ROWS:
-        mixed = prefix.endswith("-mixed")
+        mixed = prefix in tables.GRID_SHARES
+        share, rows = tables.GRID_SHARES.get(prefix, (None, None))
         for lanes in (4, 2):
             rs = tables._grid_share_run(prefix, lanes)
             grid = tables.read_records(tables.RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl")
@@ -129,12 +130,13 @@ def test_the_grid_share_rows_were_driven_as_they_say():
             for r in rs:
                 settings = r["planner_settings"]
                 assert r["planner"] == sampler and settings["weights_sha256"] == shipped[sampler], (prefix, r["seed"])
-                assert (settings.get("grid_share"), settings.get("grid_rows")) == ((0.1, 24) if mixed else (None, None))
+                assert (settings.get("grid_share"), settings.get("grid_rows")) == (share, rows)
                 # the grid-share-kinds table counts these; grid rows only where the batch has them
                 assert len(r["sample_kind"]) == r["steps"] and ("grid" in r["sample_kind"]) <= mixed, (prefix, r["seed"])
             assert all(len(r["sample_kind"]) == r["steps"] for r in grid)
             if mixed:
                 run = json.loads((tables.GRID_SHARE / f"{prefix}-{lanes}-lane" / "run.json").read_text())
-                assert run["grid_share"] == 0.1
-    convergence = json.loads((tables.GRID_SHARE / "convergence.json").read_text())
-    assert convergence["settings"]["grid_share"] == 0.1 and len(convergence["scenes"]) == 88
+                assert run["grid_share"] == share
+    for name, share in (("convergence.json", 0.1), ("convergence-half.json", 0.5)):
+        convergence = json.loads((tables.GRID_SHARE / name).read_text())
+        assert convergence["settings"]["grid_share"] == share and len(convergence["scenes"]) == 88

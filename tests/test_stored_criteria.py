@@ -79,17 +79,21 @@ def test_the_supervised_sampler_convergence_goal():
 def test_the_mixed_samplers_meet_the_convergence_goal():
     """With a tenth of the batch from the grid (``--grid-share 0.1``, docs/learning/grid_share.sh)
     both learned samplers meet the goal against the default run's grid (reached: CVAE 86 scenes and
-    75.9 %, MLP 86 and 74.4 %, grid 86 and 46.0 %); the mixed run's own grid summary is the
-    default run's."""
+    75.9 %, MLP 86 and 74.4 %, grid 86 and 46.0 %), and against the mixed run's own grid (the
+    AVX2 host's: 86 scenes, 10,121 feasible samples of 22,000 against the default run's 10,124 on
+    the AVX-512 host; the two hosts' grids are held to the same scenes and to 5e-4 in share,
+    about three times the difference measured)."""
     path = DOCS / "learning" / "grid-share" / "convergence.json"
     stored = json.loads(path.read_text())
     assert stored["settings"]["grid_share"] == 0.1 and len(stored["scenes"]) == 88
     mixed = {name: stored["summary"][name]["restarts/50"] for name in ("grid", "supervised", "self-supervised")}
     c = _convergence()
-    assert mixed["grid"] == c["grid"]
-    for name in ("supervised", "self-supervised"):
-        assert mixed[name]["covered_scenes"] >= c["grid"]["covered_scenes"], name
-        assert mixed[name]["share"] > c["grid"]["share"], name
+    assert mixed["grid"]["covered_scenes"] == c["grid"]["covered_scenes"]
+    assert abs(mixed["grid"]["share"] - c["grid"]["share"]) <= 5e-4
+    for grid in (c["grid"], mixed["grid"]):
+        for name in ("supervised", "self-supervised"):
+            assert mixed[name]["covered_scenes"] >= grid["covered_scenes"], name
+            assert mixed[name]["share"] > grid["share"], name
 
 
 def test_the_self_supervised_speed_floor_against_grid():

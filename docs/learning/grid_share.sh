@@ -1,9 +1,9 @@
 #!/bin/sh
 # The learned samplers mixed with the road-wide grid (diffproj bench --grid-share 0.1: the first
-# tenth of each batch from the grid planner's grid, the rest from the network), against the
-# network alone, at density 3.0 on both roads (seeds 0-49, cpu preset):
+# tenth of each batch from the grid planner's grid, the rest from the network; and 0.5, half of
+# it), against the network alone, at density 3.0 on both roads (seeds 0-49, cpu preset):
 # - the convergence measurement of docs/learned_convergence.py with the mixed samplers;
-# - supervised alone, supervised mixed and self-supervised mixed, driven on the host of
+# - supervised alone, and supervised and self-supervised mixed at both shares, driven on the host of
 #   docs/learning/retrain.sh, whose grid and shipped-MLP runs (the same seeds) they are paired with.
 #
 #   sh docs/learning/grid_share.sh
@@ -28,4 +28,7 @@ drive() { # name planner [options]
 drive supervised supervised
 drive supervised-mixed supervised --grid-share 0.1
 drive self-supervised-mixed self-supervised --grid-share 0.1
+drive self-supervised-half self-supervised --grid-share 0.5
+drive supervised-half supervised --grid-share 0.5
 $PYTHON docs/learned_convergence.py --grid-share 0.1 --out "$OUT/convergence" > /dev/null
+$PYTHON docs/learned_convergence.py --grid-share 0.5 --out "$OUT/convergence-half" > /dev/null
