@@ -376,15 +376,13 @@ def _grid_share_run(prefix: str, lanes: int) -> list[dict]:
 def _off_road_pairs(mine: list[dict], other: list[dict]) -> str:
     """Off-road episodes only in ``mine`` / only in ``other`` on the seeds both hold, with the
     exact McNemar p of those discordant pairs."""
-    from scipy.stats import binomtest
+    from diffproj.bench.report import discordant
 
     theirs = {r["seed"]: r for r in other}
     pairs = [(r, theirs[r["seed"]]) for r in mine if r["seed"] in theirs]
     if not pairs:
         return "-"
-    only_a = sum(a["off_road"] and not b["off_road"] for a, b in pairs)
-    only_b = sum(b["off_road"] and not a["off_road"] for a, b in pairs)
-    p = float(binomtest(only_a, only_a + only_b, 0.5).pvalue) if only_a + only_b else 1.0
+    only_a, only_b, _, p = discordant([a["off_road"] for a, _ in pairs], [b["off_road"] for _, b in pairs])
     return f"{only_a} / {only_b} ({p:.2g})"
 
 

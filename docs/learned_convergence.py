@@ -102,8 +102,12 @@ def main(argv=None) -> int:
     ap.add_argument("--summarise", action="store_true", help="only recompute the summary and figure from OUT.json")
     args = ap.parse_args(argv)
     weights = weights_files(ap, args.weights, SAMPLERS[1:])
-    if not 0.0 <= args.grid_share < 1.0:
-        ap.error(f"--grid-share {args.grid_share}: must be in [0, 1)")
+    from diffproj.planners.learned import check_grid_share
+
+    try:
+        check_grid_share(args.grid_share)
+    except ValueError as exc:
+        ap.error(f"--grid-share: {exc}")
     out = Path(args.out)
     if args.summarise:
         stored = json.loads(out.with_suffix(".json").read_text())

@@ -312,10 +312,21 @@ def _pairing(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> list[tuple[str
     raise ValueError(f"cannot pair the runs: A has planners {pa}, B has {pb} (no shared name, not one each)")
 
 
-def paired_rows(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per (planner pair, lanes, density): paired collision counts, exact McNemar p, speed difference."""
+def discordant(flags_a, flags_b) -> tuple[int, int, int, float]:
+    """(only a, only b, both, exact McNemar p) of paired outcomes ``flags_a``, ``flags_b`` (bools,
+    one per pair): the two-sided binomial test of only-a in the discordant pairs at 1/2."""
     from scipy.stats import binomtest
 
+    pairs = list(zip(flags_a, flags_b, strict=True))
+    only_a = sum(bool(x) and not y for x, y in pairs)
+    only_b = sum(bool(y) and not x for x, y in pairs)
+    both = sum(bool(x) and bool(y) for x, y in pairs)
+    p = float(binomtest(only_a, only_a + only_b, 0.5).pvalue) if only_a + only_b else 1.0
+    return only_a, only_b, both, p
+
+
+def paired_rows(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (planner pair, lanes, density): paired collision counts, exact McNemar p, speed difference."""
     from .summary import mean_interval
 
     rows = []
@@ -325,11 +336,8 @@ def paired_rows(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> list[dict[s
         cells = sorted({k[:2] for k in index_a} | {k[:2] for k in index_b})
         for lanes, density in cells:
             keys = sorted((k for k in index_a if k[:2] == (lanes, density) and k in index_b), key=lambda k: k[2])
-            only_a = sum(index_a[k]["collided"] and not index_b[k]["collided"] for k in keys)
-            only_b = sum(index_b[k]["collided"] and not index_a[k]["collided"] for k in keys)
-            both = sum(index_a[k]["collided"] and index_b[k]["collided"] for k in keys)
-            discordant = only_a + only_b
-            p = float(binomtest(only_a, discordant, 0.5).pvalue) if discordant else 1.0
+            only_a, only_b, both, p = discordant([index_a[k]["collided"] for k in keys],
+                                                 [index_b[k]["collided"] for k in keys])
             diffs = [float(index_a[k]["mean_speed"]) - float(index_b[k]["mean_speed"]) for k in keys
                      if not index_a[k]["collided"] and not index_b[k]["collided"]]
             mean, low, high = mean_interval(diffs)

@@ -31,19 +31,10 @@ def _size_problem(args: argparse.Namespace, settings, episodes: int | None = Non
 
 def _learned_option_problem(planners, settings) -> str | None:
     """One line when ``--grid-share`` is given for a planner that is not learned, or leaves no
-    network sample in the batch, else None."""
-    from ..planners import LEARNED_NAMES
-    from ..planners.learned import grid_rows
+    network sample in the batch, else None (``planners.learned.grid_share_problem``)."""
+    from ..planners.learned import grid_share_problem
 
-    if not settings.grid_share:
-        return None
-    others = [p for p in planners if p not in LEARNED_NAMES]
-    if others:
-        return f"--grid-share applies to the learned planners {list(LEARNED_NAMES)} only, not to {others}"
-    batch = settings.planner_batch
-    if grid_rows(settings.grid_share, batch) >= batch:
-        return f"--grid-share {settings.grid_share}: leaves no network sample in a batch of {batch}"
-    return None
+    return grid_share_problem(planners, settings.grid_share, settings.planner_batch, option="--grid-share")
 
 
 def _weights_problem(planners, weights: str) -> str | None:

@@ -21,7 +21,9 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
     or ``published``. ``grid_share``: the learned planners' share of the batch taken from the
     road-wide grid (``planners.learned``); the other planners take no such share."""
     if grid_share and name not in LEARNED_NAMES:
-        raise ValueError(f"grid_share applies to the learned planners {list(LEARNED_NAMES)} only, not to {name!r}")
+        from .learned import grid_share_problem
+
+        raise ValueError(grid_share_problem([name], grid_share, batch))
     if name == "grid":
         return GridPlanner(config, batch, dtype=dtype, grid=GridConfig(sampler=sampler))
     if name == "batch":

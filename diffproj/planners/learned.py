@@ -75,6 +75,22 @@ def check_grid_share(share) -> float:
     return value
 
 
+def grid_share_problem(planners, share: float, batch: int, *, option: str = "grid_share") -> str | None:
+    """One line when a share ``share`` > 0 of the batch from the grid is asked for planners
+    ``planners`` (names) that are not all learned, or leaves no network sample in a batch of
+    ``batch``, else None. ``option`` names the setting in the message."""
+    from . import LEARNED_NAMES
+
+    if not share:
+        return None
+    others = [p for p in planners if p not in LEARNED_NAMES]
+    if others:
+        return f"{option} applies to the learned planners {list(LEARNED_NAMES)} only, not to {others}"
+    if grid_rows(share, batch) >= batch:
+        return f"{option} {share}: leaves no network sample in a batch of {batch}"
+    return None
+
+
 def grid_rows(share: float, batch: int) -> int:
     """G, the road-wide grid's rows in a mixed batch of B = ``batch``: ``road_grid`` of
     round(share x B) rows, which keeps whole speeds x offsets (so G may be a little less)."""
@@ -122,9 +138,9 @@ class _LearnedPlanner(ProjectionPlanner):
         if name is not None:
             self.name = name
         self.grid_share = check_grid_share(grid_share)
-        if grid_rows(self.grid_share, batch) >= batch:
-            raise ValueError(f"planner {self.name!r}: grid_share {grid_share} leaves no network sample in a "
-                             f"batch of {batch}")
+        problem = grid_share_problem((), self.grid_share, batch)  # no other planners: only the rows
+        if problem:
+            raise ValueError(f"planner {self.name!r}: {problem}")
         if model.meta.get("kind") != self.kind:
             raise ValueError(f"planner {self.name!r} needs a {self.kind!r} network, got {model.meta.get('kind')!r}")
         mismatch = model.network.config.shape_mismatch(config)
