@@ -13,7 +13,8 @@ convergence. Measured here directly, with no driving in the loop:
 - **Samplers**: ``grid`` (the road-wide grid of the safe step), ``supervised`` (the shipped
   CVAE) and ``self-supervised`` (the shipped MLP; ``--weights NAME=FILE`` measures another
   network, e.g. one of a training sweep; ``--grid-share`` mixes the road-wide grid into the
-  learned samplers as ``diffproj bench --grid-share`` does), ``--batch`` samples each, as their planners
+  learned samplers as ``diffproj bench --grid-share`` does, ``--shift-std`` gives the
+  self-supervised sampler its shared shifts as ``diffproj bench --shift-std`` does), ``--batch`` samples each, as their planners
   propose them (``ProjectionPlanner.anchors``; no safety candidates, no warm start: the
   sampler's own samples), float32, the cpu preset's planner configuration of the road.
 - **Projection**: ``Planner.project`` for K = 25 / 50 / 75 / 100 iterations (the penalty ramp
@@ -66,17 +67,19 @@ def weights_files(ap: argparse.ArgumentParser, items: list[str], names) -> dict[
     return weights
 
 
-def proposal(name: str, config, batch: int, model, spec, grid_share: float = 0.0):
+def proposal(name: str, config, batch: int, model, spec, grid_share: float = 0.0, shift_std=(0.0, 0.0)):
     """(device scene, anchors xi* (B, 2n), multipliers (B, 2n) or None), float32: the first
     planning step's samples of sampler ``name`` in ``spec``'s scene, as its planner proposes
     them (``ProjectionPlanner.anchors``: no safety candidates, no warm start), seed 0; a learned
-    sampler with ``grid_share`` of its rows from the road-wide grid."""
+    sampler with ``grid_share`` of its rows from the road-wide grid, the self-supervised one
+    with the shared shifts ``shift_std`` (m/s, m)."""
     import jax.numpy as jnp
 
     from diffproj.planners import make_planner
     from diffproj.planners.base import StepContext
 
-    planner = make_planner(name, config, batch, model=model, grid_share=0.0 if name == "grid" else grid_share)
+    planner = make_planner(name, config, batch, model=model, grid_share=0.0 if name == "grid" else grid_share,
+                           shift_std=shift_std if name == "self-supervised" else (0.0, 0.0))
     planner.reset(0)
     proposed = planner.anchors(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
     scene = planner.device_scene(spec.scene)
@@ -99,15 +102,22 @@ def main(argv=None) -> int:
     ap.add_argument("--grid-share", type=float, default=0.0, metavar="FRACTION",
                     help="the learned samplers' share of the batch from the road-wide grid (diffproj bench "
                          "--grid-share; default 0: the network only)")
+    ap.add_argument("--shift-std", default="0,0", metavar="SPEED,OFFSET",
+                    help="the self-supervised sampler's shared speed (m/s) and lateral (m) shifts (diffproj bench "
+                         "--shift-std; default 0,0: none)")
     ap.add_argument("--summarise", action="store_true", help="only recompute the summary and figure from OUT.json")
     args = ap.parse_args(argv)
     weights = weights_files(ap, args.weights, SAMPLERS[1:])
-    from diffproj.planners.learned import check_grid_share
+    from diffproj.planners.learned import check_grid_share, check_shift_std
 
     try:
         check_grid_share(args.grid_share)
     except ValueError as exc:
         ap.error(f"--grid-share: {exc}")
+    try:
+        args.shift_std = check_shift_std(args.shift_std)
+    except ValueError as exc:
+        ap.error(f"--shift-std: {exc}")
     out = Path(args.out)
     if args.summarise:
         stored = json.loads(out.with_suffix(".json").read_text())
@@ -140,7 +150,8 @@ def main(argv=None) -> int:
                       "no restarts": Planner(config.replace(restart=config.restart.replace(at=0.0)))}
         row = {"scene": spec.name, "lanes": lanes, "density": density, "samplers": {}}
         for name in SAMPLERS:
-            scene, xi_star, lam0 = proposal(name, config, args.batch, models.get(name), spec, args.grid_share)
+            scene, xi_star, lam0 = proposal(name, config, args.batch, models.get(name), spec, args.grid_share,
+                                            args.shift_std)
             result = {}
             for label, projector in projectors.items():
                 for k in ITERATIONS:

@@ -140,3 +140,31 @@ def test_the_grid_share_rows_were_driven_as_they_say():
     for name, share in (("convergence.json", 0.1), ("convergence-half.json", 0.5)):
         convergence = json.loads((tables.GRID_SHARE / name).read_text())
         assert convergence["settings"]["grid_share"] == share and len(convergence["scenes"]) == 88
+
+
+def test_the_spread_rows_were_driven_as_they_say():
+    """The spread table (docs/learning/spread.sh): the shipped MLP with the shifts of
+    ``SPREAD_SHIFT`` in run.json and in every record, 50 episodes per road and density on the
+    seeds 0-49 of the grid runs it is paired with (grid at 3.0 from docs/learning/retrain), and
+    its convergence summary measured with the same shifts."""
+    import json
+
+    tables = _tables_module()
+    shipped = json.loads((DOCS.parent / "diffproj" / "data" / "weights" / "mlp-cpu.json").read_text())["sha256"]
+    shift = {"speed_mps": tables.SPREAD_SHIFT[0], "offset_m": tables.SPREAD_SHIFT[1]}
+    for lanes in (4, 2):
+        run = tables.SPREAD / f"self-supervised-shift-{lanes}-lane"
+        assert json.loads((run / "run.json").read_text())["shift_std"] == list(tables.SPREAD_SHIFT)
+        rs = tables.read_records(run / "episodes.jsonl")
+        grid = tables._spread_grid(lanes)
+        for density in (1.5, 2.5, 3.0):
+            mine = [r for r in rs if r["density"] == density]
+            theirs = [r for r in grid if r["density"] == density]
+            assert {r["seed"] for r in mine} == {r["seed"] for r in theirs} == set(range(50)), (lanes, density)
+            assert len(mine) == len(theirs) == 50
+        assert all(r["planner_settings"]["shift_std"] == shift for r in rs)
+        assert all(r["planner_settings"]["weights_sha256"] == shipped[:12] for r in rs)
+        assert all("shift_std" not in r["planner_settings"] for r in grid)
+    convergence = json.loads((tables.SPREAD / "convergence-shift.json").read_text())
+    assert convergence["settings"]["shift_std"] == list(tables.SPREAD_SHIFT)
+    assert convergence["settings"]["weights"]["self-supervised"]["sha256"] == shipped[:16]

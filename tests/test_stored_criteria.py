@@ -113,6 +113,41 @@ def test_the_self_supervised_goal_at_least_as_fast_as_grid_everywhere():
     assert min(_speed_ratios("self-supervised", "grid").values()) >= 1.0
 
 
+def _shifted_ratios() -> dict:
+    """(lanes, density) -> the shifted self-supervised planner's collision-free mean speed over
+    grid's, both driven on one host and seeds (docs/learning/spread.sh), and its collisions
+    minus grid's."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("driving_tables", DOCS / "driving_tables.py")
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    out = {}
+    for lanes in (4, 2):
+        mine = {r["density"]: r for r in summarise(read_records(
+            tables.SPREAD / f"self-supervised-shift-{lanes}-lane" / "episodes.jsonl"))}
+        grid = {r["density"]: r for r in summarise(tables._spread_grid(lanes))}
+        for d in DENSITIES:
+            out[(lanes, d)] = (mine[d]["mean_speed"] / grid[d]["mean_speed"], mine[d]["collisions"] - grid[d]["collisions"])
+    return out
+
+
+def test_the_shifted_self_supervised_speed_floor_against_grid():
+    """With the shared shifts (``--shift-std 5,4``), reached: 0.94-1.002 x grid's mean speed (the
+    lowest: four lanes at 3.0, 7.85 against 8.32 m/s). Floor: 0.85 (9 points of margin: the
+    relative half-width of that cell's speed interval, 0.70 / 7.85), and in no cell more than 2
+    collisions above grid's."""
+    cells = _shifted_ratios()
+    assert min(ratio for ratio, _ in cells.values()) >= 0.85
+    assert max(extra for _, extra in cells.values()) <= 2
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="with the shared shifts the self-supervised planner reaches grid's speed in 1 of 6 cells")
+def test_the_shifted_self_supervised_goal_at_least_as_fast_as_grid_everywhere():
+    assert min(ratio for ratio, _ in _shifted_ratios().values()) >= 1.0
+
+
 def _dense_pairs(lanes: int):
     records = [r for name in (f"cpu-{lanes}-lane", f"cpu-{lanes}-lane-extra")
                for r in read_records(DOCS / "driving" / name / "episodes.jsonl") if r["density"] == 3.0]

@@ -18,7 +18,7 @@ def _settings(args: argparse.Namespace):
     return BenchSettings(preset=get_preset(args.preset), traffic=args.traffic, batch=args.batch,
                          iterations=args.iterations, duration=args.duration, dtype=args.dtype,
                          step=args.step, sim_changes=tuple(args.sim), weights=getattr(args, "weights", None),
-                         grid_share=getattr(args, "grid_share", 0.0))
+                         grid_share=getattr(args, "grid_share", 0.0), shift_std=getattr(args, "shift_std", (0.0, 0.0)))
 
 
 def _size_problem(args: argparse.Namespace, settings, episodes: int | None = None) -> str | None:
@@ -31,10 +31,12 @@ def _size_problem(args: argparse.Namespace, settings, episodes: int | None = Non
 
 def _learned_option_problem(planners, settings) -> str | None:
     """One line when ``--grid-share`` is given for a planner that is not learned, or leaves no
-    network sample in the batch, else None (``planners.learned.grid_share_problem``)."""
-    from ..planners.learned import grid_share_problem
+    network sample in the batch, or ``--shift-std`` for one that is not self-supervised, else None
+    (``planners.learned.grid_share_problem``, ``shift_std_problem``)."""
+    from ..planners.learned import grid_share_problem, shift_std_problem
 
-    return grid_share_problem(planners, settings.grid_share, settings.planner_batch, option="--grid-share")
+    return (grid_share_problem(planners, settings.grid_share, settings.planner_batch, option="--grid-share")
+            or shift_std_problem(planners, settings.shift_std, option="--shift-std"))
 
 
 def _weights_problem(planners, weights: str) -> str | None:

@@ -3,7 +3,11 @@ multipliers, projected by the shared solver and selected like every other planne
 
 Supervised: B latent samples z ~ N(0, I) are decoded with the observation into (p, lam).
 Self-supervised: the MLP gives the mean (p, lam); the B samples are p + sigma eps with a
-constant diagonal sigma (``speed_std``, ``offset_std``), all starting from lam. With
+constant diagonal sigma (``speed_std``, ``offset_std``), all starting from lam; with
+``shift_std`` = (s_v, s_y) > 0 each sample also gets one speed shift s_v delta_v (m/s) added to
+all its speed inputs and one lateral shift s_y delta_y (m) added to all its offsets, delta ~
+N(0, 1): a constant covariance diag(sigma^2) + s_v^2 1 1^T + s_y^2 1 1^T, so that the batch
+holds whole faster, slower and other-lane versions of the network's plan. With
 ``grid_share`` > 0 the batch's first G rows are the road-wide grid of the grid planner
 (``behaviour.road_grid``, about grid_share x B rows, zero multipliers) and the network gives
 the other B - G: a mixed sampler, so that the batch keeps the grid's stops and lane offsets
@@ -51,12 +55,22 @@ def _sample_cvae(network, obs, key, batch: int, std, dtype):
 
 
 def _sample_mlp(network, obs, key, batch: int, std, dtype):
-    """(p (B, 2m), lam (B, 2n)) in ``dtype``: the mean p and B - 1 draws p + std eps around it,
-    all with the network's multipliers."""
+    """(p (B, 2m), lam (B, 2n)) in ``dtype``: the mean p and B - 1 draws around it, all with
+    the network's multipliers. ``std`` = (sigma (2m,), (s_v, s_y)): p + sigma eps, eps ~ N(0, I)
+    per input, plus, when s_v or s_y > 0 (static floats), s_v delta_v on every speed input and
+    s_y delta_y on every offset, one (delta_v, delta_y) ~ N(0, I) per sample drawn from another
+    key, so that zero shifts give the diagonal sampler's draws exactly."""
+    sigma, (s_v, s_y) = std
     p_mean, lam = network(obs)
     p_mean = p_mean.astype(dtype)
     eps = jax.random.normal(key, (batch, p_mean.shape[-1])).astype(dtype)
-    p = (p_mean[None, :] + jnp.asarray(std, dtype)[None, :] * eps).at[0].set(p_mean)
+    p = p_mean[None, :] + jnp.asarray(sigma, dtype)[None, :] * eps
+    if s_v or s_y:
+        m = p_mean.shape[-1] // 2
+        delta = jax.random.normal(jax.random.fold_in(key, 1), (batch, 2)).astype(dtype)
+        p = p + jnp.concatenate([jnp.broadcast_to(s_v * delta[:, :1], (batch, m)),
+                                 jnp.broadcast_to(s_y * delta[:, 1:], (batch, m))], axis=1)
+    p = p.at[0].set(p_mean)
     return p, jnp.broadcast_to(lam.astype(dtype), (batch, lam.shape[-1]))
 
 
@@ -73,6 +87,33 @@ def check_grid_share(share) -> float:
     if not 0.0 <= value < 1.0:
         raise ValueError(f"grid_share must be in [0, 1), got {share!r}")
     return value
+
+
+SHIFTED = ("self-supervised", "self-supervised-noproj")  # the planners that take shift_std
+
+
+def check_shift_std(value) -> tuple[float, float]:
+    """``value`` ((s_v, s_y) or "s_v,s_y") as two finite floats >= 0 (m/s, m), or ValueError
+    naming the option."""
+    parts = value.split(",") if isinstance(value, str) else value
+    try:
+        pair = tuple(float(v) for v in parts)
+    except (TypeError, ValueError):
+        pair = ()
+    if len(pair) != 2 or not all(np.isfinite(v) and v >= 0.0 for v in pair):
+        raise ValueError(f"shift_std must be two finite numbers >= 0 (speed m/s, offset m), got {value!r}")
+    return pair
+
+
+def shift_std_problem(planners, shift, *, option: str = "shift_std") -> str | None:
+    """One line when shifts ``shift`` (s_v, s_y) other than (0, 0) are asked for planners
+    ``planners`` (names) that are not self-supervised, else None."""
+    if not any(shift):
+        return None
+    others = [p for p in planners if p not in SHIFTED]
+    if others:
+        return f"{option} applies to the self-supervised planners {list(SHIFTED)} only, not to {others}"
+    return None
 
 
 def grid_share_problem(planners, share: float, batch: int, *, option: str = "grid_share") -> str | None:
@@ -219,9 +260,17 @@ class SelfSupervisedPlanner(SupervisedPlanner):
     speed_std = 2.0  # m/s
     offset_std = 1.0  # m
 
-    def _std(self) -> np.ndarray:
+    def __init__(self, config: PlannerConfig, batch: int, *, model: LearnedModel, dtype: str = "float32",
+                 name: str | None = None, grid_share: float = 0.0, shift_std=(0.0, 0.0)) -> None:
+        super().__init__(config, batch, model=model, dtype=dtype, name=name, grid_share=grid_share)
+        self.shift_std = check_shift_std(shift_std)
+
+    def _std(self):
         m = self.config.behaviour.num_segments
-        return np.concatenate([np.full(m, self.speed_std), np.full(m, self.offset_std)])
+        return np.concatenate([np.full(m, self.speed_std), np.full(m, self.offset_std)]), self.shift_std
 
     def describe(self) -> dict[str, Any]:
-        return super().describe() | {"speed_std_mps": self.speed_std, "offset_std_m": self.offset_std}
+        # the shifts only when set, so that records driven before they existed keep their settings
+        return super().describe() | {"speed_std_mps": self.speed_std, "offset_std_m": self.offset_std} | (
+            {"shift_std": {"speed_mps": self.shift_std[0], "offset_m": self.shift_std[1]}} if any(self.shift_std)
+            else {})

@@ -38,7 +38,9 @@ class BenchSettings:
     shipped one; its checksum is part of the settings (``to_dict``), so a run directory never
     mixes networks. ``grid_share``: the learned planners' share of the batch taken from the
     road-wide grid (``planners.learned``; 0, the default, is left out of ``to_dict``, so runs
-    made before the option existed keep their fingerprint)."""
+    made before the option existed keep their fingerprint). ``shift_std``: the self-supervised
+    planners' shared speed and lateral shifts (m/s, m; ``planners.learned``; (0, 0), the default,
+    is left out of ``to_dict`` likewise)."""
 
     preset: Preset
     traffic: str = "protocol"
@@ -50,12 +52,14 @@ class BenchSettings:
     sim_changes: tuple = ()
     weights: str | None = None  # None: the shipped weights
     grid_share: float = 0.0  # of the batch, learned planners only
+    shift_std: tuple = (0.0, 0.0)  # (m/s, m), self-supervised planners only
 
     def __post_init__(self) -> None:
-        from ..planners.learned import check_grid_share
+        from ..planners.learned import check_grid_share, check_shift_std
 
         try:
             object.__setattr__(self, "grid_share", check_grid_share(self.grid_share))
+            object.__setattr__(self, "shift_std", check_shift_std(self.shift_std))
         except ValueError as exc:
             raise ValueError(f"BenchSettings.{exc}") from None
         if self.step not in STEPS:
@@ -99,7 +103,8 @@ class BenchSettings:
                 "step": self.step, "sim_changes": [list(kv) for kv in self.sim_changes]} | (
                     {} if self.weights is None else
                     {"weights": {"file": Path(self.weights).name, "sha256": self._weights_sha256}}) | (
-                    {"grid_share": self.grid_share} if self.grid_share else {})
+                    {"grid_share": self.grid_share} if self.grid_share else {}) | (
+                    {"shift_std": list(self.shift_std)} if any(self.shift_std) else {})
 
     def fingerprint(self) -> str:
         text = json.dumps(self.to_dict(), sort_keys=True)
