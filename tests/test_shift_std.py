@@ -3,7 +3,6 @@ shift per sample, added to all its speed inputs and all its offsets; checked at 
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
