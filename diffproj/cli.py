@@ -95,9 +95,9 @@ def _add_driving_options(p: argparse.ArgumentParser, *, multiple: bool, planner:
                             "of the grid planner, the rest from the network (default 0: the network only); "
                             "stored in run.json")
         p.add_argument("--shift-std", type=_shift_std, default=(0.0, 0.0), metavar="SPEED,OFFSET",
-                       help="self-supervised planners: standard deviations of one speed shift (m/s) and one "
-                            "lateral shift (m) per sample, added to all its speed inputs and all its offsets "
-                            "(default 0,0: the diagonal spread alone); stored in run.json")
+                       help="learned planners: standard deviations of one speed shift (m/s) and one lateral "
+                            "shift (m) per sample, added to all its speed inputs and all its offsets (default "
+                            "0,0: none); stored in run.json")
     p.add_argument("--lanes", nargs=nargs, type=int, choices=(2, 4), default=[4] if multiple else 4,
                    help="road type(s): 2 or 4 lanes (default 4)")
     p.add_argument("--density", nargs=nargs, type=_positive_float, default=[1.5] if multiple else 1.5,

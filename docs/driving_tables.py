@@ -409,8 +409,12 @@ def grid_share() -> None:
 
 
 SPREAD = Path(__file__).resolve().parent / "learning" / "spread"
-#: the shared shifts (``--shift-std``, m/s and m) of the self-supervised runs under SPREAD
+#: the shared shifts (``--shift-std``, m/s and m) of the learned runs under SPREAD
 SPREAD_SHIFT = (5.0, 4.0)
+#: (planner, its shifted runs' directory prefix under SPREAD, the same network's runs without
+#: shifts on the same host: docs/learning/retrain for the MLP, docs/learning/grid-share for the CVAE)
+SPREAD_ROWS = [("self-supervised", "self-supervised-shift", RETRAIN / "mlp-shipped"),
+               ("supervised", "supervised-shift", GRID_SHARE / "supervised")]
 
 
 def _spread_grid(lanes: int) -> list[dict]:
@@ -421,36 +425,39 @@ def _spread_grid(lanes: int) -> list[dict]:
 
 
 def spread() -> None:
-    """docs/learning/spread.sh: the shipped MLP with shared speed and lateral shifts
-    (``--shift-std 5,4``) on both roads and three densities, paired with grid on the same host
-    and seeds; at density 3.0 also with the MLP without them (docs/learning/retrain, same host)."""
-    print("| road | density | with shifts: collisions, off-road, speed m/s [95 % CI] (n) | grid: the same | "
+    """docs/learning/spread.sh: the shipped networks with shared speed and lateral shifts
+    (``--shift-std 5,4``), the MLP on both roads and three densities, the CVAE at 3.0, paired
+    with grid on the same host and seeds and at density 3.0 with the same network without
+    shifts (same host)."""
+    print("| road | planner | density | with shifts: collisions, off-road, speed m/s [95 % CI] (n) | grid: the same | "
           "collided only with shifts / only grid (McNemar p) | speed with shifts - grid m/s [95 % CI] (pairs) | "
           "off-road only with shifts / only grid (McNemar p) | speed with shifts - without (pairs) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for lanes in (4, 2):
-        mine_all = _read(SPREAD / f"self-supervised-shift-{lanes}-lane" / "episodes.jsonl")
         grid_all = _spread_grid(lanes)
-        alone_all = _read(RETRAIN / f"mlp-shipped-{lanes}-lane" / "episodes.jsonl")
-        for density in (1.5, 2.5, 3.0):
-            mine, grid, alone = ([r for r in rs if r["density"] == density] for rs in (mine_all, grid_all, alone_all))
-            if not mine:
-                continue
-            cells = []
-            for rs in (mine, grid):
-                row = summarise(rs)
-                cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, "
-                             f"{_speed(row[0])}" if row else "-")
-            pairs = [p for p in (paired_rows(mine, grid) if grid else []) if p["paired_episodes"]]
-            if pairs:
-                p = pairs[0]
-                cells += [f"{p['only_a']} / {p['only_b']} ({p['mcnemar_exact_p']:.2g})", _speed_diff(p)]
-            else:
-                cells += ["-", "-"]
-            cells.append(_off_road_pairs(mine, grid) if grid else "-")
-            against = [p for p in (paired_rows(mine, alone) if alone else []) if p["paired_episodes"]]
-            cells.append(_speed_diff(against[0]) if against else "-")
-            print(f"| {lanes} lanes | {density} | " + " | ".join(cells) + " |")
+        for planner, prefix, without in SPREAD_ROWS:
+            mine_all = _read(SPREAD / f"{prefix}-{lanes}-lane" / "episodes.jsonl")
+            alone_all = _read(Path(f"{without}-{lanes}-lane") / "episodes.jsonl")
+            for density in (1.5, 2.5, 3.0):
+                mine, grid, alone = ([r for r in rs if r["density"] == density]
+                                     for rs in (mine_all, grid_all, alone_all))
+                if not mine:
+                    continue
+                cells = []
+                for rs in (mine, grid):
+                    row = summarise(rs)
+                    cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, "
+                                 f"{_speed(row[0])}" if row else "-")
+                pairs = [p for p in (paired_rows(mine, grid) if grid else []) if p["paired_episodes"]]
+                if pairs:
+                    p = pairs[0]
+                    cells += [f"{p['only_a']} / {p['only_b']} ({p['mcnemar_exact_p']:.2g})", _speed_diff(p)]
+                else:
+                    cells += ["-", "-"]
+                cells.append(_off_road_pairs(mine, grid) if grid else "-")
+                against = [p for p in (paired_rows(mine, alone) if alone else []) if p["paired_episodes"]]
+                cells.append(_speed_diff(against[0]) if against else "-")
+                print(f"| {lanes} lanes | {planner} | {density} | " + " | ".join(cells) + " |")
 
 
 #: the kinds of a driven plan's sample (``sample_kind`` in the records), in the table's order

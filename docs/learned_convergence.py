@@ -14,7 +14,7 @@ convergence. Measured here directly, with no driving in the loop:
   CVAE) and ``self-supervised`` (the shipped MLP; ``--weights NAME=FILE`` measures another
   network, e.g. one of a training sweep; ``--grid-share`` mixes the road-wide grid into the
   learned samplers as ``diffproj bench --grid-share`` does, ``--shift-std`` gives the
-  self-supervised sampler its shared shifts as ``diffproj bench --shift-std`` does), ``--batch`` samples each, as their planners
+  learned samplers their shared shifts as ``diffproj bench --shift-std`` does), ``--batch`` samples each, as their planners
   propose them (``ProjectionPlanner.anchors``; no safety candidates, no warm start: the
   sampler's own samples), float32, the cpu preset's planner configuration of the road.
 - **Projection**: ``Planner.project`` for K = 25 / 50 / 75 / 100 iterations (the penalty ramp
@@ -71,15 +71,15 @@ def proposal(name: str, config, batch: int, model, spec, grid_share: float = 0.0
     """(device scene, anchors xi* (B, 2n), multipliers (B, 2n) or None), float32: the first
     planning step's samples of sampler ``name`` in ``spec``'s scene, as its planner proposes
     them (``ProjectionPlanner.anchors``: no safety candidates, no warm start), seed 0; a learned
-    sampler with ``grid_share`` of its rows from the road-wide grid, the self-supervised one
-    with the shared shifts ``shift_std`` (m/s, m)."""
+    sampler with ``grid_share`` of its rows from the road-wide grid and the shared shifts
+    ``shift_std`` (m/s, m)."""
     import jax.numpy as jnp
 
     from diffproj.planners import make_planner
     from diffproj.planners.base import StepContext
 
     planner = make_planner(name, config, batch, model=model, grid_share=0.0 if name == "grid" else grid_share,
-                           shift_std=shift_std if name == "self-supervised" else (0.0, 0.0))
+                           shift_std=(0.0, 0.0) if name == "grid" else shift_std)
     planner.reset(0)
     proposed = planner.anchors(spec.scene, StepContext(step=0, dt=0.2, displacement=np.zeros(2)))
     scene = planner.device_scene(spec.scene)
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
                     help="the learned samplers' share of the batch from the road-wide grid (diffproj bench "
                          "--grid-share; default 0: the network only)")
     ap.add_argument("--shift-std", default="0,0", metavar="SPEED,OFFSET",
-                    help="the self-supervised sampler's shared speed (m/s) and lateral (m) shifts (diffproj bench "
+                    help="the learned samplers' shared speed (m/s) and lateral (m) shifts (diffproj bench "
                          "--shift-std; default 0,0: none)")
     ap.add_argument("--summarise", action="store_true", help="only recompute the summary and figure from OUT.json")
     args = ap.parse_args(argv)

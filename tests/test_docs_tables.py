@@ -143,28 +143,37 @@ def test_the_grid_share_rows_were_driven_as_they_say():
 
 
 def test_the_spread_rows_were_driven_as_they_say():
-    """The spread table (docs/learning/spread.sh): the shipped MLP with the shifts of
-    ``SPREAD_SHIFT`` in run.json and in every record, 50 episodes per road and density on the
-    seeds 0-49 of the grid runs it is paired with (grid at 3.0 from docs/learning/retrain), and
-    its convergence summary measured with the same shifts."""
+    """The spread table (docs/learning/spread.sh): each shipped network with the shifts of
+    ``SPREAD_SHIFT`` in run.json and in every record, 50 episodes per road and density (the CVAE at
+    3.0 only) on the seeds 0-49 of the grid runs it is paired with (grid at 3.0 from
+    docs/learning/retrain) and of its runs without shifts; its convergence summary measured with
+    the same shifts and network."""
     import json
 
     tables = _tables_module()
-    shipped = json.loads((DOCS.parent / "diffproj" / "data" / "weights" / "mlp-cpu.json").read_text())["sha256"]
+    weights = DOCS.parent / "diffproj" / "data" / "weights"
     shift = {"speed_mps": tables.SPREAD_SHIFT[0], "offset_m": tables.SPREAD_SHIFT[1]}
-    for lanes in (4, 2):
-        run = tables.SPREAD / f"self-supervised-shift-{lanes}-lane"
-        assert json.loads((run / "run.json").read_text())["shift_std"] == list(tables.SPREAD_SHIFT)
-        rs = tables.read_records(run / "episodes.jsonl")
-        grid = tables._spread_grid(lanes)
-        for density in (1.5, 2.5, 3.0):
-            mine = [r for r in rs if r["density"] == density]
-            theirs = [r for r in grid if r["density"] == density]
-            assert {r["seed"] for r in mine} == {r["seed"] for r in theirs} == set(range(50)), (lanes, density)
-            assert len(mine) == len(theirs) == 50
-        assert all(r["planner_settings"]["shift_std"] == shift for r in rs)
-        assert all(r["planner_settings"]["weights_sha256"] == shipped[:12] for r in rs)
-        assert all("shift_std" not in r["planner_settings"] for r in grid)
-    convergence = json.loads((tables.SPREAD / "convergence-shift.json").read_text())
-    assert convergence["settings"]["shift_std"] == list(tables.SPREAD_SHIFT)
-    assert convergence["settings"]["weights"]["self-supervised"]["sha256"] == shipped[:16]
+    for planner, prefix, without in tables.SPREAD_ROWS:
+        kind = "mlp" if planner == "self-supervised" else "cvae"
+        shipped = json.loads((weights / f"{kind}-cpu.json").read_text())["sha256"]
+        for lanes in (4, 2):
+            run = tables.SPREAD / f"{prefix}-{lanes}-lane"
+            assert json.loads((run / "run.json").read_text())["shift_std"] == list(tables.SPREAD_SHIFT)
+            rs = tables.read_records(run / "episodes.jsonl")
+            grid = tables._spread_grid(lanes)
+            alone = tables.read_records(Path(f"{without}-{lanes}-lane") / "episodes.jsonl")
+            densities = (1.5, 2.5, 3.0) if planner == "self-supervised" else (3.0,)
+            assert {r["density"] for r in rs} == set(densities)
+            for density in densities:
+                mine = [r for r in rs if r["density"] == density]
+                theirs = [r for r in grid if r["density"] == density]
+                assert {r["seed"] for r in mine} == {r["seed"] for r in theirs} == set(range(50)), (lanes, density)
+                assert len(mine) == len(theirs) == 50
+            assert {r["seed"] for r in alone if r["density"] == 3.0} == set(range(50))
+            assert all(r["planner"] == planner and r["planner_settings"]["shift_std"] == shift for r in rs)
+            assert all(r["planner_settings"]["weights_sha256"] == shipped[:12] for r in rs + alone)
+            assert all("shift_std" not in r["planner_settings"] for r in grid + alone)
+        name = "convergence-shift.json" if planner == "self-supervised" else "convergence-shift-cvae.json"
+        convergence = json.loads((tables.SPREAD / name).read_text())
+        assert convergence["settings"]["shift_std"] == list(tables.SPREAD_SHIFT)
+        assert convergence["settings"]["weights"][planner]["sha256"] == shipped[:16]

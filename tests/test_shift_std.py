@@ -1,5 +1,5 @@
-"""The self-supervised planners' shared shifts (``shift_std``): one speed shift and one lateral
-shift per sample, added to all its speed inputs and all its offsets; checked at every boundary."""
+"""The learned planners' shared shifts (``shift_std``): one speed shift and one lateral shift per
+sample, added to all its speed inputs and all its offsets; checked at every boundary."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from diffproj.learn.weights import load_planner_model
 from diffproj.planners import make_planner
 from diffproj.planners.base import StepContext
-from diffproj.planners.learned import _sample_mlp
+from diffproj.planners.learned import _sample_cvae, _sample_mlp
 from diffproj.scene_json import builtin_scenes
 from diffproj.sim.config import get_preset
 from diffproj.sim.settings import BenchSettings, planner_config
@@ -56,13 +56,14 @@ def test_shifts_add_one_speed_and_one_lateral_value_per_sample():
     assert abs(np.corrcoef(speed[:, 0], offset[:, 0])[0, 1]) < 0.1  # two independent draws
 
 
-def test_zero_shifts_are_the_diagonal_sampler():
+@pytest.mark.parametrize("name", ["supervised", "self-supervised"])
+def test_zero_shifts_are_the_sampler_without_them(name):
     """A planner made with shift_std (0, 0) gives the anchors of one made without it, bitwise, and
     describes itself as before (so records driven before the option existed keep their settings)."""
-    config, scene, model = _config(), _scene(), load_planner_model("self-supervised")
-    a = make_planner("self-supervised", config, 16, model=model)
-    b = make_planner("self-supervised", config, 16, model=model, shift_std=(0.0, 0.0))
-    c = make_planner("self-supervised", config, 16, model=model, shift_std=(5.0, 4.0))
+    config, scene, model = _config(), _scene(), load_planner_model(name)
+    a = make_planner(name, config, 16, model=model)
+    b = make_planner(name, config, 16, model=model, shift_std=(0.0, 0.0))
+    c = make_planner(name, config, 16, model=model, shift_std=(5.0, 4.0))
     for p in (a, b, c):
         p.reset(1)
     assert "shift_std" not in a.describe() and a.describe() == b.describe()
@@ -81,11 +82,29 @@ def test_bad_shifts_are_refused(shift):
         BenchSettings(preset=get_preset("cpu"), shift_std=shift)
 
 
-@pytest.mark.parametrize("name", ["grid", "supervised"])
+def test_cvae_shifts_keep_the_latent_draws():
+    """The CVAE's rows with shifts are its rows without them (the same latent draws, decoded) plus
+    one value on all speed inputs and one on all offsets of each row, with the multipliers
+    unchanged; the spread of those values is s_v and s_y (over 4000 rows a standard error of
+    1.1 %, so 5 % is over 4 errors)."""
+    model = load_planner_model("supervised")
+    obs, key, batch = _obs(model, _scene()), jax.random.PRNGKey(3), 4000
+    m = _config().behaviour.num_segments
+    zeros = np.zeros(2 * m)
+    plain, lam0 = _sample_cvae(model.network, obs, key, batch, (zeros, (0.0, 0.0)), jnp.float32)
+    shifted, lam1 = _sample_cvae(model.network, obs, key, batch, (zeros, (5.0, 4.0)), jnp.float32)
+    np.testing.assert_array_equal(lam0, lam1)
+    d = np.asarray(shifted, np.float64) - np.asarray(plain, np.float64)
+    speed, offset = d[:, :m], d[:, m:]
+    # float32 rounding of p + s delta with |p| + |s delta| up to about 60: below 1e-5 across a row
+    assert np.max(np.ptp(speed, axis=1)) < 1e-5 and np.max(np.ptp(offset, axis=1)) < 1e-5
+    assert abs(np.std(speed[:, 0]) / 5.0 - 1.0) < 0.05 and abs(np.std(offset[:, 0]) / 4.0 - 1.0) < 0.05
+
+
+@pytest.mark.parametrize("name", ["grid", "mppi"])
 def test_other_planners_refuse_shifts(name):
-    model = load_planner_model(name) if name == "supervised" else None
-    with pytest.raises(ValueError, match="self-supervised planners"):
-        make_planner(name, _config(), 16, model=model, shift_std=(1.0, 0.0))
+    with pytest.raises(ValueError, match="learned planners"):
+        make_planner(name, _config(), 16, shift_std=(1.0, 0.0))
 
 
 def test_the_shifts_are_part_of_the_settings_only_when_set(tmp_path):
@@ -104,7 +123,7 @@ def test_the_shifts_are_part_of_the_settings_only_when_set(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--planner", "grid", "--shift-std", "5,4"], "--shift-std applies to the self-supervised planners"),
+    (["--planner", "grid", "--shift-std", "5,4"], "--shift-std applies to the learned planners"),
     (["--planner", "self-supervised", "--shift-std", "5"], "shift_std must be two finite numbers"),
     (["--planner", "self-supervised", "--shift-std", "5,-1"], "shift_std must be two finite numbers"),
 ])

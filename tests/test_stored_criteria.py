@@ -96,6 +96,18 @@ def test_the_mixed_samplers_meet_the_convergence_goal():
             assert mixed[name]["share"] > grid["share"], name
 
 
+def test_the_shifted_samplers_meet_the_convergence_goal():
+    """With the shared shifts (``--shift-std 5,4``, docs/learning/spread), at 50 iterations with
+    restarts on the 88 scenes: each learned sampler covers at least the grid's scenes with a
+    higher share of feasible samples (reached: the CVAE 86 of 86 at 64.3 %, the MLP 86 at 77.5 %,
+    grid 46.0 %)."""
+    for name, file in (("supervised", "convergence-shift-cvae.json"), ("self-supervised", "convergence-shift.json")):
+        summary = json.loads((DOCS / "learning" / "spread" / file).read_text())["summary"]
+        mine, grid = summary[name]["restarts/50"], summary["grid"]["restarts/50"]
+        assert mine["covered_scenes"] >= grid["covered_scenes"], name
+        assert mine["share"] > grid["share"], name
+
+
 def test_the_self_supervised_speed_floor_against_grid():
     """Reached: 0.71-0.87 x grid's mean speed (the lowest: four lanes at 3.0, 5.90 against 8.29
     m/s). Floor: 0.64 (7 points of margin: the relative half-width of that cell's speed interval,

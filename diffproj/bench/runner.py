@@ -51,7 +51,6 @@ def build_planner(name: str, settings: BenchSettings, lanes: int, density: float
     """Planner ``name`` for one road, compiled; learned planners get ``settings.weights`` or the
     shipped weights."""
     from ..planners import LEARNED_NAMES, make_planner
-    from ..planners.learned import SHIFTED
 
     model = None
     if name in LEARNED_NAMES:
@@ -62,7 +61,7 @@ def build_planner(name: str, settings: BenchSettings, lanes: int, density: float
                            mppi_iterations=settings.preset.mppi_iterations, dtype=settings.dtype, model=model,
                            sampler=settings.sampler,
                            grid_share=settings.grid_share if name in LEARNED_NAMES else 0.0,
-                           shift_std=settings.shift_std if name in SHIFTED else (0.0, 0.0))
+                           shift_std=settings.shift_std if name in LEARNED_NAMES else (0.0, 0.0))
     planner.warm_up()  # compile now, so that planning times are not dominated by it
     return planner
 

@@ -31,7 +31,7 @@ def _size_problem(args: argparse.Namespace, settings, episodes: int | None = Non
 
 def _learned_option_problem(planners, settings) -> str | None:
     """One line when ``--grid-share`` is given for a planner that is not learned, or leaves no
-    network sample in the batch, or ``--shift-std`` for one that is not self-supervised, else None
+    network sample in the batch, or ``--shift-std`` for one that is not learned, else None
     (``planners.learned.grid_share_problem``, ``shift_std_problem``)."""
     from ..planners.learned import grid_share_problem, shift_std_problem
 

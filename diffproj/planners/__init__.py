@@ -21,7 +21,7 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
     ``sampler`` picks the grid of ``grid``, ``batch`` and ``cem``: ``road`` (speeds 0 to v_max)
     or ``published``. ``grid_share``: the learned planners' share of the batch taken from the
     road-wide grid (``planners.learned``); the other planners take no such share. ``shift_std``:
-    the self-supervised planners' shared speed and lateral shifts (m/s, m; ``planners.learned``)."""
+    the learned planners' shared speed and lateral shifts per sample (m/s, m; ``planners.learned``)."""
     if grid_share and name not in LEARNED_NAMES:
         from .learned import grid_share_problem
 
@@ -44,10 +44,8 @@ def make_planner(name: str, config: PlannerConfig, batch: int, *, mppi_iteration
         if model is None:
             raise ValueError(f"planner {name!r} needs its trained network: "
                              "model=diffproj.learn.weights.load_planner_model(name)")
-        if name.startswith("supervised"):
-            return SupervisedPlanner(config, batch, dtype=dtype, model=model, name=name, grid_share=grid_share)
-        return SelfSupervisedPlanner(config, batch, dtype=dtype, model=model, name=name, grid_share=grid_share,
-                                     shift_std=shift_std)
+        cls = SupervisedPlanner if name.startswith("supervised") else SelfSupervisedPlanner
+        return cls(config, batch, dtype=dtype, model=model, name=name, grid_share=grid_share, shift_std=shift_std)
     if name == "cem":
         from .cem import CEMPlanner
 

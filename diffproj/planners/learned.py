@@ -3,11 +3,12 @@ multipliers, projected by the shared solver and selected like every other planne
 
 Supervised: B latent samples z ~ N(0, I) are decoded with the observation into (p, lam).
 Self-supervised: the MLP gives the mean (p, lam); the B samples are p + sigma eps with a
-constant diagonal sigma (``speed_std``, ``offset_std``), all starting from lam; with
-``shift_std`` = (s_v, s_y) > 0 each sample also gets one speed shift s_v delta_v (m/s) added to
-all its speed inputs and one lateral shift s_y delta_y (m) added to all its offsets, delta ~
-N(0, 1): a constant covariance diag(sigma^2) + s_v^2 1 1^T + s_y^2 1 1^T, so that the batch
-holds whole faster, slower and other-lane versions of the network's plan. With
+constant diagonal sigma (``speed_std``, ``offset_std``), all starting from lam. With
+``shift_std`` = (s_v, s_y) > 0 (either network) each sample also gets one speed shift s_v
+delta_v (m/s) added to all its speed inputs and one lateral shift s_y delta_y (m) added to all
+its offsets, delta ~ N(0, I) (for the MLP a constant covariance diag(sigma^2) + s_v^2 1 1^T +
+s_y^2 1 1^T), so that the batch holds whole faster, slower and other-lane versions of the
+network's plans. With
 ``grid_share`` > 0 the batch's first G rows are the road-wide grid of the grid planner
 (``behaviour.road_grid``, about grid_share x B rows, zero multipliers) and the network gives
 the other B - G: a mixed sampler, so that the batch keeps the grid's stops and lane offsets
@@ -47,29 +48,37 @@ class LearnedModel(NamedTuple):
     observe: Callable  # (scene, max_obstacles) -> (observation, mask): the network's input
 
 
+def _shifted(p, key, shift):
+    """p (B, 2m) plus s_v delta_v on every speed input and s_y delta_y on every offset of each
+    row, one (delta_v, delta_y) ~ N(0, I) per row from ``fold_in(key, 1)``; shift = (s_v, s_y)
+    static floats; p itself (the same array) when both are 0."""
+    s_v, s_y = shift
+    if not (s_v or s_y):
+        return p
+    batch, m = p.shape[0], p.shape[-1] // 2
+    delta = jax.random.normal(jax.random.fold_in(key, 1), (batch, 2)).astype(p.dtype)
+    return p + jnp.concatenate([jnp.broadcast_to(s_v * delta[:, :1], (batch, m)),
+                                jnp.broadcast_to(s_y * delta[:, 1:], (batch, m))], axis=1)
+
+
 def _sample_cvae(network, obs, key, batch: int, std, dtype):
-    """(p (B, 2m), lam (B, 2n)) in ``dtype``: B latent draws decoded with the observation."""
+    """(p (B, 2m), lam (B, 2n)) in ``dtype``: B latent draws decoded with the observation,
+    each with the shared shifts of ``std`` = (unused, (s_v, s_y)) (``_shifted``)."""
     z = jax.random.normal(key, (batch, network.config.latent))
     p, lam = jax.vmap(network.decode, in_axes=(0, None))(z, obs)
-    return p.astype(dtype), lam.astype(dtype)
+    return _shifted(p.astype(dtype), key, std[1]), lam.astype(dtype)
 
 
 def _sample_mlp(network, obs, key, batch: int, std, dtype):
     """(p (B, 2m), lam (B, 2n)) in ``dtype``: the mean p and B - 1 draws around it, all with
     the network's multipliers. ``std`` = (sigma (2m,), (s_v, s_y)): p + sigma eps, eps ~ N(0, I)
-    per input, plus, when s_v or s_y > 0 (static floats), s_v delta_v on every speed input and
-    s_y delta_y on every offset, one (delta_v, delta_y) ~ N(0, I) per sample drawn from another
-    key, so that zero shifts give the diagonal sampler's draws exactly."""
-    sigma, (s_v, s_y) = std
+    per input, plus the shared shifts (``_shifted``, from another key, so that zero shifts give
+    the diagonal sampler's draws exactly); row 0 stays the mean."""
+    sigma, shift = std
     p_mean, lam = network(obs)
     p_mean = p_mean.astype(dtype)
     eps = jax.random.normal(key, (batch, p_mean.shape[-1])).astype(dtype)
-    p = p_mean[None, :] + jnp.asarray(sigma, dtype)[None, :] * eps
-    if s_v or s_y:
-        m = p_mean.shape[-1] // 2
-        delta = jax.random.normal(jax.random.fold_in(key, 1), (batch, 2)).astype(dtype)
-        p = p + jnp.concatenate([jnp.broadcast_to(s_v * delta[:, :1], (batch, m)),
-                                 jnp.broadcast_to(s_y * delta[:, 1:], (batch, m))], axis=1)
+    p = _shifted(p_mean[None, :] + jnp.asarray(sigma, dtype)[None, :] * eps, key, shift)
     p = p.at[0].set(p_mean)
     return p, jnp.broadcast_to(lam.astype(dtype), (batch, lam.shape[-1]))
 
@@ -89,9 +98,6 @@ def check_grid_share(share) -> float:
     return value
 
 
-SHIFTED = ("self-supervised", "self-supervised-noproj")  # the planners that take shift_std
-
-
 def check_shift_std(value) -> tuple[float, float]:
     """``value`` ((s_v, s_y) or "s_v,s_y") as two finite floats >= 0 (m/s, m), or ValueError
     naming the option."""
@@ -107,12 +113,14 @@ def check_shift_std(value) -> tuple[float, float]:
 
 def shift_std_problem(planners, shift, *, option: str = "shift_std") -> str | None:
     """One line when shifts ``shift`` (s_v, s_y) other than (0, 0) are asked for planners
-    ``planners`` (names) that are not self-supervised, else None."""
+    ``planners`` (names) that are not learned, else None."""
+    from . import LEARNED_NAMES
+
     if not any(shift):
         return None
-    others = [p for p in planners if p not in SHIFTED]
+    others = [p for p in planners if p not in LEARNED_NAMES]
     if others:
-        return f"{option} applies to the self-supervised planners {list(SHIFTED)} only, not to {others}"
+        return f"{option} applies to the learned planners {list(LEARNED_NAMES)} only, not to {others}"
     return None
 
 
@@ -174,11 +182,12 @@ class _LearnedPlanner(ProjectionPlanner):
     _sample = staticmethod(_sample_cvae)
 
     def __init__(self, config: PlannerConfig, batch: int, *, model: LearnedModel, dtype: str = "float32",
-                 name: str | None = None, grid_share: float = 0.0) -> None:
+                 name: str | None = None, grid_share: float = 0.0, shift_std=(0.0, 0.0)) -> None:
         super().__init__(config, batch, dtype=dtype)
         if name is not None:
             self.name = name
         self.grid_share = check_grid_share(grid_share)
+        self.shift_std = check_shift_std(shift_std)
         problem = grid_share_problem((), self.grid_share, batch)  # no other planners: only the rows
         if problem:
             raise ValueError(f"planner {self.name!r}: {problem}")
@@ -191,8 +200,8 @@ class _LearnedPlanner(ProjectionPlanner):
         self.model, self.weights_meta, self.weights_path = model.network, model.meta, Path(model.path)
         self.observe = model.observe
 
-    def _std(self) -> np.ndarray:
-        return np.zeros(self.config.behaviour.num_inputs)
+    def _std(self):
+        return np.zeros(self.config.behaviour.num_inputs), self.shift_std
 
     def grid_inputs_count(self) -> int:
         """G, the rows of the road-wide grid in this planner's batch (``grid_rows``)."""
@@ -245,7 +254,10 @@ class _LearnedPlanner(ProjectionPlanner):
         grid = self.grid_inputs_count()
         return super().describe() | {"weights": self.weights_path.name,
                                      "weights_sha256": self.weights_meta.get("sha256", "")[:12]} | (
-                                         {"grid_share": self.grid_share, "grid_rows": grid} if grid else {})
+                                         {"grid_share": self.grid_share, "grid_rows": grid} if grid else {}) | (
+            # the shifts only when set, so that records driven before they existed keep their settings
+            {"shift_std": {"speed_mps": self.shift_std[0], "offset_m": self.shift_std[1]}} if any(self.shift_std)
+            else {})
 
 
 class SupervisedPlanner(_LearnedPlanner):
@@ -260,17 +272,9 @@ class SelfSupervisedPlanner(SupervisedPlanner):
     speed_std = 2.0  # m/s
     offset_std = 1.0  # m
 
-    def __init__(self, config: PlannerConfig, batch: int, *, model: LearnedModel, dtype: str = "float32",
-                 name: str | None = None, grid_share: float = 0.0, shift_std=(0.0, 0.0)) -> None:
-        super().__init__(config, batch, model=model, dtype=dtype, name=name, grid_share=grid_share)
-        self.shift_std = check_shift_std(shift_std)
-
     def _std(self):
         m = self.config.behaviour.num_segments
         return np.concatenate([np.full(m, self.speed_std), np.full(m, self.offset_std)]), self.shift_std
 
     def describe(self) -> dict[str, Any]:
-        # the shifts only when set, so that records driven before they existed keep their settings
-        return super().describe() | {"speed_std_mps": self.speed_std, "offset_std_m": self.offset_std} | (
-            {"shift_std": {"speed_mps": self.shift_std[0], "offset_m": self.shift_std[1]}} if any(self.shift_std)
-            else {})
+        return super().describe() | {"speed_std_mps": self.speed_std, "offset_std_m": self.offset_std}

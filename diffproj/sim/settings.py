@@ -38,7 +38,7 @@ class BenchSettings:
     shipped one; its checksum is part of the settings (``to_dict``), so a run directory never
     mixes networks. ``grid_share``: the learned planners' share of the batch taken from the
     road-wide grid (``planners.learned``; 0, the default, is left out of ``to_dict``, so runs
-    made before the option existed keep their fingerprint). ``shift_std``: the self-supervised
+    made before the option existed keep their fingerprint). ``shift_std``: the learned
     planners' shared speed and lateral shifts (m/s, m; ``planners.learned``; (0, 0), the default,
     is left out of ``to_dict`` likewise)."""
 
@@ -52,7 +52,7 @@ class BenchSettings:
     sim_changes: tuple = ()
     weights: str | None = None  # None: the shipped weights
     grid_share: float = 0.0  # of the batch, learned planners only
-    shift_std: tuple = (0.0, 0.0)  # (m/s, m), self-supervised planners only
+    shift_std: tuple = (0.0, 0.0)  # (m/s, m), learned planners only
 
     def __post_init__(self) -> None:
         from ..planners.learned import check_grid_share, check_shift_std
