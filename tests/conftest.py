@@ -78,6 +78,23 @@ def _x64_for_verification(request):
 
 
 @pytest.fixture
+def bench_refusal(tmp_path, capsys):
+    """check(argv, message): ``diffproj bench ARGV`` (one episode, into a fresh directory) exits 2
+    with one line on stderr that contains ``message``, and writes no episode."""
+    def check(argv, message):
+        from diffproj.cli import main
+
+        with pytest.raises(SystemExit) as exc:
+            raise SystemExit(main(["bench", *argv, "--episodes", "1", "--out", str(tmp_path / "run"), "--quiet"]))
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
+        assert not (tmp_path / "run" / "episodes.jsonl").exists()
+
+    return check
+
+
+@pytest.fixture
 def rng():
     return np.random.default_rng(12345)
 

@@ -98,15 +98,8 @@ def test_the_share_is_part_of_the_settings_only_when_set():
     (["--planner", "supervised", "--grid-share", "1.5"], "grid_share must be in [0, 1)"),
     (["--planner", "supervised", "--grid-share", "0.9", "--batch", "4"], "leaves no network sample"),
 ])
-def test_bench_refuses_bad_grid_shares_in_one_line(argv, message, tmp_path, capsys):
-    from diffproj.cli import main
-
-    with pytest.raises(SystemExit) as exc:
-        raise SystemExit(main(["bench", *argv, "--episodes", "1", "--out", str(tmp_path / "run"), "--quiet"]))
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
-    assert not (tmp_path / "run" / "episodes.jsonl").exists()
+def test_bench_refuses_bad_grid_shares_in_one_line(argv, message, bench_refusal):
+    bench_refusal(argv, message)
 
 
 def test_a_mixed_run_cannot_resume_into_an_unmixed_directory(tmp_path):

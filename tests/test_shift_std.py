@@ -127,12 +127,5 @@ def test_the_shifts_are_part_of_the_settings_only_when_set(tmp_path):
     (["--planner", "self-supervised", "--shift-std", "5"], "shift_std must be two finite numbers"),
     (["--planner", "self-supervised", "--shift-std", "5,-1"], "shift_std must be two finite numbers"),
 ])
-def test_bench_refuses_bad_shifts_in_one_line(argv, message, tmp_path, capsys):
-    from diffproj.cli import main
-
-    with pytest.raises(SystemExit) as exc:
-        raise SystemExit(main(["bench", *argv, "--episodes", "1", "--out", str(tmp_path / "run"), "--quiet"]))
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
-    assert not (tmp_path / "run" / "episodes.jsonl").exists()
+def test_bench_refuses_bad_shifts_in_one_line(argv, message, bench_refusal):
+    bench_refusal(argv, message)
