@@ -76,6 +76,18 @@ def _speed_diff(p: dict) -> str:
     return f"{p['speed_diff_mean']:+.2f}{ci} ({p['speed_pairs']})"
 
 
+def _outcome(rs: list[dict]) -> str:
+    """"collisions/episodes, off-road episodes, speed [CI] (n)" of one cell's records, or "-"."""
+    row = summarise(rs)
+    return f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, {_speed(row[0])}" if row else "-"
+
+
+def _first_pair(mine: list[dict], other: list[dict]) -> dict | None:
+    """The ``paired_rows`` row of one cell's records against another's, None when they share no seed."""
+    pairs = [p for p in (paired_rows(mine, other) if mine and other else []) if p["paired_episodes"]]
+    return pairs[0] if pairs else None
+
+
 def _causes(r: dict) -> str:
     parts = [f"{label} {r[f'cause_{c}']}" for c, label in CAUSE.items() if r.get(f"cause_{c}")]
     return ", ".join(parts) or "-"
@@ -295,9 +307,7 @@ def variants() -> None:
                 rs = [r for r in records(f"cpu-{lanes}-lane") if r["planner"] == sampler and r["density"] == 3.0]
             else:
                 rs = _read(VARIANTS / f"{prefix}-{lanes}-lane" / "episodes.jsonl")
-            row = summarise(rs)
-            cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, {_speed(row[0])}"
-                         if row else "-")
+            cells.append(_outcome(rs))
         share, cover = _convergence(ROOT.parent / "figures" / "learned_convergence.json" if prefix is None
                                     else VARIANTS / f"convergence-{prefix}.json", sampler)
         print(f"| {label} | {cells[0]} | {cells[1]} | {share} | {cover} |")
@@ -327,11 +337,9 @@ def retrain() -> None:
         cells = []
         for lanes in (4, 2):
             mine = _read(RETRAIN / f"{prefix}-{lanes}-lane" / "episodes.jsonl")
-            row = summarise(mine)
-            cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, {_speed(row[0])}"
-                         if row else "-")
-            pairs = [p for p in (paired_rows(mine, grid[lanes]) if mine and grid[lanes] else []) if p["paired_episodes"]]
-            cells.append(_speed_diff(pairs[0]) if pairs else "-")
+            cells.append(_outcome(mine))
+            pair = _first_pair(mine, grid[lanes])
+            cells.append(_speed_diff(pair) if pair else "-")
         meta = (Path(__file__).resolve().parents[1] / "diffproj" / "data" / "weights" / "mlp-cpu.json"
                 if weights is None else RETRAIN / weights)
         selected = json.loads(meta.read_text())["selected"] if meta.exists() else None
@@ -397,13 +405,11 @@ def grid_share() -> None:
         grid = _read(RETRAIN / f"grid-{lanes}-lane" / "episodes.jsonl")
         for label, prefix, alone, _, _ in GRID_SHARE_ROWS:
             mine = _grid_share_run(prefix, lanes)
-            rows = summarise(mine)
-            cells = [f"{rows[0]['collisions']}/{rows[0]['episodes']}, {rows[0]['off_road_episodes']}, {_speed(rows[0])}"
-                     if rows else "-"]
+            cells = [_outcome(mine)]
             other = _grid_share_run(alone, lanes) if alone else []
             for b in (grid, other):
-                pairs = [p for p in (paired_rows(mine, b) if mine and b else []) if p["paired_episodes"]]
-                cells.append(_speed_diff(pairs[0]) if pairs else "-")
+                pair = _first_pair(mine, b)
+                cells.append(_speed_diff(pair) if pair else "-")
             cells.append(_off_road_pairs(mine, other) if other else "-")
             print(f"| {lanes} lanes | {label} | " + " | ".join(cells) + " |")
 
@@ -443,20 +449,12 @@ def spread() -> None:
                                      for rs in (mine_all, grid_all, alone_all))
                 if not mine:
                     continue
-                cells = []
-                for rs in (mine, grid):
-                    row = summarise(rs)
-                    cells.append(f"{row[0]['collisions']}/{row[0]['episodes']}, {row[0]['off_road_episodes']}, "
-                                 f"{_speed(row[0])}" if row else "-")
-                pairs = [p for p in (paired_rows(mine, grid) if grid else []) if p["paired_episodes"]]
-                if pairs:
-                    p = pairs[0]
-                    cells += [f"{p['only_a']} / {p['only_b']} ({p['mcnemar_exact_p']:.2g})", _speed_diff(p)]
-                else:
-                    cells += ["-", "-"]
+                cells = [_outcome(mine), _outcome(grid)]
+                p = _first_pair(mine, grid)
+                cells += [f"{p['only_a']} / {p['only_b']} ({p['mcnemar_exact_p']:.2g})", _speed_diff(p)] if p else ["-", "-"]
                 cells.append(_off_road_pairs(mine, grid) if grid else "-")
-                against = [p for p in (paired_rows(mine, alone) if alone else []) if p["paired_episodes"]]
-                cells.append(_speed_diff(against[0]) if against else "-")
+                against = _first_pair(mine, alone)
+                cells.append(_speed_diff(against) if against else "-")
                 print(f"| {lanes} lanes | {planner} | {density} | " + " | ".join(cells) + " |")
 
 
